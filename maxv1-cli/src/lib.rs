@@ -1,0 +1,78 @@
+//! # maxv1-cli
+//!
+//! The thin command line of maxv1: `main` -> [`run_from`] -> one function per subcommand. Raw
+//! clap arguments are validated into the library crates' own option types; all work is done
+//! there.
+
+use std::ffi::OsString;
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+
+mod demo;
+mod prepare;
+mod progress;
+mod synth;
+
+/// Max-V1: end-to-end driving as next-waypoint prediction with a vision-language model.
+#[derive(Debug, Parser)]
+#[command(name = "maxv1", version, about, long_about = None)]
+pub struct Cli {
+    /// Log level filter (error, warn, info, debug, trace), or RUST_LOG syntax.
+    #[arg(long, global = true, default_value = "warn")]
+    pub log: String,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Run the main job on the embedded synthetic world: generate it, index it, evaluate the
+    /// baselines on held-out scenes.
+    Demo(demo::DemoArgs),
+    /// Generate the synthetic driving world in the nuScenes on-disk format.
+    Synth(synth::SynthArgs),
+    /// Build the sample index (one JSON line per keyframe sample with ground-truth waypoints).
+    Prepare(prepare::PrepareArgs),
+}
+
+/// Parses `args` (program name first) and runs the subcommand.
+pub fn run_from<I, T>(args: I) -> Result<()>
+where
+    I: IntoIterator<Item = T>,
+    T: Into<OsString> + Clone,
+{
+    let cli = match Cli::try_parse_from(args) {
+        Ok(c) => c,
+        Err(e) if matches!(e.kind(), clap::error::ErrorKind::DisplayHelp | clap::error::ErrorKind::DisplayVersion) => {
+            e.print().context("printing help")?;
+            return Ok(());
+        }
+        Err(e) => return Err(anyhow::anyhow!("{e}")),
+    };
+    init_tracing(&cli.log);
+    match cli.command {
+        Command::Demo(a) => demo::run(a),
+        Command::Synth(a) => synth::run(a),
+        Command::Prepare(a) => prepare::run(a),
+    }
+}
+
+fn init_tracing(filter: &str) {
+    let filter = tracing_subscriber::EnvFilter::try_new(filter).unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    // A second call (tests run several commands in one process) keeps the first subscriber.
+    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
+}
+
+/// Parses `WxH`.
+fn parse_size(s: &str) -> Result<(u32, u32), String> {
+    let (w, h) = s.split_once(['x', 'X']).ok_or_else(|| format!("expected WxH, got '{s}'"))?;
+    let p = |v: &str| v.trim().parse::<u32>().map_err(|_| format!("expected WxH with integers, got '{s}'"));
+    Ok((p(w)?, p(h)?))
+}
+
+/// Creates a folder and names it in the error.
+fn create_dir(p: &PathBuf) -> Result<()> {
+    std::fs::create_dir_all(p).with_context(|| format!("creating {}", p.display()))
+}

@@ -1,0 +1,191 @@
+//! Road geometry of the synthetic world: reference polylines (the centre of the lane a car drives
+//! in) sampled every [`DS`] metres, and a grid for Frenet look-ups of ground points.
+
+use std::collections::HashMap;
+
+/// Most road lines in one scene (ego road, straight-on stub, cross road).
+pub const MAX_LINES: usize = 8;
+
+/// Sampling step of the reference polylines (m).
+pub const DS: f64 = 0.5;
+
+/// One piece of road.
+#[derive(Debug, Clone, Copy)]
+pub enum Piece {
+    /// Straight, length in metres.
+    Straight(f64),
+    /// Circular arc: radius (m) and signed angle (rad, positive = left).
+    Arc(f64, f64),
+}
+
+/// A reference line: the centre of the right-hand lane in its direction of travel.
+/// The road spans `d` in `[-lane_w / 2, 3 lane_w / 2]` (own lane, then the opposite lane on the left).
+#[derive(Debug, Clone)]
+pub struct RoadLine {
+    /// Vertex positions (global x, y).
+    pub xy: Vec<[f64; 2]>,
+    /// Heading at each vertex (rad).
+    pub heading: Vec<f64>,
+    /// Curvature at each vertex (1/m, positive = left).
+    pub curvature: Vec<f64>,
+    /// Arc length of a stop line on this road (ego lane only), if any.
+    pub stop_line: Option<f64>,
+}
+
+impl RoadLine {
+    /// Builds a line from a start pose and pieces.
+    pub fn from_pieces(start: [f64; 2], yaw: f64, pieces: &[Piece]) -> RoadLine {
+        let mut line = RoadLine {
+            xy: vec![start],
+            heading: vec![yaw],
+            curvature: vec![0.0],
+            stop_line: None,
+        };
+        let (mut x, mut y, mut h) = (start[0], start[1], yaw);
+        for p in pieces {
+            let (len, k) = match *p {
+                Piece::Straight(l) => (l, 0.0),
+                Piece::Arc(r, a) => (r * a.abs(), a.signum() / r),
+            };
+            let n = (len / DS).round().max(1.0) as usize;
+            let step = len / n as f64;
+            for _ in 0..n {
+                // Exact integration of a constant-curvature step (midpoint heading).
+                let hm = h + 0.5 * k * step;
+                let chord = if k == 0.0 { step } else { 2.0 / k * (0.5 * k * step).sin() };
+                x += chord * hm.cos();
+                y += chord * hm.sin();
+                h += k * step;
+                line.xy.push([x, y]);
+                line.heading.push(h);
+                line.curvature.push(k);
+            }
+        }
+        line
+    }
+
+    /// Length (m).
+    pub fn length(&self) -> f64 {
+        (self.xy.len() - 1) as f64 * DS
+    }
+
+    /// Position and heading at arc length `s` (clamped to the line).
+    pub fn at(&self, s: f64) -> ([f64; 2], f64) {
+        let f = (s / DS).clamp(0.0, (self.xy.len() - 1) as f64);
+        let i = (f.floor() as usize).min(self.xy.len() - 2);
+        let t = f - i as f64;
+        let (a, b) = (self.xy[i], self.xy[i + 1]);
+        let h = self.heading[i] + t * (self.heading[i + 1] - self.heading[i]);
+        ([a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])], h)
+    }
+
+    /// Smallest radius (m) over `[s, s + ahead]`.
+    pub fn min_radius(&self, s: f64, ahead: f64) -> f64 {
+        let i0 = (s / DS).max(0.0) as usize;
+        let i1 = (((s + ahead) / DS) as usize).min(self.xy.len() - 1);
+        let kmax = self.curvature[i0.min(i1)..=i1].iter().fold(0.0f64, |m, k| m.max(k.abs()));
+        if kmax > 0.0 { 1.0 / kmax } else { f64::INFINITY }
+    }
+
+    /// The point at Frenet coordinates `(s, d)` (d to the left).
+    pub fn frenet_to_xy(&self, s: f64, d: f64) -> ([f64; 2], f64) {
+        let (p, h) = self.at(s);
+        ([p[0] - d * h.sin(), p[1] + d * h.cos()], h)
+    }
+}
+
+/// Uniform grid over the vertices of several lines, for nearest-vertex queries.
+#[derive(Debug)]
+pub struct RoadGrid {
+    cell: f64,
+    reach: f64,
+    cells: HashMap<(i64, i64), Vec<(u16, u32)>>,
+}
+
+impl RoadGrid {
+    /// Indexes every vertex of `lines` (at most [`MAX_LINES`]) into the cells within `reach` metres of it.
+    pub fn new(lines: &[RoadLine], reach: f64) -> RoadGrid {
+        assert!(lines.len() <= MAX_LINES, "the synthetic world builds at most {MAX_LINES} road lines");
+        let cell = 4.0;
+        let mut cells: HashMap<(i64, i64), Vec<(u16, u32)>> = HashMap::new();
+        let r = (reach / cell).ceil() as i64;
+        for (li, l) in lines.iter().enumerate() {
+            for (vi, p) in l.xy.iter().enumerate().step_by(2) {
+                let (cx, cy) = ((p[0] / cell).floor() as i64, (p[1] / cell).floor() as i64);
+                for dx in -r..=r {
+                    for dy in -r..=r {
+                        cells.entry((cx + dx, cy + dy)).or_default().push((li as u16, vi as u32));
+                    }
+                }
+            }
+        }
+        RoadGrid { cell, reach, cells }
+    }
+
+    /// For each line near `p`: `(line, s, d)` of `p` relative to that line's nearest vertex.
+    pub fn frenet(&self, lines: &[RoadLine], p: [f64; 2], out: &mut Vec<(usize, f64, f64)>) {
+        out.clear();
+        let key = ((p[0] / self.cell).floor() as i64, (p[1] / self.cell).floor() as i64);
+        let Some(cands) = self.cells.get(&key) else { return };
+        // Nearest candidate vertex per line.
+        let mut best = [(f64::INFINITY, 0u32); MAX_LINES];
+        for &(li, vi) in cands {
+            let q = lines[li as usize].xy[vi as usize];
+            let d2 = (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2);
+            if (li as usize) < best.len() && d2 < best[li as usize].0 {
+                best[li as usize] = (d2, vi);
+            }
+        }
+        for (li, &(d2, vi)) in best.iter().enumerate() {
+            if d2 > self.reach * self.reach {
+                continue;
+            }
+            let l = &lines[li];
+            // Refine with the neighbours skipped by the step of 2 in the index.
+            let lo = (vi as usize).saturating_sub(1);
+            let hi = (vi as usize + 1).min(l.xy.len() - 1);
+            let vi = (lo..=hi)
+                .min_by(|&a, &b| {
+                    let da = (l.xy[a][0] - p[0]).powi(2) + (l.xy[a][1] - p[1]).powi(2);
+                    let db = (l.xy[b][0] - p[0]).powi(2) + (l.xy[b][1] - p[1]).powi(2);
+                    da.total_cmp(&db)
+                })
+                .unwrap_or(vi as usize);
+            let (q, h) = (l.xy[vi], l.heading[vi]);
+            let (dx, dy) = (p[0] - q[0], p[1] - q[1]);
+            let s = vi as f64 * DS + dx * h.cos() + dy * h.sin();
+            let d = -dx * h.sin() + dy * h.cos();
+            if s >= -1.0 && s <= l.length() + 1.0 {
+                out.push((li, s, d));
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn arc_closes_on_its_radius() {
+        let r = 20.0;
+        let l = RoadLine::from_pieces([0.0, 0.0], 0.0, &[Piece::Arc(r, std::f64::consts::FRAC_PI_2)]);
+        let end = *l.xy.last().unwrap();
+        assert!((end[0] - r).abs() < 1e-9 && (end[1] - r).abs() < 1e-9, "{end:?}");
+        assert!((l.length() - r * std::f64::consts::FRAC_PI_2).abs() < 0.3);
+        assert!((l.min_radius(0.0, 5.0) - r).abs() < 1e-9);
+    }
+
+    #[test]
+    fn frenet_round_trip() {
+        let lines = vec![RoadLine::from_pieces([10.0, 5.0], 0.3, &[Piece::Straight(30.0), Piece::Arc(40.0, -0.8)])];
+        let grid = RoadGrid::new(&lines, 12.0);
+        let mut out = Vec::new();
+        for (s, d) in [(5.0, 1.0), (35.0, -3.0), (50.0, 6.0)] {
+            let (p, _) = lines[0].frenet_to_xy(s, d);
+            grid.frenet(&lines, p, &mut out);
+            let (_, s2, d2) = out[0];
+            assert!((s2 - s).abs() < 0.05 && (d2 - d).abs() < 0.05, "{s} {d} -> {s2} {d2}");
+        }
+    }
+}

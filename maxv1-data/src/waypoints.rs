@@ -1,0 +1,249 @@
+//! Ground-truth future waypoints and the heading category used by balanced sampling.
+//!
+//! Waypoint k (k = 1..10) is the ego position at the k-th next keyframe sample of the same
+//! scene (0.5 s apart), taken from the ego poses of the LIDAR_TOP keyframes and expressed in the
+//! ego frame of the current sample (x forward, y left) with the full 3-D rotation. Steps past the
+//! scene's end are invalid and hold `[0, 0]` (metrics.md, "Ground-truth trajectory").
+
+use serde::{Deserialize, Serialize};
+
+use crate::geometry::Pose;
+
+/// Waypoints per trajectory: 5 s at 2 Hz.
+pub const NUM_WAYPOINTS: usize = 10;
+/// Seconds between waypoints.
+pub const WAYPOINT_DT: f64 = 0.5;
+
+/// The frame a trajectory is written in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TrajectoryFrame {
+    /// Ego frame of the current sample: x forward, y left (Max-V1).
+    #[default]
+    Ego,
+    /// Current LIDAR_TOP frame (x right, y forward in nuScenes): the UniAD / ST-P3 / VAD convention.
+    Lidar,
+}
+
+/// Ten future positions with their validity mask.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Trajectory {
+    /// `(x, y)` in metres.
+    pub points: [[f64; 2]; NUM_WAYPOINTS],
+    /// Whether step k exists (the scene has a (k+1)-th next sample).
+    pub valid: [bool; NUM_WAYPOINTS],
+}
+
+/// The future ego positions of `future` (ego poses of the next samples, at most 10 used) in the
+/// frame of `now`.
+///
+/// `now` and every `future` pose are `global_from_ego` at the LIDAR_TOP keyframes;
+/// `ego_from_lidar` is the current LIDAR_TOP calibration (used for [`TrajectoryFrame::Lidar`]).
+pub fn future_waypoints(now: &Pose, future: &[Pose], frame: TrajectoryFrame, ego_from_lidar: &Pose) -> Trajectory {
+    let ego_from_global = now.inverse();
+    let lidar_from_ego = ego_from_lidar.inverse();
+    let mut t = Trajectory {
+        points: [[0.0; 2]; NUM_WAYPOINTS],
+        valid: [false; NUM_WAYPOINTS],
+    };
+    for (k, pose) in future.iter().take(NUM_WAYPOINTS).enumerate() {
+        let p_global = nalgebra::Point3::from(pose.translation.vector);
+        let p_ego = ego_from_global * p_global;
+        let p = match frame {
+            TrajectoryFrame::Ego => p_ego,
+            TrajectoryFrame::Lidar => lidar_from_ego * p_ego,
+        };
+        t.points[k] = [p.x, p.y];
+        t.valid[k] = true;
+    }
+    t
+}
+
+/// Heading category of a sample (balanced sampling, paper section "Balanced sampling").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum HeadingCategory {
+    /// Moving, less than the lateral threshold sideways.
+    Straight,
+    /// Lateral offset at least the threshold to the left.
+    Left,
+    /// Lateral offset at least the threshold to the right.
+    Right,
+    /// Moves less than the wait distance.
+    Wait,
+}
+
+impl HeadingCategory {
+    /// All four, in report order.
+    pub const ALL: [HeadingCategory; 4] = [Self::Straight, Self::Left, Self::Right, Self::Wait];
+
+    /// Lowercase name as written in the index.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Straight => "straight",
+            Self::Left => "left",
+            Self::Right => "right",
+            Self::Wait => "wait",
+        }
+    }
+}
+
+/// Thresholds of [`categorize`].
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct CategoryThresholds {
+    /// Waypoint index used (default 5: the 3 s waypoint).
+    pub step: usize,
+    /// Below this distance from the origin (m) the sample is `wait` (default 1.0).
+    pub wait_distance: f64,
+    /// Lateral offset (m) at or beyond which the sample is `left` / `right` (default 2.0).
+    pub lateral: f64,
+}
+
+impl Default for CategoryThresholds {
+    fn default() -> Self {
+        CategoryThresholds {
+            step: 5,
+            wait_distance: 1.0,
+            lateral: 2.0,
+        }
+    }
+}
+
+/// Heading category of an ego-frame trajectory: the waypoint at `th.step`, or the last valid one
+/// before it when that step is invalid; `wait` if it is within `wait_distance` of the origin
+/// (so a sample with no valid future at all is `wait`), else `left` if y >= `lateral`, `right`
+/// if y <= -`lateral`, else `straight`.
+pub fn categorize(t: &Trajectory, th: &CategoryThresholds) -> HeadingCategory {
+    let upto = th.step.min(NUM_WAYPOINTS - 1);
+    let p = (0..=upto).rev().find(|&k| t.valid[k]).map_or([0.0, 0.0], |k| t.points[k]);
+    if p[0].hypot(p[1]) < th.wait_distance {
+        HeadingCategory::Wait
+    } else if p[1] >= th.lateral {
+        HeadingCategory::Left
+    } else if p[1] <= -th.lateral {
+        HeadingCategory::Right
+    } else {
+        HeadingCategory::Straight
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+
+    use super::*;
+    use crate::geometry::planar_pose;
+
+    fn traj(points: &[[f64; 2]]) -> Trajectory {
+        let mut t = Trajectory {
+            points: [[0.0; 2]; NUM_WAYPOINTS],
+            valid: [false; NUM_WAYPOINTS],
+        };
+        for (k, p) in points.iter().enumerate() {
+            t.points[k] = *p;
+            t.valid[k] = true;
+        }
+        t
+    }
+
+    #[test]
+    fn straight_line_at_constant_speed_in_a_rotated_world() {
+        // Ego heading 30 deg in the global frame, 5 m per step.
+        let yaw = 30f64.to_radians();
+        let poses: Vec<Pose> = (0..=10)
+            .map(|k| {
+                let d = 5.0 * k as f64;
+                planar_pose(100.0 + d * yaw.cos(), -50.0 + d * yaw.sin(), 0.0, yaw)
+            })
+            .collect();
+        let t = future_waypoints(&poses[0], &poses[1..], TrajectoryFrame::Ego, &Pose::identity());
+        for k in 0..10 {
+            assert!((t.points[k][0] - 5.0 * (k + 1) as f64).abs() < 1e-9);
+            assert!(t.points[k][1].abs() < 1e-9);
+            assert!(t.valid[k]);
+        }
+    }
+
+    #[test]
+    fn arc_with_roll_and_pitch_uses_the_full_rotation() {
+        // Left arc of radius 20 m on flat ground; the current pose is pitched 5 deg nose-down and
+        // rolled 3 deg. A yaw-only frame would give the planar arc; the full rotation tilts it.
+        let r = 20.0;
+        let dtheta = 0.1f64;
+        let (roll, pitch) = (3f64.to_radians(), 5f64.to_radians());
+        let now = Isometry3::from_parts(
+            Translation3::new(0.0, 0.0, 0.0),
+            UnitQuaternion::from_euler_angles(roll, pitch, 0.0),
+        );
+        let future: Vec<Pose> = (1..=10)
+            .map(|k| {
+                let th = dtheta * k as f64;
+                planar_pose(r * th.sin(), r * (1.0 - th.cos()), 0.0, th)
+            })
+            .collect();
+        let t = future_waypoints(&now, &future, TrajectoryFrame::Ego, &Pose::identity());
+        let rot_inv = now.rotation.inverse();
+        for k in 0..10 {
+            let th = dtheta * (k + 1) as f64;
+            // Hand computation: p_ego = R^T p_global.
+            let p = rot_inv * Vector3::new(r * th.sin(), r * (1.0 - th.cos()), 0.0);
+            assert!((t.points[k][0] - p.x).abs() < 1e-12);
+            assert!((t.points[k][1] - p.y).abs() < 1e-12);
+            // And it is not the yaw-only answer (pitch shortens x by cos(pitch) ~ 0.4 % here).
+            let planar_x = r * th.sin();
+            assert!((t.points[k][0] - planar_x).abs() > 1e-3 * planar_x);
+        }
+        // Sanity of the hand computation itself: with no tilt the planar arc comes back.
+        let flat = future_waypoints(&Pose::identity(), &future, TrajectoryFrame::Ego, &Pose::identity());
+        assert!((flat.points[9][0] - r * 1.0f64.sin()).abs() < 1e-12);
+        assert!((flat.points[9][1] - r * (1.0 - 1.0f64.cos())).abs() < 1e-12);
+    }
+
+    #[test]
+    fn scene_end_is_masked() {
+        let poses: Vec<Pose> = (1..=3).map(|k| planar_pose(k as f64, 0.0, 0.0, 0.0)).collect();
+        let t = future_waypoints(&Pose::identity(), &poses, TrajectoryFrame::Ego, &Pose::identity());
+        assert_eq!(t.valid, [true, true, true, false, false, false, false, false, false, false]);
+        assert_eq!(t.points[3], [0.0, 0.0]);
+        assert_eq!(t.points[2], [3.0, 0.0]);
+    }
+
+    #[test]
+    fn lidar_frame_applies_the_lever_arm() {
+        // nuScenes-like lidar: 0.94 m ahead of the ego origin, rotated -90 deg (x right, y forward).
+        let ego_from_lidar = Isometry3::from_parts(
+            Translation3::new(0.94, 0.0, 1.84),
+            UnitQuaternion::from_axis_angle(&Vector3::z_axis(), -std::f64::consts::FRAC_PI_2),
+        );
+        let future = vec![planar_pose(5.0, 1.0, 0.0, 0.0)];
+        let t = future_waypoints(&Pose::identity(), &future, TrajectoryFrame::Lidar, &ego_from_lidar);
+        // Ego (5, 1) -> relative to lidar origin (4.06, 1); lidar x = -ego y, lidar y = ego x.
+        assert!((t.points[0][0] - (-1.0)).abs() < 1e-12, "{:?}", t.points[0]);
+        assert!((t.points[0][1] - 4.06).abs() < 1e-12, "{:?}", t.points[0]);
+    }
+
+    #[test]
+    fn category_thresholds() {
+        let th = CategoryThresholds::default();
+        let at3 = |x: f64, y: f64| {
+            let mut p = vec![[0.0, 0.0]; 10];
+            p[5] = [x, y];
+            categorize(&traj(&p), &th)
+        };
+        assert_eq!(at3(20.0, 0.0), HeadingCategory::Straight);
+        assert_eq!(at3(20.0, 1.99), HeadingCategory::Straight);
+        assert_eq!(at3(20.0, 2.0), HeadingCategory::Left);
+        assert_eq!(at3(20.0, -2.0), HeadingCategory::Right);
+        assert_eq!(at3(20.0, -1.99), HeadingCategory::Straight);
+        assert_eq!(at3(0.99, 0.0), HeadingCategory::Wait);
+        assert_eq!(at3(0.6, 0.8), HeadingCategory::Straight); // distance exactly 1.0 is not wait
+        // 3 s invalid: the last valid waypoint decides.
+        let t = traj(&[[1.0, 0.0], [2.0, -1.0], [3.0, -2.5]]);
+        assert_eq!(categorize(&t, &th), HeadingCategory::Right);
+        // Nothing valid: the origin, so wait.
+        assert_eq!(categorize(&traj(&[]), &th), HeadingCategory::Wait);
+        // Custom thresholds.
+        let loose = CategoryThresholds { lateral: 3.0, ..th };
+        assert_eq!(categorize(&traj(&[[1.0, 0.0], [2.0, 0.0], [3.0, 2.5]]), &loose), HeadingCategory::Straight);
+    }
+}
