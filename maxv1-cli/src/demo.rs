@@ -47,9 +47,12 @@ fn read_oracle(path: &PathBuf) -> Result<HashMap<String, Prediction>> {
     let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let mut out = HashMap::new();
     for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-        let v: serde_json::Value = serde_json::from_str(line).with_context(|| format!("{}:{}", path.display(), i + 1))?;
-        let token = v["sample_token"].as_str().with_context(|| format!("{}:{}: no sample_token", path.display(), i + 1))?;
-        let points: [[f64; 2]; 10] = serde_json::from_value(v["waypoints"].clone()).with_context(|| format!("{}:{}: waypoints", path.display(), i + 1))?;
+        let v: serde_json::Value =
+            serde_json::from_str(line).with_context(|| format!("{}:{}", path.display(), i + 1))?;
+        let token =
+            v["sample_token"].as_str().with_context(|| format!("{}:{}: no sample_token", path.display(), i + 1))?;
+        let points: [[f64; 2]; 10] = serde_json::from_value(v["waypoints"].clone())
+            .with_context(|| format!("{}:{}: waypoints", path.display(), i + 1))?;
         out.insert(token.to_string(), Prediction { points });
     }
     Ok(out)
@@ -76,6 +79,8 @@ pub fn run(a: DemoArgs) -> Result<()> {
         lidar_azimuth_steps: 64,
         tables_only: false,
         full_rig: false,
+        // The demo owns its folder: a second run replaces the world it wrote the first time.
+        overwrite: true,
     };
     let summary = synthesize(&synth)?;
     timings.insert("synth".into(), t.elapsed().as_secs_f64().into());
@@ -133,7 +138,12 @@ pub fn run(a: DemoArgs) -> Result<()> {
     let oracle_preds = read_oracle(&summary.oracle)?;
     let oracle: Vec<Prediction> = val
         .iter()
-        .map(|r| oracle_preds.get(&r.sample_token).copied().with_context(|| format!("oracle has no prediction for sample {}", r.sample_token)))
+        .map(|r| {
+            oracle_preds
+                .get(&r.sample_token)
+                .copied()
+                .with_context(|| format!("oracle has no prediction for sample {}", r.sample_token))
+        })
         .collect::<Result<_>>()?;
     let oracle = evaluate(&oracle, &gts);
     timings.insert("evaluate".into(), t.elapsed().as_secs_f64().into());
@@ -154,7 +164,8 @@ pub fn run(a: DemoArgs) -> Result<()> {
         "timings_s": timings,
     });
     let path = a.out.join("report.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&report)? + "\n").with_context(|| format!("writing {}", path.display()))?;
+    std::fs::write(&path, serde_json::to_string_pretty(&report)? + "\n")
+        .with_context(|| format!("writing {}", path.display()))?;
     println!("\nreport: {}   first held-out image: {}", path.display(), world.join(&val[0].image).display());
     println!("done in {:.1} s", total.elapsed().as_secs_f64());
     Ok(())

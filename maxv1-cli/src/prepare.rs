@@ -72,11 +72,7 @@ pub fn prepare(a: &PrepareArgs) -> Result<Vec<IndexRecord>> {
     if a.category_step > 9 {
         anyhow::bail!("--category-step must be 0..=9, got {}", a.category_step);
     }
-    let instructions = a
-        .instructions
-        .as_ref()
-        .map(|p| Instructions::from_csv(p))
-        .transpose()?;
+    let instructions = a.instructions.as_ref().map(|p| Instructions::from_csv(p)).transpose()?;
     let opts = IndexOptions {
         split: a.split,
         frame: match a.frame {
@@ -102,11 +98,7 @@ pub fn prepare(a: &PrepareArgs) -> Result<Vec<IndexRecord>> {
 /// The category counts as one line.
 pub fn counts_line(records: &[IndexRecord]) -> String {
     let c = category_counts(records);
-    HeadingCategory::ALL
-        .iter()
-        .map(|k| format!("{} {}", k.name(), c[*k as usize]))
-        .collect::<Vec<_>>()
-        .join(", ")
+    HeadingCategory::ALL.iter().map(|k| format!("{} {}", k.name(), c[*k as usize])).collect::<Vec<_>>().join(", ")
 }
 
 /// Runs `maxv1 prepare`.

@@ -42,6 +42,9 @@ pub struct SynthArgs {
     /// table sizes of the real dataset, for benchmarks.
     #[arg(long)]
     pub full_rig: bool,
+    /// Write into an existing version folder.
+    #[arg(long)]
+    pub overwrite: bool,
 }
 
 impl SynthArgs {
@@ -57,6 +60,7 @@ impl SynthArgs {
             lidar_azimuth_steps: self.lidar_azimuth_steps,
             tables_only: self.tables_only,
             full_rig: self.full_rig,
+            overwrite: self.overwrite,
         }
     }
 }

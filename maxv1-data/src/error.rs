@@ -133,19 +133,11 @@ pub type Result<T, E = DataError> = std::result::Result<T, E>;
 impl DataError {
     /// Wraps an I/O error with the path it happened on.
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        DataError::Io {
-            path: path.into(),
-            source,
-        }
+        DataError::Io { path: path.into(), source }
     }
 
     /// Wraps a serde_json error with the path of the file.
     pub fn json(path: impl Into<PathBuf>, e: &serde_json::Error) -> Self {
-        DataError::MalformedJson {
-            path: path.into(),
-            line: e.line(),
-            column: e.column(),
-            message: e.to_string(),
-        }
+        DataError::MalformedJson { path: path.into(), line: e.line(), column: e.column(), message: e.to_string() }
     }
 }

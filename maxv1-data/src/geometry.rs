@@ -17,10 +17,7 @@ pub fn pose_from_wxyz(translation: [f64; 3], rotation: [f64; 4]) -> Option<Pose>
     if !(n.is_finite() && n > 1e-12) || translation.iter().any(|v| !v.is_finite()) {
         return None;
     }
-    Some(Isometry3::from_parts(
-        Translation3::from(Vector3::from(translation)),
-        UnitQuaternion::from_quaternion(q),
-    ))
+    Some(Isometry3::from_parts(Translation3::from(Vector3::from(translation)), UnitQuaternion::from_quaternion(q)))
 }
 
 /// `[w, x, y, z]` of a unit quaternion, the nuScenes order.
@@ -30,10 +27,7 @@ pub fn wxyz(q: &UnitQuaternion<f64>) -> [f64; 4] {
 
 /// A pose on the ground plane at height `z` with heading `yaw` (rad, counter-clockwise from x).
 pub fn planar_pose(x: f64, y: f64, z: f64, yaw: f64) -> Pose {
-    Isometry3::from_parts(
-        Translation3::new(x, y, z),
-        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw),
-    )
+    Isometry3::from_parts(Translation3::new(x, y, z), UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw))
 }
 
 /// A 3x3 row-major camera matrix from the table's nested list; `None` unless it is 3x3 and finite.
@@ -53,12 +47,7 @@ mod tests {
         // LIDAR_TOP of n015: about -90 deg yaw, so the lidar's +y axis points along ego +x.
         let ego_from_lidar = pose_from_wxyz(
             [0.985793, 0.0, 1.84019],
-            [
-                0.706749235646644,
-                -0.015300993788500868,
-                0.01739745181256607,
-                -0.7070846669051719,
-            ],
+            [0.706749235646644, -0.015300993788500868, 0.01739745181256607, -0.7070846669051719],
         )
         .unwrap();
         let fwd = ego_from_lidar.rotation * Vector3::y();

@@ -87,10 +87,7 @@ fn check_files(root: &Path, scene: &SceneSamples) -> Result<()> {
                 token: s.cam_front.sample_data_token.to_string(),
             });
         }
-        image::image_dimensions(&img).map_err(|e| DataError::BadImage {
-            path: img.clone(),
-            message: e.to_string(),
-        })?;
+        image::image_dimensions(&img).map_err(|e| DataError::BadImage { path: img.clone(), message: e.to_string() })?;
         let pcd = root.join(&s.lidar_top.filename);
         if !pcd.is_file() {
             return Err(DataError::MissingFile {
@@ -139,9 +136,7 @@ pub fn scene_records(scene: &SceneSamples, opts: &IndexOptions) -> Vec<IndexReco
 /// Builds the index of a loaded version, scenes in table order, in parallel;
 /// `progress(done_scenes)` is called as scenes finish.
 pub fn build_index(db: &NuScenes, opts: &IndexOptions, progress: &(dyn Fn(usize) + Sync)) -> Result<Vec<IndexRecord>> {
-    let scenes: Vec<usize> = (0..db.scene.len())
-        .filter(|&i| opts.split.contains(&db.scene.rows()[i].name))
-        .collect();
+    let scenes: Vec<usize> = (0..db.scene.len()).filter(|&i| opts.split.contains(&db.scene.rows()[i].name)).collect();
     if scenes.is_empty() {
         return Err(DataError::EmptySplit {
             split: opts.split.to_string(),
@@ -174,10 +169,7 @@ pub fn write_index(path: &Path, records: &[IndexRecord]) -> Result<()> {
         serde_json::to_writer(&mut w, r).map_err(|e| DataError::io(&tmp, e.into()))?;
         w.write_all(b"\n").map_err(|e| DataError::io(&tmp, e))?;
     }
-    w.into_inner()
-        .map_err(|e| DataError::io(&tmp, e.into_error()))?
-        .sync_all()
-        .map_err(|e| DataError::io(&tmp, e))?;
+    w.into_inner().map_err(|e| DataError::io(&tmp, e.into_error()))?.sync_all().map_err(|e| DataError::io(&tmp, e))?;
     std::fs::rename(&tmp, path).map_err(|e| DataError::io(path, e))
 }
 

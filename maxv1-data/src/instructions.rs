@@ -18,10 +18,7 @@ pub struct Instructions {
 impl Instructions {
     /// Reads one doScenes CSV file.
     pub fn from_csv(path: &Path) -> Result<Self> {
-        let bad = |reason: String| DataError::BadFile {
-            path: path.to_path_buf(),
-            reason,
-        };
+        let bad = |reason: String| DataError::BadFile { path: path.to_path_buf(), reason };
         let mut rdr = csv::ReaderBuilder::new()
             .trim(csv::Trim::All)
             .flexible(true)
@@ -29,10 +26,9 @@ impl Instructions {
             .map_err(|e| bad(e.to_string()))?;
         let headers = rdr.headers().map_err(|e| bad(e.to_string()))?.clone();
         let col = |name: &str| {
-            headers
-                .iter()
-                .position(|h| h.trim_start_matches('\u{feff}').eq_ignore_ascii_case(name))
-                .ok_or_else(|| bad(format!("missing column '{name}' (header: {})", headers.iter().collect::<Vec<_>>().join(", "))))
+            headers.iter().position(|h| h.trim_start_matches('\u{feff}').eq_ignore_ascii_case(name)).ok_or_else(|| {
+                bad(format!("missing column '{name}' (header: {})", headers.iter().collect::<Vec<_>>().join(", ")))
+            })
         };
         let (scene_col, instr_col) = (col("Scene Number")?, col("Instruction")?);
         let mut by_scene = HashMap::new();
@@ -44,9 +40,8 @@ impl Instructions {
             if scene.is_empty() && instr.is_empty() {
                 continue;
             }
-            let n: u32 = scene
-                .parse()
-                .map_err(|_| bad(format!("row {row}: scene number '{scene}' is not an integer")))?;
+            let n: u32 =
+                scene.parse().map_err(|_| bad(format!("row {row}: scene number '{scene}' is not an integer")))?;
             if !instr.is_empty() {
                 by_scene.entry(format!("scene-{n:04}")).or_insert_with(|| instr.to_string());
             }

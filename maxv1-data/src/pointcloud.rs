@@ -63,22 +63,14 @@ pub fn check_len(path: &Path, layout: PointLayout) -> Result<u64> {
 pub fn read_points(path: &Path, layout: PointLayout) -> Result<PointCloud> {
     let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
     check_bytes(path, bytes.len() as u64, layout)?;
-    let data = bytes
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect();
+    let data = bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
     Ok(PointCloud { layout, data })
 }
 
 fn check_bytes(path: &Path, len: u64, layout: PointLayout) -> Result<()> {
     let record = 4 * layout.fields();
-    if len % record as u64 != 0 {
-        return Err(DataError::BadPointCloud {
-            path: path.to_path_buf(),
-            len,
-            record,
-            fields: layout.fields(),
-        });
+    if !len.is_multiple_of(record as u64) {
+        return Err(DataError::BadPointCloud { path: path.to_path_buf(), len, record, fields: layout.fields() });
     }
     Ok(())
 }

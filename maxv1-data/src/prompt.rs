@@ -19,9 +19,7 @@ pub struct PromptBuilder {
 
 impl Default for PromptBuilder {
     fn default() -> Self {
-        PromptBuilder {
-            use_description: true,
-        }
+        PromptBuilder { use_description: true }
     }
 }
 

@@ -53,14 +53,7 @@ impl BalancedSampler {
                 acc
             })
             .collect();
-        BalancedSampler {
-            weights,
-            cumulative,
-            counts,
-            mode,
-            epoch_len: categories.len(),
-            seed,
-        }
+        BalancedSampler { weights, cumulative, counts, mode, epoch_len: categories.len(), seed }
     }
 
     /// Samples per category, in [`HeadingCategory::ALL`] order.

@@ -33,16 +33,8 @@ pub enum Split {
 
 impl Split {
     /// Every split name accepted on the command line.
-    pub const NAMES: [&'static str; 8] = [
-        "train",
-        "val",
-        "test",
-        "mini_train",
-        "mini_val",
-        "train_detect",
-        "train_track",
-        "all",
-    ];
+    pub const NAMES: [&'static str; 8] =
+        ["train", "val", "test", "mini_train", "mini_val", "train_detect", "train_track", "all"];
 
     /// The split's scene names; `None` for [`Split::All`].
     pub fn scene_names(self) -> Option<impl Iterator<Item = &'static str>> {
@@ -115,10 +107,8 @@ mod tests {
 
     #[test]
     fn train_val_test_are_disjoint() {
-        let mut all: Vec<&str> = [Split::Train, Split::Val, Split::Test]
-            .into_iter()
-            .flat_map(|s| s.scene_names().unwrap())
-            .collect();
+        let mut all: Vec<&str> =
+            [Split::Train, Split::Val, Split::Test].into_iter().flat_map(|s| s.scene_names().unwrap()).collect();
         all.sort();
         all.dedup();
         assert_eq!(all.len(), 1000);

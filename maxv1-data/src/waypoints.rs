@@ -42,10 +42,7 @@ pub struct Trajectory {
 pub fn future_waypoints(now: &Pose, future: &[Pose], frame: TrajectoryFrame, ego_from_lidar: &Pose) -> Trajectory {
     let ego_from_global = now.inverse();
     let lidar_from_ego = ego_from_lidar.inverse();
-    let mut t = Trajectory {
-        points: [[0.0; 2]; NUM_WAYPOINTS],
-        valid: [false; NUM_WAYPOINTS],
-    };
+    let mut t = Trajectory { points: [[0.0; 2]; NUM_WAYPOINTS], valid: [false; NUM_WAYPOINTS] };
     for (k, pose) in future.iter().take(NUM_WAYPOINTS).enumerate() {
         let p_global = nalgebra::Point3::from(pose.translation.vector);
         let p_ego = ego_from_global * p_global;
@@ -101,11 +98,7 @@ pub struct CategoryThresholds {
 
 impl Default for CategoryThresholds {
     fn default() -> Self {
-        CategoryThresholds {
-            step: 5,
-            wait_distance: 1.0,
-            lateral: 2.0,
-        }
+        CategoryThresholds { step: 5, wait_distance: 1.0, lateral: 2.0 }
     }
 }
 
@@ -135,10 +128,7 @@ mod tests {
     use crate::geometry::planar_pose;
 
     fn traj(points: &[[f64; 2]]) -> Trajectory {
-        let mut t = Trajectory {
-            points: [[0.0; 2]; NUM_WAYPOINTS],
-            valid: [false; NUM_WAYPOINTS],
-        };
+        let mut t = Trajectory { points: [[0.0; 2]; NUM_WAYPOINTS], valid: [false; NUM_WAYPOINTS] };
         for (k, p) in points.iter().enumerate() {
             t.points[k] = *p;
             t.valid[k] = true;

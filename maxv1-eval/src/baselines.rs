@@ -24,7 +24,9 @@ pub fn mean_trajectory(train: &[Trajectory]) -> Prediction {
         }
     }
     Prediction {
-        points: std::array::from_fn(|k| if n[k] == 0 { [0.0; 2] } else { [sum[k][0] / n[k] as f64, sum[k][1] / n[k] as f64] }),
+        points: std::array::from_fn(|k| {
+            if n[k] == 0 { [0.0; 2] } else { [sum[k][0] / n[k] as f64, sum[k][1] / n[k] as f64] }
+        }),
     }
 }
 

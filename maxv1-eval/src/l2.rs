@@ -65,18 +65,14 @@ pub fn evaluate(preds: &[Prediction], gts: &[Trajectory]) -> L2Table {
             }
         }
     }
-    let per_step: [f64; NUM_WAYPOINTS] = std::array::from_fn(|k| if n[k] > 0 { sum[k] / n[k] as f64 } else { f64::NAN });
+    let per_step: [f64; NUM_WAYPOINTS] =
+        std::array::from_fn(|k| if n[k] > 0 { sum[k] / n[k] as f64 } else { f64::NAN });
     let avg_upto = |t: usize| per_step[..2 * t].iter().sum::<f64>() / (2 * t) as f64;
     let horizons = |f: &dyn Fn(usize) -> f64| {
         let (a, b, c) = (f(1), f(2), f(3));
         Horizons { at_1s: a, at_2s: b, at_3s: c, avg: (a + b + c) / 3.0 }
     };
-    L2Table {
-        l2_avg: horizons(&avg_upto),
-        l2_max: horizons(&|t| per_step[2 * t - 1]),
-        per_step,
-        valid_per_step: n,
-    }
+    L2Table { l2_avg: horizons(&avg_upto), l2_max: horizons(&|t| per_step[2 * t - 1]), per_step, valid_per_step: n }
 }
 
 #[cfg(test)]

@@ -59,13 +59,11 @@ impl<T: Record> Table<T> {
 
     /// The record of `token`; `from` names the referring record and field for the error.
     pub fn get(&self, token: &Token, from: impl FnOnce() -> String) -> Result<&T> {
-        self.index_of(token)
-            .map(|i| &self.rows[i])
-            .ok_or_else(|| DataError::DanglingToken {
-                table: T::TABLE,
-                token: token.to_string(),
-                from: from(),
-            })
+        self.index_of(token).map(|i| &self.rows[i]).ok_or_else(|| DataError::DanglingToken {
+            table: T::TABLE,
+            token: token.to_string(),
+            from: from(),
+        })
     }
 }
 
@@ -122,10 +120,7 @@ pub struct NuScenes {
 pub fn read_table<T: Record>(dir: &Path) -> Result<Vec<T>> {
     let path = dir.join(format!("{}.json", T::TABLE));
     let file = std::fs::File::open(&path).map_err(|e| match e.kind() {
-        std::io::ErrorKind::NotFound => DataError::MissingTable {
-            table: T::TABLE,
-            path: path.clone(),
-        },
+        std::io::ErrorKind::NotFound => DataError::MissingTable { table: T::TABLE, path: path.clone() },
         _ => DataError::io(&path, e),
     })?;
     let len = file.metadata().map_err(|e| DataError::io(&path, e))?.len();
@@ -146,11 +141,7 @@ pub fn read_table<T: Record>(dir: &Path) -> Result<Vec<T>> {
 }
 
 fn table<T: Record>(dir: &Path, read: bool) -> Result<Table<T>> {
-    if read {
-        Table::new(read_table(dir)?)
-    } else {
-        Table::new(Vec::new())
-    }
+    if read { Table::new(read_table(dir)?) } else { Table::new(Vec::new()) }
 }
 
 impl NuScenes {
@@ -159,10 +150,7 @@ impl NuScenes {
         let dataroot = dataroot.as_ref().to_path_buf();
         let dir = dataroot.join(version);
         if !dir.is_dir() {
-            return Err(DataError::MissingTable {
-                table: "scene",
-                path: dir.join("scene.json"),
-            });
+            return Err(DataError::MissingTable { table: "scene", path: dir.join("scene.json") });
         }
         let d = dir.as_path();
         let ann = opts.annotations;
@@ -188,8 +176,7 @@ impl NuScenes {
                 )
             },
         );
-        let (scene, sample, calibrated_sensor, sensor, log, map, category, attribute, visibility) =
-            rest?;
+        let (scene, sample, calibrated_sensor, sensor, log, map, category, attribute, visibility) = rest?;
         Ok(NuScenes {
             dataroot,
             version: version.to_string(),
@@ -211,12 +198,10 @@ impl NuScenes {
 
     /// The channel name of a sample_data record, through calibrated_sensor -> sensor.
     pub fn channel_of(&self, sd: &SampleData) -> Result<&str> {
-        let cs = self.calibrated_sensor.get(&sd.calibrated_sensor_token, || {
-            format!("sample_data '{}'.calibrated_sensor_token", sd.token)
-        })?;
-        let sensor = self.sensor.get(&cs.sensor_token, || {
-            format!("calibrated_sensor '{}'.sensor_token", cs.token)
-        })?;
+        let cs = self
+            .calibrated_sensor
+            .get(&sd.calibrated_sensor_token, || format!("sample_data '{}'.calibrated_sensor_token", sd.token))?;
+        let sensor = self.sensor.get(&cs.sensor_token, || format!("calibrated_sensor '{}'.sensor_token", cs.token))?;
         Ok(&sensor.channel)
     }
 }

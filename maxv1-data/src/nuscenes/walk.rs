@@ -79,9 +79,8 @@ impl NuScenes {
         // Channel of each calibrated_sensor row: 0 = CAM_FRONT, 1 = LIDAR_TOP, None = other.
         let mut slot_of_cs = Vec::with_capacity(self.calibrated_sensor.len());
         for cs in self.calibrated_sensor.rows() {
-            let sensor = self.sensor.get(&cs.sensor_token, || {
-                format!("calibrated_sensor '{}'.sensor_token", cs.token)
-            })?;
+            let sensor =
+                self.sensor.get(&cs.sensor_token, || format!("calibrated_sensor '{}'.sensor_token", cs.token))?;
             slot_of_cs.push(match sensor.channel.as_str() {
                 CAM_FRONT => Some(0usize),
                 LIDAR_TOP => Some(1),
@@ -93,21 +92,18 @@ impl NuScenes {
             if !sd.is_key_frame {
                 continue;
             }
-            let cs = self
-                .calibrated_sensor
-                .index_of(&sd.calibrated_sensor_token)
-                .ok_or_else(|| DataError::DanglingToken {
+            let cs = self.calibrated_sensor.index_of(&sd.calibrated_sensor_token).ok_or_else(|| {
+                DataError::DanglingToken {
                     table: "calibrated_sensor",
                     token: sd.calibrated_sensor_token.to_string(),
                     from: format!("sample_data '{}'.calibrated_sensor_token", sd.token),
-                })?;
-            let Some(slot) = slot_of_cs[cs] else { continue };
-            let sample = self.sample.index_of(&sd.sample_token).ok_or_else(|| {
-                DataError::DanglingToken {
-                    table: "sample",
-                    token: sd.sample_token.to_string(),
-                    from: format!("sample_data '{}'.sample_token", sd.token),
                 }
+            })?;
+            let Some(slot) = slot_of_cs[cs] else { continue };
+            let sample = self.sample.index_of(&sd.sample_token).ok_or_else(|| DataError::DanglingToken {
+                table: "sample",
+                token: sd.sample_token.to_string(),
+                from: format!("sample_data '{}'.sample_token", sd.token),
             })?;
             by_sample.entry(sample as u32).or_default()[slot] = Some(i as u32);
         }
@@ -155,7 +151,10 @@ impl NuScenes {
             }
         }
         if cur != scene.last_sample_token {
-            return Err(broken(&cur, format!("chain ends here, but last_sample_token is '{}'", scene.last_sample_token)));
+            return Err(broken(
+                &cur,
+                format!("chain ends here, but last_sample_token is '{}'", scene.last_sample_token),
+            ));
         }
         if out.len() != scene.nbr_samples as usize {
             return Err(broken(&cur, format!("chain has {} samples, nbr_samples is {}", out.len(), scene.nbr_samples)));
@@ -164,12 +163,10 @@ impl NuScenes {
     }
 
     fn sensor_frame(&self, sd: &SampleData) -> Result<SensorFrame> {
-        let cs = self.calibrated_sensor.get(&sd.calibrated_sensor_token, || {
-            format!("sample_data '{}'.calibrated_sensor_token", sd.token)
-        })?;
-        let ep = self
-            .ego_pose
-            .get(&sd.ego_pose_token, || format!("sample_data '{}'.ego_pose_token", sd.token))?;
+        let cs = self
+            .calibrated_sensor
+            .get(&sd.calibrated_sensor_token, || format!("sample_data '{}'.calibrated_sensor_token", sd.token))?;
+        let ep = self.ego_pose.get(&sd.ego_pose_token, || format!("sample_data '{}'.ego_pose_token", sd.token))?;
         let invalid = |table, token: &Token, field| DataError::InvalidRecord {
             table,
             token: token.to_string(),
@@ -178,18 +175,16 @@ impl NuScenes {
         };
         let ego_from_sensor = pose_from_wxyz(cs.translation, cs.rotation)
             .ok_or_else(|| invalid("calibrated_sensor", &cs.token, "rotation"))?;
-        let global_from_ego = pose_from_wxyz(ep.translation, ep.rotation)
-            .ok_or_else(|| invalid("ego_pose", &ep.token, "rotation"))?;
+        let global_from_ego =
+            pose_from_wxyz(ep.translation, ep.rotation).ok_or_else(|| invalid("ego_pose", &ep.token, "rotation"))?;
         let intrinsic = if cs.camera_intrinsic.is_empty() {
             None
         } else {
-            Some(intrinsic_from_rows(&cs.camera_intrinsic).ok_or_else(|| {
-                DataError::InvalidRecord {
-                    table: "calibrated_sensor",
-                    token: cs.token.to_string(),
-                    field: "camera_intrinsic",
-                    reason: "expected a finite 3x3 matrix".into(),
-                }
+            Some(intrinsic_from_rows(&cs.camera_intrinsic).ok_or_else(|| DataError::InvalidRecord {
+                table: "calibrated_sensor",
+                token: cs.token.to_string(),
+                field: "camera_intrinsic",
+                reason: "expected a finite 3x3 matrix".into(),
             })?)
         };
         Ok(SensorFrame {
@@ -207,18 +202,14 @@ impl NuScenes {
     /// Resolves a scene (row index into `scene`) into its keyframe samples.
     pub fn scene_samples(&self, scene_idx: usize, keyframes: &KeyframeLookup) -> Result<SceneSamples> {
         let scene = &self.scene.rows()[scene_idx];
-        let log = self
-            .log
-            .get(&scene.log_token, || format!("scene '{}'.log_token", scene.name))?;
+        let log = self.log.get(&scene.log_token, || format!("scene '{}'.log_token", scene.name))?;
         let mut samples = Vec::new();
         for idx in self.scene_chain(scene)? {
             let s = &self.sample.rows()[idx];
             let slots = keyframes.by_sample.get(&(idx as u32)).copied().unwrap_or_default();
             let frame = |slot: usize, channel: &'static str| -> Result<SensorFrame> {
-                let sd = slots[slot].ok_or_else(|| DataError::MissingKeyframe {
-                    sample: s.token.to_string(),
-                    channel,
-                })?;
+                let sd =
+                    slots[slot].ok_or_else(|| DataError::MissingKeyframe { sample: s.token.to_string(), channel })?;
                 self.sensor_frame(&self.sample_data.rows()[sd as usize])
             };
             let cam_front = frame(0, CAM_FRONT)?;

@@ -37,9 +37,7 @@ pub fn surface(world: &SceneWorld, p: [f64; 2], scratch: &mut Vec<(usize, f64, f
         let here = if d >= lo && d <= hi {
             let centre = (d - w / 2.0).abs() < 0.08 && s.rem_euclid(9.0) < 4.5;
             let edge = d - lo < 0.15 || hi - d < 0.15;
-            let stop = world.lines[li]
-                .stop_line
-                .is_some_and(|ss| s > ss - 0.5 && s <= ss && d <= w / 2.0);
+            let stop = world.lines[li].stop_line.is_some_and(|ss| s > ss - 0.5 && s <= ss && d <= w / 2.0);
             if centre || edge || stop { Surface::Marking } else { Surface::Road }
         } else if d >= lo - 0.3 && d <= hi + 0.3 {
             Surface::Kerb
@@ -118,6 +116,11 @@ mod tests {
         assert!((t - 9.0).abs() < 1e-9, "{t}");
         assert!((n - Vector3::new(-1.0, 0.0, 0.0)).norm() < 1e-9, "{n:?}");
         assert!(hit_box(&b, &Vector3::new(0.0, 3.0, 1.0), &Vector3::x()).is_none());
-        assert!((hit_ground(&Vector3::new(0.0, 0.0, 2.0), &Vector3::new(1.0, 0.0, -1.0).normalize()).unwrap() - 8f64.sqrt()).abs() < 1e-9);
+        assert!(
+            (hit_ground(&Vector3::new(0.0, 0.0, 2.0), &Vector3::new(1.0, 0.0, -1.0).normalize()).unwrap()
+                - 8f64.sqrt())
+            .abs()
+                < 1e-9
+        );
     }
 }

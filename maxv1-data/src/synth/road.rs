@@ -35,12 +35,7 @@ pub struct RoadLine {
 impl RoadLine {
     /// Builds a line from a start pose and pieces.
     pub fn from_pieces(start: [f64; 2], yaw: f64, pieces: &[Piece]) -> RoadLine {
-        let mut line = RoadLine {
-            xy: vec![start],
-            heading: vec![yaw],
-            curvature: vec![0.0],
-            stop_line: None,
-        };
+        let mut line = RoadLine { xy: vec![start], heading: vec![yaw], curvature: vec![0.0], stop_line: None };
         let (mut x, mut y, mut h) = (start[0], start[1], yaw);
         for p in pieces {
             let (len, k) = match *p {

@@ -161,11 +161,8 @@ fn intensity(hit: Option<&BoxObj>, ground: Surface) -> f32 {
 pub fn lidar_sweep(world: &SceneWorld, t: f64, global_from_lidar: &Pose, azimuth_steps: usize) -> (Vec<f32>, Vec<u32>) {
     let o = global_from_lidar.translation.vector;
     let rot = global_from_lidar.rotation;
-    let boxes: Vec<BoxObj> = world
-        .boxes(t)
-        .into_iter()
-        .filter(|b| (Vector3::from(b.center) - o).norm() < LIDAR_RANGE + 30.0)
-        .collect();
+    let boxes: Vec<BoxObj> =
+        world.boxes(t).into_iter().filter(|b| (Vector3::from(b.center) - o).norm() < LIDAR_RANGE + 30.0).collect();
     let mut pts = Vec::with_capacity(32 * azimuth_steps * 5);
     let mut per_agent = vec![0u32; world.agents.len()];
     let mut scratch = Vec::new();

@@ -92,6 +92,9 @@ pub struct SynthConfig {
     /// in the real tables: used to benchmark the reader at full v1.0-trainval scale. Needs
     /// `tables_only`, since only CAM_FRONT and LIDAR_TOP files are ever rendered.
     pub full_rig: bool,
+    /// Write into an existing version folder (otherwise that is an error, so a dataset is never
+    /// overwritten by accident).
+    pub overwrite: bool,
 }
 
 impl Default for SynthConfig {
@@ -107,6 +110,7 @@ impl Default for SynthConfig {
             lidar_azimuth_steps: 64,
             tables_only: false,
             full_rig: false,
+            overwrite: false,
         }
     }
 }
@@ -132,7 +136,9 @@ pub struct SynthSummary {
 
 /// A deterministic hex token: 16 bytes from SplitMix64 of (kind, a, b).
 fn token(kind: u64, a: u64, b: u64) -> Token {
-    let mut x = kind.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ a.wrapping_mul(0xBF58_476D_1CE4_E5B9) ^ b.wrapping_mul(0x94D0_49BB_1331_11EB);
+    let mut x = kind.wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        ^ a.wrapping_mul(0xBF58_476D_1CE4_E5B9)
+        ^ b.wrapping_mul(0x94D0_49BB_1331_11EB);
     let mut out = [0u8; 16];
     for chunk in out.chunks_mut(8) {
         x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
@@ -168,16 +174,28 @@ struct Channel {
 }
 
 fn rig(full: bool) -> Vec<Channel> {
-    let ch = |name, modality, per_interval, offset_us, ext, sensor: Token| Channel { name, modality, per_interval, offset_us, ext, sensor };
+    let ch = |name, modality, per_interval, offset_us, ext, sensor: Token| Channel {
+        name,
+        modality,
+        per_interval,
+        offset_us,
+        ext,
+        sensor,
+    };
     let mut v = vec![
         ch("CAM_FRONT", "camera", 6, -CAM_OFFSET_US, "jpg", Token::new(CAM_FRONT_SENSOR)),
         ch("LIDAR_TOP", "lidar", 10, 0, "pcd.bin", Token::new(LIDAR_TOP_SENSOR)),
     ];
     if full {
-        for (i, c) in ["CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT"].into_iter().enumerate() {
+        for (i, c) in
+            ["CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT"].into_iter().enumerate()
+        {
             v.push(ch(c, "camera", 6, -CAM_OFFSET_US + 8_000 * i as i64, "jpg", token(K_SENSOR, 0, i as u64)));
         }
-        for (i, c) in ["RADAR_FRONT", "RADAR_FRONT_LEFT", "RADAR_FRONT_RIGHT", "RADAR_BACK_LEFT", "RADAR_BACK_RIGHT"].into_iter().enumerate() {
+        for (i, c) in ["RADAR_FRONT", "RADAR_FRONT_LEFT", "RADAR_FRONT_RIGHT", "RADAR_BACK_LEFT", "RADAR_BACK_RIGHT"]
+            .into_iter()
+            .enumerate()
+        {
             v.push(ch(c, "radar", 7, -20_000 + 5_000 * i as i64, "pcd", token(K_SENSOR, 1, i as u64)));
         }
     }
@@ -203,7 +221,11 @@ fn calibration(c: &Channel, i: usize, width: u32, height: u32) -> ([f64; 3], [f6
         }
         _ => {
             let yaw = (i as f64 * 72.0).to_radians();
-            ([yaw.cos() * 2.0 + 1.0, yaw.sin(), 0.5], wxyz(&UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw)), vec![])
+            (
+                [yaw.cos() * 2.0 + 1.0, yaw.sin(), 0.5],
+                wxyz(&UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw)),
+                vec![],
+            )
         }
     }
 }
@@ -253,10 +275,17 @@ fn scene_rows(cfg: &SynthConfig, si: usize, name: &str, root: &Path, channels: &
     });
     let sample_tok = |k: usize| token(K_SAMPLE, cfg.seed, (s64 << 20) | k as u64);
     // Lidar keyframe times with a deterministic +-2 ms jitter, as real keyframes are not exactly 0.5 s apart.
-    let lidar_ts: Vec<i64> = (0..m).map(|k| t0 + 500_000 * k as i64 + ((k * 7919 + si * 104_729) % 4001) as i64 - 2000).collect();
+    let lidar_ts: Vec<i64> =
+        (0..m).map(|k| t0 + 500_000 * k as i64 + ((k * 7919 + si * 104_729) % 4001) as i64 - 2000).collect();
     let sim_t = |ts: i64| (ts - t0) as f64 * 1e-6;
-    for k in 0..m {
-        rows.sample.push(Sample { token: sample_tok(k), timestamp: lidar_ts[k], prev: None, next: None, scene_token: token(K_SCENE, cfg.seed, s64) });
+    for (k, &ts) in lidar_ts.iter().enumerate() {
+        rows.sample.push(Sample {
+            token: sample_tok(k),
+            timestamp: ts,
+            prev: None,
+            next: None,
+            scene_token: token(K_SCENE, cfg.seed, s64),
+        });
     }
     link_chain(&mut rows.sample, |s| s.token.clone(), |s, p, n| (s.prev, s.next) = (p, n));
 
@@ -265,13 +294,20 @@ fn scene_rows(cfg: &SynthConfig, si: usize, name: &str, root: &Path, channels: &
         let cs_token = token(K_CS, cfg.seed, (s64 << 8) | ci as u64);
         let (t, q, k) = calibration(ch, ci, cfg.width, cfg.height);
         let ego_from_sensor = pose_from_wxyz(t, q).expect("constant calibration is valid");
-        rows.calibrated_sensor.push(CalibratedSensor { token: cs_token.clone(), sensor_token: ch.sensor.clone(), translation: t, rotation: q, camera_intrinsic: k.clone() });
+        rows.calibrated_sensor.push(CalibratedSensor {
+            token: cs_token.clone(),
+            sensor_token: ch.sensor.clone(),
+            translation: t,
+            rotation: q,
+            camera_intrinsic: k.clone(),
+        });
         let start = rows.sample_data.len();
-        for kf in 0..m {
-            let n = if kf + 1 == m { 1 } else { ch.per_interval };
+        for (kf, &kf_ts) in lidar_ts.iter().enumerate() {
+            // Sweeps only with the full rig (tables only); otherwise every record has its file.
+            let n = if kf + 1 == m || !cfg.full_rig { 1 } else { ch.per_interval };
             for j in 0..n {
                 let key = j == 0;
-                let ts = lidar_ts[kf] + ch.offset_us + (500_000 * j as i64) / ch.per_interval as i64;
+                let ts = kf_ts + ch.offset_us + (500_000 * j as i64) / ch.per_interval as i64;
                 let idx = (s64 << 28) | ((ci as u64) << 20) | ((kf as u64) << 4) | j as u64;
                 let sd_token = token(K_SD, cfg.seed, idx);
                 let global_from_ego = world.ego_pose(sim_t(ts));
@@ -284,7 +320,11 @@ fn scene_rows(cfg: &SynthConfig, si: usize, name: &str, root: &Path, channels: &
                     _ => (0, 0),
                 };
                 // A sweep belongs to the next sample in time (nuscenes.md).
-                let owner = if key || ch.offset_us + (500_000 * j as i64) / ch.per_interval as i64 <= 0 { kf } else { (kf + 1).min(m - 1) };
+                let owner = if key || ch.offset_us + (500_000 * j as i64) / ch.per_interval as i64 <= 0 {
+                    kf
+                } else {
+                    (kf + 1).min(m - 1)
+                };
                 rows.sample_data.push(SampleData {
                     token: sd_token.clone(),
                     sample_token: sample_tok(owner),
@@ -304,11 +344,21 @@ fn scene_rows(cfg: &SynthConfig, si: usize, name: &str, root: &Path, channels: &
                     match ch.name {
                         "CAM_FRONT" => {
                             let km = Matrix3::from_fn(|r, c| k[r][c]);
-                            let cam = Camera { width: cfg.width, height: cfg.height, k: km, global_from_cam: global_from_ego * ego_from_sensor };
+                            let cam = Camera {
+                                width: cfg.width,
+                                height: cfg.height,
+                                k: km,
+                                global_from_cam: global_from_ego * ego_from_sensor,
+                            };
                             cam_pose_for_render.push((path, sim_t(ts), cam));
                         }
                         "LIDAR_TOP" => {
-                            let (pts, per_agent) = lidar_sweep(&world, sim_t(ts), &(global_from_ego * ego_from_sensor), cfg.lidar_azimuth_steps);
+                            let (pts, per_agent) = lidar_sweep(
+                                &world,
+                                sim_t(ts),
+                                &(global_from_ego * ego_from_sensor),
+                                cfg.lidar_azimuth_steps,
+                            );
                             write_points(&path, &pts)?;
                             annotate(&world, cfg.seed, si, kf, sample_tok(kf), sim_t(ts), Some(&per_agent), &mut rows);
                         }
@@ -337,8 +387,8 @@ fn scene_rows(cfg: &SynthConfig, si: usize, name: &str, root: &Path, channels: &
         name: name.to_string(),
         description: world.description.clone(),
     });
-    for k in 0..m {
-        let wp = world.oracle(sim_t(lidar_ts[k]));
+    for (k, &ts) in lidar_ts.iter().enumerate() {
+        let wp = world.oracle(sim_t(ts));
         rows.oracle.push(serde_json::json!({"sample_token": sample_tok(k).to_string(), "waypoints": wp}).to_string());
     }
     Ok(rows)
@@ -346,7 +396,16 @@ fn scene_rows(cfg: &SynthConfig, si: usize, name: &str, root: &Path, channels: &
 
 /// Boxes of the agents within 50 m of the ego at a keyframe, as sample_annotation rows.
 #[allow(clippy::too_many_arguments)]
-fn annotate(world: &SceneWorld, seed: u64, si: usize, kf: usize, sample: Token, t: f64, lidar_pts: Option<&[u32]>, rows: &mut SceneRows) {
+fn annotate(
+    world: &SceneWorld,
+    seed: u64,
+    si: usize,
+    kf: usize,
+    sample: Token,
+    t: f64,
+    lidar_pts: Option<&[u32]>,
+    rows: &mut SceneRows,
+) {
     let ego = world.ego_pose(t).translation.vector;
     for b in world.boxes(t) {
         let Some(a) = b.agent else { continue };
@@ -424,15 +483,23 @@ pub fn generate(root: &Path, cfg: &SynthConfig, progress: &(dyn Fn(usize) + Sync
     if cfg.full_rig && !cfg.tables_only {
         return Err(DataError::InvalidOption("--full-rig writes only tables: add --tables-only".into()));
     }
-    if cfg.samples_per_scene < 2 || cfg.scenes == 0 || cfg.width < 16 || cfg.height < 16 || cfg.lidar_azimuth_steps == 0 {
-        return Err(DataError::InvalidOption("need scenes >= 1, samples per scene >= 2, images of at least 16x16, lidar azimuth steps >= 1".into()));
+    if cfg.samples_per_scene < 2 || cfg.scenes == 0 || cfg.width < 16 || cfg.height < 16 || cfg.lidar_azimuth_steps == 0
+    {
+        return Err(DataError::InvalidOption(
+            "need scenes >= 1, samples per scene >= 2, images of at least 16x16, lidar azimuth steps >= 1".into(),
+        ));
     }
     if cfg.samples_per_scene > 4000 {
         return Err(DataError::InvalidOption("at most 4000 samples per scene".into()));
     }
-    let n_val = if cfg.scenes < 2 { 0 } else { ((cfg.scenes as f64 * cfg.val_fraction).round() as usize).clamp(1, cfg.scenes - 1) };
+    let n_val = if cfg.scenes < 2 {
+        0
+    } else {
+        ((cfg.scenes as f64 * cfg.val_fraction).round() as usize).clamp(1, cfg.scenes - 1)
+    };
     let n_train = cfg.scenes - n_val;
-    let train_names: Vec<String> = Split::Train.scene_names().into_iter().flatten().take(n_train).map(String::from).collect();
+    let train_names: Vec<String> =
+        Split::Train.scene_names().into_iter().flatten().take(n_train).map(String::from).collect();
     let val_names: Vec<String> = Split::Val.scene_names().into_iter().flatten().take(n_val).map(String::from).collect();
     if train_names.len() < n_train || val_names.len() < n_val {
         return Err(DataError::InvalidOption(format!(
@@ -440,6 +507,12 @@ pub fn generate(root: &Path, cfg: &SynthConfig, progress: &(dyn Fn(usize) + Sync
         )));
     }
     let dir = root.join(&cfg.version);
+    if dir.exists() && !cfg.overwrite {
+        return Err(DataError::InvalidOption(format!(
+            "{} already exists: choose another --out or --version, or pass --overwrite",
+            dir.display()
+        )));
+    }
     let channels = rig(cfg.full_rig);
     let mut folders = vec![dir.clone(), root.join("maps")];
     if !cfg.tables_only {
@@ -471,21 +544,51 @@ pub fn generate(root: &Path, cfg: &SynthConfig, progress: &(dyn Fn(usize) + Sync
         all.instance.append(&mut r.instance);
         all.oracle.append(&mut r.oracle);
     }
-    let sensors: Vec<Sensor> = channels.iter().map(|c| Sensor { token: c.sensor.clone(), channel: c.name.into(), modality: c.modality.into() }).collect();
+    let sensors: Vec<Sensor> = channels
+        .iter()
+        .map(|c| Sensor { token: c.sensor.clone(), channel: c.name.into(), modality: c.modality.into() })
+        .collect();
     let map_token = token(K_MAP, cfg.seed, 0);
     let map_file = format!("maps/{map_token}.png");
-    let maps = vec![Map { category: "semantic_prior".into(), token: map_token, filename: map_file.clone(), log_tokens: all.log.iter().map(|l| l.token.clone()).collect() }];
-    let categories: Vec<Category> = CATEGORIES.iter().enumerate().map(|(i, n)| Category { token: token(K_CAT, 0, i as u64), name: n.to_string(), description: format!("Synthetic {n}.") }).collect();
-    let attributes: Vec<Attribute> = ATTRIBUTES.iter().enumerate().map(|(i, n)| Attribute { token: token(K_ATTR, 0, i as u64), name: n.to_string(), description: format!("Synthetic {n}.") }).collect();
+    let maps = vec![Map {
+        category: "semantic_prior".into(),
+        token: map_token,
+        filename: map_file.clone(),
+        log_tokens: all.log.iter().map(|l| l.token.clone()).collect(),
+    }];
+    let categories: Vec<Category> = CATEGORIES
+        .iter()
+        .enumerate()
+        .map(|(i, n)| Category {
+            token: token(K_CAT, 0, i as u64),
+            name: n.to_string(),
+            description: format!("Synthetic {n}."),
+        })
+        .collect();
+    let attributes: Vec<Attribute> = ATTRIBUTES
+        .iter()
+        .enumerate()
+        .map(|(i, n)| Attribute {
+            token: token(K_ATTR, 0, i as u64),
+            name: n.to_string(),
+            description: format!("Synthetic {n}."),
+        })
+        .collect();
     let visibility: Vec<Visibility> = ["v0-40", "v40-60", "v60-80", "v80-100"]
         .iter()
         .enumerate()
-        .map(|(i, l)| Visibility { token: Token::new(&(i + 1).to_string()), level: l.to_string(), description: format!("visibility of whole object is {l}") })
+        .map(|(i, l)| Visibility {
+            token: Token::new(&(i + 1).to_string()),
+            level: l.to_string(),
+            description: format!("visibility of whole object is {l}"),
+        })
         .collect();
 
     // A small semantic prior mask: the devkit only needs the PNG to exist.
     let map_path = root.join(&map_file);
-    image::GrayImage::from_pixel(64, 64, image::Luma([255])).save(&map_path).map_err(|e| DataError::BadImage { path: map_path.clone(), message: e.to_string() })?;
+    image::GrayImage::from_pixel(64, 64, image::Luma([255]))
+        .save(&map_path)
+        .map_err(|e| DataError::BadImage { path: map_path.clone(), message: e.to_string() })?;
 
     write_table(&dir, "scene", &all.scene)?;
     write_table(&dir, "sample", &all.sample)?;

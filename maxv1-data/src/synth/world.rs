@@ -221,14 +221,8 @@ impl SceneWorld {
 
         // Road users.
         let mut agents = Vec::new();
-        let car_colors: [[f32; 3]; 6] = [
-            [0.8, 0.1, 0.1],
-            [0.1, 0.2, 0.7],
-            [0.9, 0.9, 0.9],
-            [0.15, 0.15, 0.15],
-            [0.5, 0.5, 0.55],
-            [0.9, 0.7, 0.1],
-        ];
+        let car_colors: [[f32; 3]; 6] =
+            [[0.8, 0.1, 0.1], [0.1, 0.2, 0.7], [0.9, 0.9, 0.9], [0.15, 0.15, 0.15], [0.5, 0.5, 0.55], [0.9, 0.7, 0.1]];
         let car = |rng: &mut ChaCha8Rng, line, d, s0, v| Agent {
             material: Material::Car,
             line,
@@ -281,7 +275,8 @@ impl SceneWorld {
         for side in [-1.0, 1.0] {
             let mut s = uniform(&mut rng, 0.0, 10.0);
             while s < len0 {
-                let (w, l, h) = (uniform(&mut rng, 6.0, 14.0), uniform(&mut rng, 8.0, 20.0), uniform(&mut rng, 5.0, 25.0));
+                let (w, l, h) =
+                    (uniform(&mut rng, 6.0, 14.0), uniform(&mut rng, 8.0, 20.0), uniform(&mut rng, 5.0, 25.0));
                 let off = uniform(&mut rng, 4.0, 9.0) + w / 2.0;
                 let d = if side < 0.0 { -lane_w / 2.0 - 3.0 - off } else { 1.5 * lane_w + 3.0 + off };
                 let (c, hd) = lines[0].frenet_to_xy(s + l / 2.0, d);
@@ -310,7 +305,8 @@ impl SceneWorld {
             let (over, _) = lines[0].frenet_to_xy(l.s_stop + 1.0, 0.0);
             let (arm, _) = lines[0].frenet_to_xy(l.s_stop + 1.0, -lane_w / 4.0 - 0.4);
             let dark = [0.12, 0.12, 0.12];
-            let part = |center, size| BoxObj { center, size, yaw: h, color: dark, material: Material::Pole, agent: None };
+            let part =
+                |center, size| BoxObj { center, size, yaw: h, color: dark, material: Material::Pole, agent: None };
             statics.push(part([pole[0], pole[1], 2.75], [0.2, 0.2, 5.5]));
             statics.push(part([arm[0], arm[1], 5.45], [lane_w / 2.0 + 0.8, 0.15, 0.15]));
             statics.push(part([over[0], over[1], 4.9], [0.5, 0.35, 1.1]));

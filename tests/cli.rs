@@ -1,0 +1,121 @@
+//! End-to-end: the `maxv1` command line as a user runs it.
+
+use maxv1_e2e::maxv1;
+
+#[test]
+fn help_on_every_subcommand() {
+    for sub in [vec!["--help"], vec!["demo", "--help"], vec!["synth", "--help"], vec!["prepare", "--help"]] {
+        maxv1(&sub).unwrap();
+    }
+    let e = maxv1(&["prepare", "--dataroot", "x"]).unwrap_err().to_string();
+    assert!(e.contains("--version") && e.contains("--out"), "{e}");
+    let e = maxv1(&["synth", "--out", "x", "--image-size", "big"]).unwrap_err().to_string();
+    assert!(e.contains("WxH"), "{e}");
+    let e = maxv1(&["prepare", "--dataroot", "x", "--version", "v", "--out", "o", "--split", "validation"])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("unknown split 'validation'"), "{e}");
+}
+
+#[test]
+fn synth_then_prepare_writes_the_index_format() {
+    let d = tempfile::tempdir().unwrap();
+    let root = d.path().join("w");
+    let root_s = root.to_str().unwrap();
+    maxv1(&[
+        "synth",
+        "--out",
+        root_s,
+        "--scenes",
+        "4",
+        "--samples-per-scene",
+        "12",
+        "--image-size",
+        "96x54",
+        "--seed",
+        "3",
+    ])
+    .unwrap();
+    // A second synth into the same dataset is refused unless asked for.
+    let e = maxv1(&["synth", "--out", root_s, "--scenes", "4"]).unwrap_err().to_string();
+    assert!(e.contains("already exists") && e.contains("--overwrite"), "{e}");
+    let out = d.path().join("idx/val.jsonl");
+    maxv1(&[
+        "prepare",
+        "--dataset",
+        "nuscenes",
+        "--dataroot",
+        root_s,
+        "--version",
+        "v1.0-synth",
+        "--split",
+        "val",
+        "--out",
+        out.to_str().unwrap(),
+    ])
+    .unwrap();
+    let text = std::fs::read_to_string(&out).unwrap();
+    let lines: Vec<serde_json::Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.len(), 12);
+    let r = &lines[0];
+    for key in [
+        "dataset",
+        "sample_token",
+        "scene",
+        "timestamp",
+        "image",
+        "lidar",
+        "waypoints",
+        "valid",
+        "category",
+        "description",
+        "instruction",
+    ] {
+        assert!(r.get(key).is_some(), "missing {key} in {r}");
+    }
+    assert_eq!(r["dataset"], "nuscenes");
+    assert_eq!(r["scene"], "scene-0003");
+    assert_eq!(r["waypoints"].as_array().unwrap().len(), 10);
+    assert_eq!(r["sample_token"].as_str().unwrap().len(), 32);
+    // The index reads back through the library with the same records.
+    let back = maxv1_data::index::read_index(&out).unwrap();
+    assert_eq!(back.len(), 12);
+    assert_eq!(back[0].sample_token, r["sample_token"].as_str().unwrap());
+    // doScenes instructions are joined on the scene name.
+    let csv = d.path().join("doscenes.csv");
+    std::fs::write(&csv, "Scene Number,Instruction Type,Instruction\n3,s,follow the road\n").unwrap();
+    maxv1(&[
+        "prepare",
+        "--dataroot",
+        root_s,
+        "--version",
+        "v1.0-synth",
+        "--split",
+        "val",
+        "--out",
+        out.to_str().unwrap(),
+        "--instructions",
+        csv.to_str().unwrap(),
+    ])
+    .unwrap();
+    let back = maxv1_data::index::read_index(&out).unwrap();
+    assert!(back.iter().all(|r| r.instruction == "follow the road"));
+    // A bad index line is reported with its line number.
+    std::fs::write(&out, format!("{}\n{{\"dataset\": 3}}\n", text.lines().next().unwrap())).unwrap();
+    let e = maxv1_data::index::read_index(&out).unwrap_err().to_string();
+    assert!(e.contains("line 2") && e.contains("val.jsonl"), "{e}");
+}
+
+#[test]
+fn demo_quick_runs_and_reports() {
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("demo");
+    maxv1(&["demo", "--quick", "--out", out.to_str().unwrap()]).unwrap();
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let l2 = |name: &str| report["baselines"][name]["l2_avg"]["avg"].as_f64().unwrap();
+    // The world is learnable: knowing it beats the blind baselines by far.
+    assert!(l2("oracle_world") < 0.5 * l2("mean"), "{report}");
+    assert!(l2("mean") < l2("zero"), "{report}");
+    assert!(report["n_samples"].as_u64().unwrap() > 0);
+}
