@@ -117,5 +117,9 @@ fn demo_quick_runs_and_reports() {
     // The world is learnable: knowing it beats the blind baselines by far.
     assert!(l2("oracle_world") < 0.5 * l2("mean"), "{report}");
     assert!(l2("mean") < l2("zero"), "{report}");
-    assert!(report["n_samples"].as_u64().unwrap() > 0);
+    let oracle = &report["baselines"]["oracle_world"];
+    assert!(oracle["n_samples"].as_u64().unwrap() > 0);
+    assert!(oracle["collision"]["3s"].is_number());
+    assert!(out.join("l2_per_step.png").is_file());
+    assert_eq!(std::fs::read_dir(out.join("pictures")).unwrap().count(), 6);
 }

@@ -11,8 +11,12 @@ use maxv1_data::sampler::{BalancedSampler, SamplingMode};
 use maxv1_data::splits::Split;
 use maxv1_data::waypoints::{HeadingCategory, Trajectory};
 use maxv1_eval::baselines;
-use maxv1_eval::l2::{L2Table, Prediction, evaluate};
+use maxv1_eval::l2::Prediction;
+use maxv1_eval::plot::plot_per_step;
+use maxv1_eval::predictions::{PredictionRecord, read_predictions, write_predictions};
+use maxv1_eval::report::{Report, ReportOptions, build_report, table_header, table_row};
 
+use crate::metrics::{load_agents, write_report};
 use crate::prepare::{Dataset, FrameArg, PrepareArgs, counts_line, prepare};
 use crate::synth::{SynthArgs, synthesize};
 
@@ -32,30 +36,6 @@ pub struct DemoArgs {
 
 fn stage(n: usize, what: &str) {
     println!("\n[{n}] {what}");
-}
-
-fn table_row(name: &str, t: &L2Table) -> String {
-    let a = &t.l2_avg;
-    let m = &t.l2_max;
-    format!(
-        "| {name:<22} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} |",
-        a.at_1s, a.at_2s, a.at_3s, a.avg, m.at_1s, m.at_2s, m.at_3s, m.avg
-    )
-}
-
-fn read_oracle(path: &PathBuf) -> Result<HashMap<String, Prediction>> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let mut out = HashMap::new();
-    for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-        let v: serde_json::Value =
-            serde_json::from_str(line).with_context(|| format!("{}:{}", path.display(), i + 1))?;
-        let token =
-            v["sample_token"].as_str().with_context(|| format!("{}:{}: no sample_token", path.display(), i + 1))?;
-        let points: [[f64; 2]; 10] = serde_json::from_value(v["waypoints"].clone())
-            .with_context(|| format!("{}:{}: waypoints", path.display(), i + 1))?;
-        out.insert(token.to_string(), Prediction { points });
-    }
-    Ok(out)
 }
 
 /// Runs `maxv1 demo`.
@@ -129,44 +109,71 @@ pub fn run(a: DemoArgs) -> Result<()> {
         }
     }
 
-    stage(4, "blind baselines vs the oracle from the world parameters, held-out scenes");
+    stage(4, "blind baselines vs the oracle from the world parameters, held-out scenes (maxv1 metrics)");
     let t = Instant::now();
-    let gts: Vec<Trajectory> = val.iter().map(IndexRecord::trajectory).collect();
     let train_gts: Vec<Trajectory> = train.iter().map(IndexRecord::trajectory).collect();
-    let zero = evaluate(&vec![baselines::zero(); val.len()], &gts);
-    let mean = evaluate(&vec![baselines::mean_trajectory(&train_gts); val.len()], &gts);
-    let oracle_preds = read_oracle(&summary.oracle)?;
-    let oracle: Vec<Prediction> = val
-        .iter()
-        .map(|r| {
-            oracle_preds
-                .get(&r.sample_token)
-                .copied()
-                .with_context(|| format!("oracle has no prediction for sample {}", r.sample_token))
-        })
-        .collect::<Result<_>>()?;
-    let oracle = evaluate(&oracle, &gts);
+    let write = |name: &str, p: &Prediction| -> Result<PathBuf> {
+        let path = a.out.join(name);
+        let recs: Vec<PredictionRecord> = val.iter().map(|r| PredictionRecord::new(&r.sample_token, p)).collect();
+        write_predictions(&path, &recs)?;
+        Ok(path)
+    };
+    let zero_path = write("pred_zero.jsonl", &baselines::zero())?;
+    let mean_path = write("pred_mean.jsonl", &baselines::mean_trajectory(&train_gts))?;
+    let agents = load_agents(&world, Some("v1.0-synth"))?;
+    let opts = ReportOptions { allow_missing: true, ..ReportOptions::default() };
+    let report = |path: &PathBuf| -> Result<Report> {
+        let preds = read_predictions(path)?;
+        Ok(build_report(&val, &preds, Some(&agents), &opts)?)
+    };
+    let (zero, mean, oracle) = (report(&zero_path)?, report(&mean_path)?, report(&summary.oracle)?);
     timings.insert("evaluate".into(), t.elapsed().as_secs_f64().into());
-    println!("    L2 (m), valid-step protocol, ego frame; L2_avg = ST-P3 convention, L2_max = UniAD convention");
-    println!("| method                 | avg 1s | 2s | 3s | Avg. | max 1s | 2s | 3s | Avg. |");
-    println!("|------------------------|------|------|------|------|------|------|------|------|");
-    println!("{}", table_row("zero trajectory", &zero));
-    println!("{}", table_row("mean trajectory", &mean));
-    println!("{}", table_row("oracle (world params)", &oracle));
+    println!("{}", table_header());
+    for (name, r) in [("zero trajectory", &zero), ("mean trajectory", &mean), ("oracle (world params)", &oracle)] {
+        println!("{}", table_row(name, &r.l2_avg, &r.l2_max));
+    }
+    println!(
+        "    L2 (m), ego frame, protocol valid; L2_avg = ST-P3 convention, L2_max = UniAD convention; {} held-out samples",
+        oracle.n_samples
+    );
+    for (name, r) in [("zero", &zero), ("mean", &mean), ("oracle", &oracle)] {
+        if let Some(c) = &r.collision {
+            println!(
+                "    collision rate {name:<6} 1s {:.2} %  2s {:.2} %  3s {:.2} %",
+                100.0 * c.at_1s,
+                100.0 * c.at_2s,
+                100.0 * c.at_3s
+            );
+        }
+    }
+
+    stage(5, "pictures: oracle (green) and ground truth (orange), and L2 per step");
+    let t = Instant::now();
+    let oracle_preds = read_predictions(&summary.oracle)?;
+    let pictures = a.out.join("pictures");
+    let files = crate::viz::draw(&world, "v1.0-synth", &val, Some(&oracle_preds), &pictures, 6)?;
+    let plot = a.out.join("l2_per_step.png");
+    let series = vec![
+        ("zero".to_string(), zero.per_step),
+        ("mean".to_string(), mean.per_step),
+        ("oracle".to_string(), oracle.per_step),
+    ];
+    plot_per_step(&series, "L2 (m) per step, held-out scenes")
+        .save(&plot)
+        .with_context(|| format!("writing {}", plot.display()))?;
+    timings.insert("pictures".into(), t.elapsed().as_secs_f64().into());
+    println!("    {} pictures in {}", files.len(), pictures.display());
+    println!("    plot: {}", plot.display());
 
     timings.insert("total".into(), total.elapsed().as_secs_f64().into());
     let report = serde_json::json!({
-        "protocol": "valid",
-        "frame": "ego",
-        "n_samples": val.len(),
         "baselines": {"zero": zero, "mean": mean, "oracle_world": oracle},
         "categories_train": HeadingCategory::ALL.iter().map(|c| (c.name(), counts[*c as usize])).collect::<HashMap<_, _>>(),
         "timings_s": timings,
     });
     let path = a.out.join("report.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&report)? + "\n")
-        .with_context(|| format!("writing {}", path.display()))?;
-    println!("\nreport: {}   first held-out image: {}", path.display(), world.join(&val[0].image).display());
+    write_report(&path, &report)?;
+    println!("\nreport: {}", path.display());
     println!("done in {:.1} s", total.elapsed().as_secs_f64());
     Ok(())
 }

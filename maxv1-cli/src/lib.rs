@@ -11,9 +11,11 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
 mod demo;
+mod metrics;
 mod prepare;
 mod progress;
 mod synth;
+mod viz;
 
 /// Max-V1: end-to-end driving as next-waypoint prediction with a vision-language model.
 #[derive(Debug, Parser)]
@@ -35,6 +37,14 @@ enum Command {
     Synth(synth::SynthArgs),
     /// Build the sample index (one JSON line per keyframe sample with ground-truth waypoints).
     Prepare(prepare::PrepareArgs),
+    /// L2 in both conventions, lambda*, collision rate and parse failures of a prediction file.
+    Metrics(metrics::MetricsArgs),
+    /// Draw predicted (green) and ground-truth (orange) trajectories on the camera image and in
+    /// bird's-eye view.
+    Viz(viz::VizArgs),
+    /// Plot L2 versus horizon for one or more reports.
+    #[command(name = "plot-l2")]
+    PlotL2(metrics::PlotArgs),
 }
 
 /// Parses `args` (program name first) and runs the subcommand.
@@ -56,6 +66,9 @@ where
         Command::Demo(a) => demo::run(a),
         Command::Synth(a) => synth::run(a),
         Command::Prepare(a) => prepare::run(a),
+        Command::Metrics(a) => metrics::run(a),
+        Command::Viz(a) => viz::run(a),
+        Command::PlotL2(a) => metrics::plot(a),
     }
 }
 

@@ -41,6 +41,10 @@ pub struct IndexRecord {
     pub description: String,
     /// doScenes instruction, or `""`.
     pub instruction: String,
+    /// Frame of `waypoints` (`ego` unless built with `--frame lidar`); older indexes without the
+    /// field are ego-frame.
+    #[serde(default)]
+    pub frame: TrajectoryFrame,
 }
 
 impl IndexRecord {
@@ -128,6 +132,7 @@ pub fn scene_records(scene: &SceneSamples, opts: &IndexOptions) -> Vec<IndexReco
                 category: categorize(&ego, &opts.thresholds),
                 description: scene.description.clone(),
                 instruction: instruction.to_string(),
+                frame: opts.frame,
             }
         })
         .collect()

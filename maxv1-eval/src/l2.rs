@@ -1,21 +1,46 @@
 //! L2 displacement errors in both published conventions (metrics.md, "L2 at 1 s / 2 s / 3 s").
 //!
-//! Step k (0-based) is at (k + 1) x 0.5 s: 1 s = step 1, 2 s = step 3, 3 s = step 5.
-//! `e_ik = ||p_hat_ik - p_ik||_2`. Each step's mean is over the samples where that step is valid
-//! (the "valid" protocol; UniAD's divide-by-all quirk is not reproduced here).
+//! Step k (0-based) is at (k + 1) x 0.5 s: 1 s = step 1, 2 s = step 3, 3 s = step 5, 5 s = step 9.
+//! `e_ik = ||p_hat_ik - p_ik||_2`.
+//!
+//! - `l2_max`, the **UniAD convention**: the per-step mean error at step 2T - 1.
+//! - `l2_avg`, the **ST-P3 convention**: the mean of the per-step means over the steps k < 2T.
+//!
+//! Two protocols for the per-step mean ([`Protocol`]): `valid` averages each step over the
+//! samples where that step exists; `uniad` reproduces UniAD's and the shared evaluator's
+//! `sqrt(mask * squared error)` divided by *all* samples, so an invalid step counts as error 0 and
+//! still counts in N (which pulls the 3 s figure down).
 
 use maxv1_data::waypoints::{NUM_WAYPOINTS, Trajectory};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
-/// A predicted trajectory (always 10 waypoints, metres, same frame as the ground truth).
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// A predicted trajectory (10 waypoints, metres, the ground truth's frame).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Prediction {
     /// `(x, y)` per step.
     pub points: [[f64; 2]; NUM_WAYPOINTS],
 }
 
-/// One row of a Table-1 style report.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+impl Prediction {
+    /// Every waypoint scaled by `lambda` (the speed scale of [`crate::rescale`]).
+    pub fn scaled(&self, lambda: f64) -> Prediction {
+        Prediction { points: self.points.map(|[x, y]| [lambda * x, lambda * y]) }
+    }
+}
+
+/// How the per-step mean treats invalid steps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Protocol {
+    /// Mean over the samples where the step is valid.
+    #[default]
+    Valid,
+    /// UniAD / shared-evaluator quirk: masked error, divided by all samples.
+    Uniad,
+}
+
+/// The columns of a Table-1 style row.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Horizons {
     /// At 1 s.
     #[serde(rename = "1s")]
@@ -26,21 +51,24 @@ pub struct Horizons {
     /// At 3 s.
     #[serde(rename = "3s")]
     pub at_3s: f64,
-    /// Mean of the three.
+    /// Mean of the 1, 2 and 3 s values.
     pub avg: f64,
+    /// At 5 s (step 9); `null` where no sample has a valid step 9.
+    #[serde(rename = "5s")]
+    pub at_5s: Option<f64>,
 }
 
 /// L2 in both conventions plus the per-step means.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct L2Table {
-    /// ST-P3 convention: mean over steps k < 2T of the per-step means.
+    /// ST-P3 convention.
     pub l2_avg: Horizons,
-    /// UniAD convention: the per-step mean at step 2T - 1.
+    /// UniAD convention.
     pub l2_max: Horizons,
-    /// Per-step mean error over valid samples (NaN where no sample is valid).
-    pub per_step: [f64; NUM_WAYPOINTS],
-    /// Valid samples per step.
-    pub valid_per_step: [usize; NUM_WAYPOINTS],
+    /// Per-step mean error (NaN -> `null` where the protocol has no sample for the step).
+    pub per_step: [Option<f64>; NUM_WAYPOINTS],
+    /// Samples counted per step (valid samples for `valid`, all samples for `uniad`).
+    pub n_per_step: [usize; NUM_WAYPOINTS],
 }
 
 /// `e_ik` for one sample.
@@ -48,59 +76,113 @@ pub fn step_errors(pred: &Prediction, gt: &Trajectory) -> [f64; NUM_WAYPOINTS] {
     std::array::from_fn(|k| (pred.points[k][0] - gt.points[k][0]).hypot(pred.points[k][1] - gt.points[k][1]))
 }
 
-/// Evaluates predictions against ground truth (same order, same length).
-///
-/// # Panics
-/// If the slices differ in length: joining predictions to ground truth is the caller's job.
-pub fn evaluate(preds: &[Prediction], gts: &[Trajectory]) -> L2Table {
+/// Per-step means of `e_ik` under `protocol`, with their sample counts.
+pub fn per_step_means(
+    preds: &[Prediction],
+    gts: &[Trajectory],
+    protocol: Protocol,
+) -> ([Option<f64>; NUM_WAYPOINTS], [usize; NUM_WAYPOINTS]) {
     assert_eq!(preds.len(), gts.len(), "one prediction per ground-truth sample");
     let mut sum = [0.0; NUM_WAYPOINTS];
     let mut n = [0usize; NUM_WAYPOINTS];
     for (p, g) in preds.iter().zip(gts) {
         let e = step_errors(p, g);
         for k in 0..NUM_WAYPOINTS {
-            if g.valid[k] {
-                sum[k] += e[k];
-                n[k] += 1;
+            match (protocol, g.valid[k]) {
+                (_, true) => {
+                    sum[k] += e[k];
+                    n[k] += 1;
+                }
+                // sqrt(0 * squared error) = 0, and the sample still counts.
+                (Protocol::Uniad, false) => n[k] += 1,
+                (Protocol::Valid, false) => {}
             }
         }
     }
-    let per_step: [f64; NUM_WAYPOINTS] =
-        std::array::from_fn(|k| if n[k] > 0 { sum[k] / n[k] as f64 } else { f64::NAN });
-    let avg_upto = |t: usize| per_step[..2 * t].iter().sum::<f64>() / (2 * t) as f64;
-    let horizons = |f: &dyn Fn(usize) -> f64| {
+    (std::array::from_fn(|k| (n[k] > 0).then(|| sum[k] / n[k] as f64)), n)
+}
+
+/// Both conventions from per-step means.
+pub fn conventions(per_step: &[Option<f64>; NUM_WAYPOINTS]) -> (Horizons, Horizons) {
+    let v = |k: usize| per_step[k].unwrap_or(f64::NAN);
+    let avg_upto = |t: usize| (0..2 * t).map(v).sum::<f64>() / (2 * t) as f64;
+    let row = |f: &dyn Fn(usize) -> f64| {
         let (a, b, c) = (f(1), f(2), f(3));
-        Horizons { at_1s: a, at_2s: b, at_3s: c, avg: (a + b + c) / 3.0 }
+        let five = f(5);
+        Horizons { at_1s: a, at_2s: b, at_3s: c, avg: (a + b + c) / 3.0, at_5s: five.is_finite().then_some(five) }
     };
-    L2Table { l2_avg: horizons(&avg_upto), l2_max: horizons(&|t| per_step[2 * t - 1]), per_step, valid_per_step: n }
+    (row(&avg_upto), row(&|t| v(2 * t - 1)))
+}
+
+/// Evaluates predictions against ground truth (same order, same length).
+///
+/// # Panics
+/// If the slices differ in length: joining predictions to ground truth is [`crate::join`]'s job.
+pub fn evaluate(preds: &[Prediction], gts: &[Trajectory], protocol: Protocol) -> L2Table {
+    let (per_step, n_per_step) = per_step_means(preds, gts, protocol);
+    let (l2_avg, l2_max) = conventions(&per_step);
+    L2Table { l2_avg, l2_max, per_step, n_per_step }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    #[test]
-    fn hand_computed_conventions_and_masking() {
-        // Sample A: error k+1 metres at step k (lateral offset), all valid.
-        // Sample B: error 0 everywhere, but only the first 2 steps valid.
+    /// Sample A: error k+1 m at step k (lateral offset), all valid.
+    /// Sample B: error 10 m everywhere, only the first 2 steps valid.
+    fn two_samples() -> (Vec<Prediction>, Vec<Trajectory>) {
         let gt_a = Trajectory { points: [[0.0; 2]; 10], valid: [true; 10] };
         let pred_a = Prediction { points: std::array::from_fn(|k| [0.0, (k + 1) as f64]) };
         let mut gt_b = gt_a;
         gt_b.valid = [true, true, false, false, false, false, false, false, false, false];
-        let pred_b = Prediction { points: [[0.0; 2]; 10] };
-        let t = evaluate(&[pred_a, pred_b], &[gt_a, gt_b]);
+        let pred_b = Prediction { points: [[10.0, 0.0]; 10] };
+        (vec![pred_a, pred_b], vec![gt_a, gt_b])
+    }
+
+    #[test]
+    fn valid_protocol_by_hand() {
+        let (p, g) = two_samples();
+        let t = evaluate(&p, &g, Protocol::Valid);
         // Steps 0, 1: mean over both samples; steps >= 2: sample A only.
-        assert_eq!(t.per_step[0], 0.5);
-        assert_eq!(t.per_step[1], 1.0);
-        assert_eq!(t.per_step[2], 3.0);
-        assert_eq!(t.valid_per_step[..3], [2, 2, 1]);
-        // UniAD: value at steps 1, 3, 5.
-        assert_eq!((t.l2_max.at_1s, t.l2_max.at_2s, t.l2_max.at_3s), (1.0, 4.0, 6.0));
-        assert!((t.l2_max.avg - 11.0 / 3.0).abs() < 1e-12);
-        // ST-P3: 1 s = mean(0.5, 1) ; 2 s = mean(0.5, 1, 3, 4) ; 3 s = mean(0.5, 1, 3, 4, 5, 6).
-        assert!((t.l2_avg.at_1s - 0.75).abs() < 1e-12);
-        assert!((t.l2_avg.at_2s - 2.125).abs() < 1e-12);
-        assert!((t.l2_avg.at_3s - 19.5 / 6.0).abs() < 1e-12);
+        assert_eq!(t.per_step[0], Some(5.5));
+        assert_eq!(t.per_step[1], Some(6.0));
+        assert_eq!(t.per_step[2], Some(3.0));
+        assert_eq!(t.n_per_step[..3], [2, 2, 1]);
+        // UniAD convention: steps 1, 3, 5 (and 9).
+        assert_eq!((t.l2_max.at_1s, t.l2_max.at_2s, t.l2_max.at_3s), (6.0, 4.0, 6.0));
+        assert_eq!(t.l2_max.at_5s, Some(10.0));
+        assert!((t.l2_max.avg - 16.0 / 3.0).abs() < 1e-12);
+        // ST-P3 convention: 1 s = mean(5.5, 6); 2 s = mean(5.5, 6, 3, 4); 3 s adds 5, 6.
+        assert!((t.l2_avg.at_1s - 5.75).abs() < 1e-12);
+        assert!((t.l2_avg.at_2s - 4.625).abs() < 1e-12);
+        assert!((t.l2_avg.at_3s - 29.5 / 6.0).abs() < 1e-12);
+        assert!(
+            (t.l2_avg.at_5s.unwrap() - (5.5 + 6.0 + 3.0 + 4.0 + 5.0 + 6.0 + 7.0 + 8.0 + 9.0 + 10.0) / 10.0).abs()
+                < 1e-12
+        );
+    }
+
+    #[test]
+    fn uniad_protocol_counts_invalid_steps_as_zero() {
+        let (p, g) = two_samples();
+        let t = evaluate(&p, &g, Protocol::Uniad);
+        assert_eq!(t.per_step[0], Some(5.5));
+        // Step 5: sample A's 6 m plus sample B's masked 0, over 2 samples.
+        assert_eq!(t.per_step[5], Some(3.0));
+        assert_eq!(t.n_per_step, [2; 10]);
+        assert_eq!(t.l2_max.at_3s, 3.0);
+        // The two protocols differ exactly where masks are involved.
+        assert_ne!(t.l2_max.at_3s, evaluate(&p, &g, Protocol::Valid).l2_max.at_3s);
+    }
+
+    #[test]
+    fn no_valid_step_is_null_not_zero() {
+        let mut g = Trajectory { points: [[0.0; 2]; 10], valid: [true; 10] };
+        g.valid[9] = false;
+        let t = evaluate(&[Prediction { points: [[1.0, 0.0]; 10] }], &[g], Protocol::Valid);
+        assert_eq!(t.per_step[9], None);
+        assert_eq!(t.l2_max.at_5s, None);
+        assert_eq!(t.l2_max.at_3s, 1.0);
     }
 
     #[test]

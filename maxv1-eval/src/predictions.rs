@@ -1,0 +1,167 @@
+//! Prediction files and their join with the ground-truth index.
+//!
+//! `pred.jsonl` has one object per sample:
+//! `{"sample_token": "...", "waypoints": [[x, y] x 10]}`; a text-baseline sample whose output could
+//! not be parsed says `"failed": true` with `"failure": "incomplete" | "malformed" | "invalid_chars"`
+//! (optionally `"text"`), and may carry fewer waypoints. Failed samples are counted, by kind, and
+//! left out of the L2 figures; they are never scored as zeros.
+
+use std::collections::{HashMap, HashSet};
+use std::io::{BufRead, BufWriter, Write};
+use std::path::Path;
+
+use maxv1_data::index::IndexRecord;
+use maxv1_data::waypoints::NUM_WAYPOINTS;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{EvalError, Result};
+use crate::l2::Prediction;
+use crate::text::{FailureKind, parse_waypoints};
+
+/// One line of a prediction file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PredictionRecord {
+    /// The sample this predicts.
+    pub sample_token: String,
+    /// Waypoints (10 unless failed).
+    #[serde(default)]
+    pub waypoints: Vec<[f64; 2]>,
+    /// The text output could not be parsed.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub failed: bool,
+    /// Why, when failed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub failure: Option<FailureKind>,
+    /// The generated text (text baseline).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub text: Option<String>,
+}
+
+impl PredictionRecord {
+    /// A successful prediction.
+    pub fn new(sample_token: impl Into<String>, p: &Prediction) -> Self {
+        PredictionRecord {
+            sample_token: sample_token.into(),
+            waypoints: p.points.to_vec(),
+            failed: false,
+            failure: None,
+            text: None,
+        }
+    }
+
+    /// A prediction from generated text: parsed, or a classified failure.
+    pub fn from_text(sample_token: impl Into<String>, text: &str) -> Self {
+        let sample_token = sample_token.into();
+        match parse_waypoints(text) {
+            Ok(w) => PredictionRecord { text: Some(text.into()), ..Self::new(sample_token, &Prediction { points: w }) },
+            Err(f) => PredictionRecord {
+                sample_token,
+                waypoints: vec![],
+                failed: true,
+                failure: Some(f.kind),
+                text: Some(text.into()),
+            },
+        }
+    }
+}
+
+/// Reads `pred.jsonl`, checking every successful record has 10 finite waypoints.
+pub fn read_predictions(path: &Path) -> Result<Vec<PredictionRecord>> {
+    let f = std::fs::File::open(path).map_err(|e| EvalError::io(path, e))?;
+    let mut out = Vec::new();
+    for (i, line) in std::io::BufReader::new(f).lines().enumerate() {
+        let line = line.map_err(|e| EvalError::io(path, e))?;
+        if line.trim().is_empty() {
+            continue;
+        }
+        let bad = |reason: String| EvalError::BadPrediction { path: path.to_path_buf(), line: i + 1, reason };
+        let r: PredictionRecord = serde_json::from_str(&line).map_err(|e| bad(e.to_string()))?;
+        if r.failed {
+            if r.failure.is_none() {
+                return Err(bad(format!("sample {} is failed but has no \"failure\" kind", r.sample_token)));
+            }
+        } else if r.waypoints.len() != NUM_WAYPOINTS {
+            return Err(bad(format!(
+                "sample {} has {} waypoints, expected {NUM_WAYPOINTS} (mark unparsable outputs with \"failed\": true)",
+                r.sample_token,
+                r.waypoints.len()
+            )));
+        } else if r.waypoints.iter().flatten().any(|v| !v.is_finite()) {
+            return Err(bad(format!("sample {} has a non-finite waypoint", r.sample_token)));
+        }
+        out.push(r);
+    }
+    Ok(out)
+}
+
+/// Writes a prediction file atomically.
+pub fn write_predictions(path: &Path, records: &[PredictionRecord]) -> Result<()> {
+    let tmp = path.with_extension("jsonl.tmp");
+    let f = std::fs::File::create(&tmp).map_err(|e| EvalError::io(&tmp, e))?;
+    let mut w = BufWriter::new(f);
+    for r in records {
+        serde_json::to_writer(&mut w, r).map_err(|e| EvalError::io(&tmp, e.into()))?;
+        w.write_all(b"\n").map_err(|e| EvalError::io(&tmp, e))?;
+    }
+    w.flush().map_err(|e| EvalError::io(&tmp, e))?;
+    drop(w);
+    std::fs::rename(&tmp, path).map_err(|e| EvalError::io(path, e))
+}
+
+/// Ground truth and predictions joined on `sample_token`.
+#[derive(Debug, Clone)]
+pub struct Joined<'a> {
+    /// Ground-truth records with a successful prediction, index order.
+    pub gt: Vec<&'a IndexRecord>,
+    /// Their predictions.
+    pub preds: Vec<Prediction>,
+    /// Ground-truth records whose prediction failed, with the failure.
+    pub failed: Vec<(&'a IndexRecord, FailureKind)>,
+    /// Predictions with no ground truth.
+    pub unmatched: usize,
+    /// Ground-truth samples with no prediction.
+    pub missing: usize,
+    /// Tokens predicted more than once.
+    pub duplicates: usize,
+}
+
+/// Joins on `sample_token`. Unless `allow_missing`, any unmatched, duplicate or missing sample is
+/// an error (with counts); with it, the intersection is evaluated and the counts reported.
+pub fn join<'a>(gt: &'a [IndexRecord], preds: &[PredictionRecord], allow_missing: bool) -> Result<Joined<'a>> {
+    let gt_tokens: HashSet<&str> = gt.iter().map(|r| r.sample_token.as_str()).collect();
+    let mut by_token: HashMap<&str, &PredictionRecord> = HashMap::with_capacity(preds.len());
+    let (mut unmatched, mut duplicates) = (0, 0);
+    let mut example = None;
+    for p in preds {
+        if !gt_tokens.contains(p.sample_token.as_str()) {
+            unmatched += 1;
+            example.get_or_insert_with(|| p.sample_token.clone());
+        } else if by_token.insert(&p.sample_token, p).is_some() {
+            duplicates += 1;
+            example.get_or_insert_with(|| p.sample_token.clone());
+        }
+    }
+    let mut j = Joined { gt: vec![], preds: vec![], failed: vec![], unmatched, missing: 0, duplicates };
+    for r in gt {
+        match by_token.get(r.sample_token.as_str()) {
+            None => {
+                j.missing += 1;
+                example.get_or_insert_with(|| r.sample_token.clone());
+            }
+            Some(p) if p.failed => j.failed.push((r, p.failure.unwrap_or(FailureKind::Incomplete))),
+            Some(p) => {
+                j.gt.push(r);
+                j.preds.push(Prediction { points: std::array::from_fn(|k| p.waypoints[k]) });
+            }
+        }
+    }
+    if !allow_missing && (j.unmatched + j.duplicates + j.missing) > 0 {
+        return Err(EvalError::Join {
+            unmatched: j.unmatched,
+            duplicates: j.duplicates,
+            missing: j.missing,
+            example: example.unwrap_or_default(),
+        });
+    }
+    Ok(j)
+}

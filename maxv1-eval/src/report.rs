@@ -1,0 +1,261 @@
+//! The evaluation report: every figure of `maxv1 metrics`, with the convention and protocol it
+//! was computed under, as JSON and as a Markdown table in the layout of the paper's Table 1.
+
+use std::collections::{BTreeMap, HashMap};
+
+use maxv1_data::index::IndexRecord;
+use maxv1_data::waypoints::{NUM_WAYPOINTS, Trajectory, TrajectoryFrame};
+use serde::{Deserialize, Serialize};
+
+use crate::collision::{CollisionReport, FutureAgents, collision_rates};
+use crate::error::{EvalError, Result};
+use crate::l2::{Horizons, L2Table, Prediction, Protocol, evaluate};
+use crate::predictions::{Joined, PredictionRecord, join};
+use crate::rescale::lambda_star;
+use crate::text::FailureKind;
+
+/// Options of a report.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReportOptions {
+    /// Per-step mean protocol.
+    pub protocol: Protocol,
+    /// Horizon (s) of the lambda* fit: waypoints of steps k < 2 x horizon.
+    pub horizon_s: usize,
+    /// Evaluate the intersection when predictions and ground truth do not match one-to-one.
+    pub allow_missing: bool,
+}
+
+impl Default for ReportOptions {
+    fn default() -> Self {
+        ReportOptions { protocol: Protocol::Valid, horizon_s: 3, allow_missing: false }
+    }
+}
+
+/// L2 after scaling every prediction by lambda*.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Rescaled {
+    /// ST-P3 convention.
+    pub l2_avg: Horizons,
+    /// UniAD convention.
+    pub l2_max: Horizons,
+}
+
+/// L2 of a subset (category, scene).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GroupL2 {
+    /// Samples in the group.
+    pub n: usize,
+    /// ST-P3 convention.
+    pub l2_avg: Horizons,
+    /// UniAD convention.
+    pub l2_max: Horizons,
+}
+
+/// The report of `maxv1 metrics`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Report {
+    /// Per-step mean protocol.
+    pub protocol: Protocol,
+    /// Frame of predictions and ground truth.
+    pub frame: TrajectoryFrame,
+    /// Samples evaluated (successful predictions joined to ground truth).
+    pub n_samples: usize,
+    /// Ground-truth samples in the index.
+    pub n_gt: usize,
+    /// Ground-truth samples without a prediction.
+    pub n_missing: usize,
+    /// Predictions without ground truth.
+    pub n_unmatched: usize,
+    /// Tokens predicted more than once.
+    pub n_duplicates: usize,
+    /// Predictions that failed to parse (text baseline), left out of the L2 figures.
+    pub n_failed: usize,
+    /// Failures by kind.
+    pub failed_by_type: BTreeMap<String, usize>,
+    /// `n_failed / (n_samples + n_failed)`.
+    pub failure_rate: f64,
+    /// ST-P3 convention.
+    pub l2_avg: Horizons,
+    /// UniAD convention.
+    pub l2_max: Horizons,
+    /// Per-step mean error.
+    pub per_step: [Option<f64>; NUM_WAYPOINTS],
+    /// Horizon (s) of the lambda* fit.
+    pub horizon_s: usize,
+    /// Optimal speed scale (`null` if the predictions are all zero).
+    pub lambda_star: Option<f64>,
+    /// `|lambda* - 1|`.
+    pub lambda_deviation: Option<f64>,
+    /// L2 of `lambda* x prediction`.
+    pub rescaled: Option<Rescaled>,
+    /// Collision rate (`null` without the dataset's annotations).
+    pub collision: Option<CollisionReport>,
+    /// Per heading category.
+    pub by_category: BTreeMap<String, GroupL2>,
+    /// Per scene.
+    pub by_scene: BTreeMap<String, GroupL2>,
+}
+
+fn group(preds: &[Prediction], gts: &[Trajectory], protocol: Protocol) -> GroupL2 {
+    let t: L2Table = evaluate(preds, gts, protocol);
+    GroupL2 { n: preds.len(), l2_avg: t.l2_avg, l2_max: t.l2_max }
+}
+
+fn grouped(
+    j: &Joined,
+    gts: &[Trajectory],
+    key: impl Fn(&IndexRecord) -> String,
+    protocol: Protocol,
+) -> BTreeMap<String, GroupL2> {
+    let mut members: BTreeMap<String, Vec<usize>> = BTreeMap::new();
+    for (i, r) in j.gt.iter().enumerate() {
+        members.entry(key(r)).or_default().push(i);
+    }
+    members
+        .into_iter()
+        .map(|(k, idx)| {
+            let p: Vec<Prediction> = idx.iter().map(|&i| j.preds[i]).collect();
+            let g: Vec<Trajectory> = idx.iter().map(|&i| gts[i]).collect();
+            (k, group(&p, &g, protocol))
+        })
+        .collect()
+}
+
+/// Builds the report. `agents` (future ground-truth boxes by sample token) enables the collision
+/// rate; it needs ego-frame trajectories.
+pub fn build_report(
+    gt: &[IndexRecord],
+    preds: &[PredictionRecord],
+    agents: Option<&HashMap<String, FutureAgents>>,
+    opts: &ReportOptions,
+) -> Result<Report> {
+    let j = join(gt, preds, opts.allow_missing)?;
+    if j.gt.is_empty() {
+        return Err(EvalError::Empty(format!(
+            "{} ground-truth samples, {} joined predictions ({} failed)",
+            gt.len(),
+            j.gt.len(),
+            j.failed.len()
+        )));
+    }
+    let frames: Vec<TrajectoryFrame> = j.gt.iter().map(|r| r.frame).collect();
+    let frame = frames[0];
+    if frames.iter().any(|&f| f != frame) {
+        return Err(EvalError::Invalid("the ground truth mixes ego-frame and lidar-frame records".into()));
+    }
+    let gts: Vec<Trajectory> = j.gt.iter().map(|r| r.trajectory()).collect();
+    let table = evaluate(&j.preds, &gts, opts.protocol);
+    let lambda = lambda_star(&j.preds, &gts, 2 * opts.horizon_s);
+    let rescaled = lambda.map(|l| {
+        let scaled: Vec<Prediction> = j.preds.iter().map(|p| p.scaled(l)).collect();
+        let t = evaluate(&scaled, &gts, opts.protocol);
+        Rescaled { l2_avg: t.l2_avg, l2_max: t.l2_max }
+    });
+    let collision = match agents {
+        None => None,
+        Some(_) if frame != TrajectoryFrame::Ego => {
+            return Err(EvalError::Invalid(
+                "the collision rate needs an ego-frame index (maxv1 prepare --frame ego)".into(),
+            ));
+        }
+        Some(a) => {
+            let empty = FutureAgents::default();
+            let per: Vec<&FutureAgents> = j.gt.iter().map(|r| a.get(&r.sample_token).unwrap_or(&empty)).collect();
+            Some(collision_rates(&j.preds, &gts, &per, opts.protocol))
+        }
+    };
+    let mut failed_by_type: BTreeMap<String, usize> =
+        FailureKind::ALL.iter().map(|k| (k.name().to_string(), 0)).collect();
+    for (_, k) in &j.failed {
+        *failed_by_type.entry(k.name().to_string()).or_default() += 1;
+    }
+    let n_failed = j.failed.len();
+    Ok(Report {
+        protocol: opts.protocol,
+        frame,
+        n_samples: j.gt.len(),
+        n_gt: gt.len(),
+        n_missing: j.missing,
+        n_unmatched: j.unmatched,
+        n_duplicates: j.duplicates,
+        n_failed,
+        failed_by_type,
+        failure_rate: n_failed as f64 / (j.gt.len() + n_failed) as f64,
+        l2_avg: table.l2_avg,
+        l2_max: table.l2_max,
+        per_step: table.per_step,
+        horizon_s: opts.horizon_s,
+        lambda_star: lambda,
+        lambda_deviation: lambda.map(|l| (l - 1.0).abs()),
+        rescaled,
+        collision,
+        by_category: grouped(&j, &gts, |r| r.category.name().to_string(), opts.protocol),
+        by_scene: grouped(&j, &gts, |r| r.scene.clone(), opts.protocol),
+    })
+}
+
+/// The header of a Table-1 style Markdown table.
+pub fn table_header() -> String {
+    "| Method | L2_avg 1s | 2s | 3s | Avg. | L2_max 1s | 2s | 3s | Avg. |\n|---|---|---|---|---|---|---|---|---|".into()
+}
+
+/// One row of the table.
+pub fn table_row(name: &str, l2_avg: &Horizons, l2_max: &Horizons) -> String {
+    format!(
+        "| {name} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} |",
+        l2_avg.at_1s, l2_avg.at_2s, l2_avg.at_3s, l2_avg.avg, l2_max.at_1s, l2_max.at_2s, l2_max.at_3s, l2_max.avg
+    )
+}
+
+impl Report {
+    /// The Markdown table of this report: the model row, the rescaled row when asked, the
+    /// collision rate when computed, and a line naming the protocol and counts.
+    pub fn markdown(&self, name: &str, with_rescaled: bool) -> String {
+        let mut s = table_header();
+        s.push('\n');
+        s.push_str(&table_row(name, &self.l2_avg, &self.l2_max));
+        if let (true, Some(r), Some(l)) = (with_rescaled, &self.rescaled, self.lambda_star) {
+            s.push('\n');
+            s.push_str(&table_row(&format!("{name} x lambda* ({l:.3})"), &r.l2_avg, &r.l2_max));
+        }
+        s.push_str(&format!(
+            "\n\nL2 in metres; L2_avg = ST-P3 convention (mean over steps up to T), L2_max = UniAD convention (error at T); protocol `{}`; {} frame; {} samples",
+            match self.protocol {
+                Protocol::Valid => "valid (each step averaged over the samples where it exists)",
+                Protocol::Uniad => "uniad (masked error divided by all samples)",
+            },
+            match self.frame {
+                TrajectoryFrame::Ego => "ego",
+                TrajectoryFrame::Lidar => "lidar",
+            },
+            self.n_samples
+        ));
+        if self.n_failed > 0 {
+            let kinds: Vec<String> = self.failed_by_type.iter().map(|(k, v)| format!("{k} {v}")).collect();
+            s.push_str(&format!(
+                "; {} failed to parse ({:.1} %: {}), not scored",
+                self.n_failed,
+                100.0 * self.failure_rate,
+                kinds.join(", ")
+            ));
+        }
+        if self.n_missing + self.n_unmatched + self.n_duplicates > 0 {
+            s.push_str(&format!(
+                "; {} ground-truth samples without prediction, {} predictions without ground truth, {} duplicates",
+                self.n_missing, self.n_unmatched, self.n_duplicates
+            ));
+        }
+        s.push('.');
+        if let Some(c) = &self.collision {
+            s.push_str(&format!(
+                "\nCollision rate (%): 1s {:.2} | 2s {:.2} | 3s {:.2} | Avg. {:.2} ({} sample-steps skipped where the ground truth collides).",
+                100.0 * c.at_1s,
+                100.0 * c.at_2s,
+                100.0 * c.at_3s,
+                100.0 * c.avg,
+                c.skipped_gt_collisions
+            ));
+        }
+        s
+    }
+}

@@ -1,0 +1,104 @@
+//! Report assembly: joins, failed predictions, breakdowns, and the printed table.
+
+use maxv1_data::index::IndexRecord;
+use maxv1_data::waypoints::{HeadingCategory, TrajectoryFrame};
+use maxv1_eval::EvalError;
+use maxv1_eval::l2::Prediction;
+use maxv1_eval::predictions::{PredictionRecord, read_predictions, write_predictions};
+use maxv1_eval::report::{ReportOptions, build_report};
+
+fn record(i: usize, category: HeadingCategory) -> IndexRecord {
+    IndexRecord {
+        dataset: "nuscenes".into(),
+        sample_token: format!("tok{i}"),
+        scene: format!("scene-{:04}", i % 2),
+        timestamp: i as i64,
+        image: String::new(),
+        lidar: String::new(),
+        waypoints: std::array::from_fn(|k| [(k + 1) as f64, 0.0]),
+        valid: [true; 10],
+        category,
+        description: String::new(),
+        instruction: String::new(),
+        frame: TrajectoryFrame::Ego,
+    }
+}
+
+fn offset(i: usize, dy: f64) -> PredictionRecord {
+    PredictionRecord::new(format!("tok{i}"), &Prediction { points: std::array::from_fn(|k| [(k + 1) as f64, dy]) })
+}
+
+#[test]
+fn failed_predictions_are_counted_and_not_scored() {
+    let gt: Vec<IndexRecord> = (0..4).map(|i| record(i, HeadingCategory::ALL[i])).collect();
+    let preds = vec![
+        offset(0, 1.0),
+        offset(1, 3.0),
+        PredictionRecord::from_text("tok2", "[1, 2], [3, 4]"),
+        PredictionRecord::from_text("tok3", "[1, 2], [x, 4]"),
+    ];
+    let r = build_report(&gt, &preds, None, &ReportOptions::default()).unwrap();
+    assert_eq!(r.n_samples, 2);
+    assert_eq!(r.n_failed, 2);
+    assert_eq!(r.failed_by_type["incomplete"], 1);
+    assert_eq!(r.failed_by_type["invalid_chars"], 1);
+    assert_eq!(r.failed_by_type["malformed"], 0);
+    assert!((r.failure_rate - 0.5).abs() < 1e-12);
+    // Only the two parsed samples are scored: (1 + 3) / 2, not (1 + 3 + 0 + 0) / 4.
+    assert!((r.l2_max.at_3s - 2.0).abs() < 1e-12);
+    assert_eq!(r.by_category["straight"].n, 1);
+    assert!((r.by_category["left"].l2_avg.avg - 3.0).abs() < 1e-12);
+    assert!(!r.by_category.contains_key("right"));
+    assert_eq!(r.by_scene["scene-0000"].n, 1);
+    let md = r.markdown("text baseline", false);
+    assert!(md.contains("| text baseline | 2.00 | 2.00 |"), "{md}");
+    assert!(md.contains("2 failed to parse (50.0 %: incomplete 1, invalid_chars 1, malformed 0)"), "{md}");
+}
+
+#[test]
+fn join_errors_name_the_counts() {
+    let gt: Vec<IndexRecord> = (0..3).map(|i| record(i, HeadingCategory::Straight)).collect();
+    let preds = vec![offset(0, 0.5), offset(0, 0.5), offset(7, 0.5)];
+    let e = build_report(&gt, &preds, None, &ReportOptions::default()).unwrap_err();
+    match &e {
+        EvalError::Join { unmatched, duplicates, missing, .. } => {
+            assert_eq!((*unmatched, *duplicates, *missing), (1, 1, 2))
+        }
+        other => panic!("{other}"),
+    }
+    assert!(e.to_string().contains("--allow-missing"));
+    let r =
+        build_report(&gt, &preds, None, &ReportOptions { allow_missing: true, ..ReportOptions::default() }).unwrap();
+    assert_eq!((r.n_samples, r.n_missing, r.n_unmatched, r.n_duplicates), (1, 2, 1, 1));
+    let none =
+        build_report(&gt, &[offset(9, 0.0)], None, &ReportOptions { allow_missing: true, ..ReportOptions::default() });
+    assert!(matches!(none, Err(EvalError::Empty(_))));
+}
+
+#[test]
+fn prediction_files_are_checked() {
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path().join("pred.jsonl");
+    write_predictions(&p, &[offset(0, 0.0), PredictionRecord::from_text("tok1", "[1, 2]")]).unwrap();
+    let back = read_predictions(&p).unwrap();
+    assert_eq!(back.len(), 2);
+    assert!(back[1].failed && back[1].text.as_deref() == Some("[1, 2]"));
+    std::fs::write(&p, "{\"sample_token\": \"a\", \"waypoints\": [[1, 2], [3, 4]]}\n").unwrap();
+    let e = read_predictions(&p).unwrap_err().to_string();
+    assert!(e.contains("pred.jsonl:1") && e.contains("has 2 waypoints, expected 10"), "{e}");
+    std::fs::write(&p, "\n{\"sample_token\": \"a\", \"failed\": true}\n").unwrap();
+    let e = read_predictions(&p).unwrap_err().to_string();
+    assert!(e.contains("pred.jsonl:2") && e.contains("no \"failure\" kind"), "{e}");
+    std::fs::write(&p, "{\"waypoints\": []}\n").unwrap();
+    let e = read_predictions(&p).unwrap_err().to_string();
+    assert!(e.contains("sample_token"), "{e}");
+}
+
+#[test]
+fn lidar_frame_index_refuses_collision() {
+    let mut r = record(0, HeadingCategory::Straight);
+    r.frame = TrajectoryFrame::Lidar;
+    let agents = std::collections::HashMap::new();
+    let e = build_report(&[r], &[offset(0, 0.0)], Some(&agents), &ReportOptions::default()).unwrap_err();
+    assert!(e.to_string().contains("ego-frame"), "{e}");
+}
