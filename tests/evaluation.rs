@@ -110,3 +110,53 @@ fn metrics_viz_and_plot_on_the_synthetic_world() {
     let e = maxv1(&["plot-l2", "--report", s(&index), "--out", s(&plot)]).unwrap_err().to_string();
     assert!(e.contains("not a maxv1 metrics report"), "{e}");
 }
+
+#[test]
+fn project_lidar_writes_npy_png_and_overlay() {
+    let d = tempfile::tempdir().unwrap();
+    let root = d.path().join("w");
+    maxv1(&[
+        "synth",
+        "--out",
+        s(&root),
+        "--scenes",
+        "2",
+        "--samples-per-scene",
+        "3",
+        "--image-size",
+        "320x180",
+        "--lidar-azimuth-steps",
+        "256",
+    ])
+    .unwrap();
+    let index = d.path().join("i.jsonl");
+    maxv1(&["prepare", "--dataroot", s(&root), "--version", "v1.0-synth", "--out", s(&index)]).unwrap();
+    let tok = maxv1_data::index::read_index(&index).unwrap()[1].sample_token.clone();
+    let (npy, png, over) = (d.path().join("d.npy"), d.path().join("d.png"), d.path().join("o.png"));
+    maxv1(&["project-lidar", "--dataroot", s(&root), "--sample", &tok, "--out", s(&npy), "--overlay", s(&over)])
+        .unwrap();
+    maxv1(&["project-lidar", "--dataroot", s(&root), "--sample", &tok, "--out", s(&png), "--d-max", "40"]).unwrap();
+    let bytes = std::fs::read(&npy).unwrap();
+    assert_eq!(&bytes[..6], b"\x93NUMPY");
+    let header_len = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
+    assert!(std::str::from_utf8(&bytes[10..10 + header_len]).unwrap().contains("(180, 320)"));
+    let depths: Vec<f32> =
+        bytes[10 + header_len..].chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    assert_eq!(depths.len(), 320 * 180);
+    assert!(depths.iter().any(|&v| v > 1.0) && depths.iter().all(|&v| (0.0..=80.0).contains(&v)));
+    let p = image::open(&png).unwrap().into_luma16();
+    assert!(p.pixels().all(|v| v.0[0] <= 40 * 256) && p.pixels().any(|v| v.0[0] > 0));
+    assert_eq!(image::open(&over).unwrap().width(), 320);
+    let e = maxv1(&[
+        "project-lidar",
+        "--dataroot",
+        s(&root),
+        "--sample",
+        "ffffffffffffffffffffffffffffffff",
+        "--out",
+        s(&npy),
+    ])
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("sample token 'ffffffffffffffffffffffffffffffff'") && e.contains("--sample"), "{e}");
+}

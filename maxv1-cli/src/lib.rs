@@ -14,6 +14,7 @@ mod demo;
 mod metrics;
 mod prepare;
 mod progress;
+mod project_lidar;
 mod synth;
 mod viz;
 
@@ -42,6 +43,9 @@ enum Command {
     /// Draw predicted (green) and ground-truth (orange) trajectories on the camera image and in
     /// bird's-eye view.
     Viz(viz::VizArgs),
+    /// Project a sample's LiDAR sweep into the front camera as a depth map (paper Algorithm 1).
+    #[command(name = "project-lidar")]
+    ProjectLidar(project_lidar::ProjectArgs),
     /// Plot L2 versus horizon for one or more reports.
     #[command(name = "plot-l2")]
     PlotL2(metrics::PlotArgs),
@@ -69,6 +73,7 @@ where
         Command::Metrics(a) => metrics::run(a),
         Command::Viz(a) => viz::run(a),
         Command::PlotL2(a) => metrics::plot(a),
+        Command::ProjectLidar(a) => project_lidar::run(a),
     }
 }
 

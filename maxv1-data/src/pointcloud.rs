@@ -52,6 +52,62 @@ impl PointCloud {
     }
 }
 
+/// Anything that holds points as f32 fields: an owned [`PointCloud`] or a [`MappedPoints`] file.
+pub trait Points {
+    /// The record layout.
+    fn layout(&self) -> PointLayout;
+    /// `n_points * layout().fields()` values.
+    fn values(&self) -> &[f32];
+}
+
+impl Points for PointCloud {
+    fn layout(&self) -> PointLayout {
+        self.layout
+    }
+    fn values(&self) -> &[f32] {
+        &self.data
+    }
+}
+
+/// A point-cloud file memory-mapped and viewed in place as f32 (no copy; little-endian hosts).
+#[derive(Debug)]
+pub struct MappedPoints {
+    layout: PointLayout,
+    map: memmap2::Mmap,
+}
+
+impl Points for MappedPoints {
+    fn layout(&self) -> PointLayout {
+        self.layout
+    }
+    fn values(&self) -> &[f32] {
+        // The mapping is page-aligned and its length was checked to be whole points.
+        bytemuck::cast_slice(&self.map[..])
+    }
+}
+
+/// Memory-maps a point-cloud file (the fastest way to project a sweep once). On big-endian hosts
+/// use [`read_points`], which converts.
+pub fn map_points(path: &Path, layout: PointLayout) -> Result<MappedPoints> {
+    if cfg!(target_endian = "big") {
+        return Err(DataError::InvalidOption(
+            "memory-mapped point clouds need a little-endian host; use read_points".into(),
+        ));
+    }
+    let f = std::fs::File::open(path).map_err(|e| DataError::io(path, e))?;
+    let len = f.metadata().map_err(|e| DataError::io(path, e))?.len();
+    check_bytes(path, len, layout)?;
+    if len == 0 {
+        // An empty file cannot be mapped; an empty anonymous map stands in for it.
+        let map = memmap2::MmapMut::map_anon(0).and_then(|m| m.make_read_only()).map_err(|e| DataError::io(path, e))?;
+        return Ok(MappedPoints { layout, map });
+    }
+    // SAFETY: read-only mapping of a dataset file; another process truncating it while we read
+    // is outside what we can defend against (as for every memory-mapped reader).
+    let map = unsafe { memmap2::Mmap::map(&f) }.map_err(|e| DataError::io(path, e))?;
+    Ok(MappedPoints { layout, map })
+}
+
 /// Checks that a file's length is a whole number of points without reading it.
 pub fn check_len(path: &Path, layout: PointLayout) -> Result<u64> {
     let len = std::fs::metadata(path).map_err(|e| DataError::io(path, e))?.len();
@@ -59,9 +115,26 @@ pub fn check_len(path: &Path, layout: PointLayout) -> Result<u64> {
     Ok(len / (4 * layout.fields()) as u64)
 }
 
-/// Reads a whole point-cloud file in one go.
+/// Reads a whole point-cloud file in one go, straight into the f32 buffer (no second copy).
 pub fn read_points(path: &Path, layout: PointLayout) -> Result<PointCloud> {
-    let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
+    use std::io::Read;
+    let mut f = std::fs::File::open(path).map_err(|e| DataError::io(path, e))?;
+    let len = f.metadata().map_err(|e| DataError::io(path, e))?.len();
+    check_bytes(path, len, layout)?;
+    let mut data = vec![0f32; (len / 4) as usize];
+    f.read_exact(bytemuck::cast_slice_mut(&mut data)).map_err(|e| DataError::io(path, e))?;
+    // The files are little-endian; on a big-endian machine swap in place.
+    if cfg!(target_endian = "big") {
+        for v in &mut data {
+            *v = f32::from_bits(v.to_bits().swap_bytes());
+        }
+    }
+    Ok(PointCloud { layout, data })
+}
+
+/// Parses point-cloud bytes already in memory (a memory map, a network buffer); `path` only names
+/// the source in errors.
+pub fn parse_points(bytes: &[u8], layout: PointLayout, path: &Path) -> Result<PointCloud> {
     check_bytes(path, bytes.len() as u64, layout)?;
     let data = bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
     Ok(PointCloud { layout, data })
@@ -101,6 +174,12 @@ mod tests {
         // 40 bytes are 2 nuScenes points but 2.5 KITTI points.
         let e = read_points(&p, PointLayout::Kitti).unwrap_err().to_string();
         assert!(e.contains("40 bytes") && e.contains("a.pcd.bin") && e.contains("16"), "{e}");
+        let mapped = map_points(&p, PointLayout::NuScenes).unwrap();
+        assert_eq!(mapped.values(), &pc.data[..]);
+        assert!(map_points(&p, PointLayout::Kitti).is_err());
+        let parsed = parse_points(&std::fs::read(&p).unwrap(), PointLayout::NuScenes, &p).unwrap();
+        assert_eq!(parsed, pc);
+        assert!(parse_points(&[0u8; 7], PointLayout::Kitti, Path::new("mem")).unwrap_err().to_string().contains("mem"));
         std::fs::write(&p, [0u8; 21]).unwrap();
         let e = read_points(&p, PointLayout::NuScenes).unwrap_err().to_string();
         assert!(e.contains("21 bytes is not a multiple of 20"), "{e}");
