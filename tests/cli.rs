@@ -8,7 +8,9 @@ fn help_on_every_subcommand() {
         maxv1(&sub).unwrap();
     }
     let e = maxv1(&["prepare", "--dataroot", "x"]).unwrap_err().to_string();
-    assert!(e.contains("--version") && e.contains("--out"), "{e}");
+    assert!(e.contains("--out"), "{e}");
+    let e = maxv1(&["prepare", "--dataroot", "x", "--out", "o"]).unwrap_err().to_string();
+    assert!(e.contains("--version is required for nuScenes"), "{e}");
     let e = maxv1(&["synth", "--out", "x", "--image-size", "big"]).unwrap_err().to_string();
     assert!(e.contains("WxH"), "{e}");
     let e = maxv1(&["prepare", "--dataroot", "x", "--version", "v", "--out", "o", "--split", "validation"])

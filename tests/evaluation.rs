@@ -160,3 +160,81 @@ fn project_lidar_writes_npy_png_and_overlay() {
     .to_string();
     assert!(e.contains("sample token 'ffffffffffffffffffffffffffffffff'") && e.contains("--sample"), "{e}");
 }
+
+#[test]
+fn zero_shot_vod_and_robotcar_through_the_cli() {
+    let d = tempfile::tempdir().unwrap();
+    // A VoD release with one straight sequence (1 m per frame) and a RobotCar traversal heading
+    // north at 10 m/s.
+    let vod = d.path().join("vod");
+    for n in 0..60u32 {
+        let dir = vod.join("lidar/training");
+        for sub in ["image_2", "velodyne", "pose"] {
+            std::fs::create_dir_all(dir.join(sub)).unwrap();
+        }
+        let id = format!("{n:05}");
+        // Camera -> odom for a camera looking along odom +x, n metres ahead.
+        let m = [0.0, 0.0, 1.0, n as f64, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 1.5, 0.0, 0.0, 0.0, 1.0];
+        let row = m.iter().map(|v| v.to_string()).collect::<Vec<_>>().join(", ");
+        std::fs::write(dir.join(format!("pose/{id}.json")), format!("{{\"odomToCamera\": [{row}]}}\n")).unwrap();
+        image::RgbImage::new(4, 3).save(dir.join(format!("image_2/{id}.jpg"))).unwrap();
+        std::fs::write(dir.join(format!("velodyne/{id}.bin")), [0u8; 16]).unwrap();
+    }
+    let vod_index = d.path().join("vod.jsonl");
+    maxv1(&["prepare", "--dataset", "vod", "--root", s(&vod), "--split", "training", "--out", s(&vod_index)]).unwrap();
+    let recs = maxv1_data::index::read_index(&vod_index).unwrap();
+    assert_eq!(recs.len(), 60);
+    assert!((recs[0].waypoints[9][0] - 50.0).abs() < 1e-9 && recs[0].dataset == "vod");
+    let e = maxv1(&["prepare", "--dataset", "vod", "--root", s(&vod), "--split", "val", "--out", s(&vod_index)])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("unknown VoD split 'val'"), "{e}");
+    let e =
+        maxv1(&["prepare", "--dataset", "vod", "--root", s(&vod), "--version", "v1.0-mini", "--out", s(&vod_index)])
+            .unwrap_err()
+            .to_string();
+    assert!(e.contains("nuScenes options"), "{e}");
+
+    // Predictions at 80 % of the true speed: lambda* = 1.25, and zero error once rescaled.
+    let preds: String = recs
+        .iter()
+        .map(|r| {
+            let w: Vec<[f64; 2]> = r.waypoints.iter().map(|p| [0.8 * p[0], 0.8 * p[1]]).collect();
+            serde_json::json!({"sample_token": r.sample_token, "waypoints": w}).to_string() + "\n"
+        })
+        .collect();
+    let pred = d.path().join("pred.jsonl");
+    std::fs::write(&pred, preds).unwrap();
+    let out = d.path().join("vod_report.json");
+    maxv1(&["metrics", "--pred", s(&pred), "--gt", s(&vod_index), "--rescale", "--out", s(&out)]).unwrap();
+    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    assert!((r["lambda_star"].as_f64().unwrap() - 1.25).abs() < 1e-9);
+    assert!(r["rescaled"]["l2_max"]["3s"].as_f64().unwrap() < 1e-9);
+    assert!(r["l2_max"]["3s"].as_f64().unwrap() > 1.0);
+
+    let rc = d.path().join("2014-12-10-18-10-50");
+    std::fs::create_dir_all(rc.join("gps")).unwrap();
+    std::fs::create_dir_all(rc.join("stereo/centre")).unwrap();
+    let mut ins = maxv1_data::robotcar::INS_COLUMNS.join(",") + "\n";
+    for i in 0..=500i64 {
+        let t = 1_418_235_000_000_000 + i * 20_000;
+        ins += &format!(
+            "{t},INS_SOLUTION_GOOD,51.7,-1.2,100,{},620000,-100,30U,10,0,0,0,0,0\n",
+            5_700_000.0 + 0.2 * i as f64
+        );
+    }
+    std::fs::write(rc.join("gps/ins.csv"), ins).unwrap();
+    let mut stamps = String::new();
+    for i in 0..80i64 {
+        let t = 1_418_235_000_000_000 + i * 62_500;
+        stamps += &format!("{t} 0\n");
+        image::GrayImage::new(4, 3).save(rc.join(format!("stereo/centre/{t}.png"))).unwrap();
+    }
+    std::fs::write(rc.join("stereo.timestamps"), stamps).unwrap();
+    let rc_index = d.path().join("robotcar.jsonl");
+    maxv1(&["prepare", "--dataset", "robotcar", "--root", s(&rc), "--out", s(&rc_index)]).unwrap();
+    let recs = maxv1_data::index::read_index(&rc_index).unwrap();
+    assert_eq!(recs.len(), 10); // 5 s of images, one kept per 0.5 s
+    assert!((recs[0].waypoints[1][0] - 10.0).abs() < 1e-6 && recs[0].waypoints[1][1].abs() < 1e-6);
+    assert_eq!(recs[0].scene, "2014-12-10-18-10-50");
+}

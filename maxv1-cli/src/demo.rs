@@ -79,8 +79,10 @@ pub fn run(a: DemoArgs) -> Result<()> {
         prepare(&PrepareArgs {
             dataset: Dataset::Nuscenes,
             dataroot: world.clone(),
-            version: "v1.0-synth".into(),
-            split,
+            version: Some("v1.0-synth".into()),
+            split: split.name().into(),
+            frame_rate: 10.0,
+            interval: 0.5,
             out: a.out.join(name),
             frame: FrameArg::Ego,
             instructions: None,

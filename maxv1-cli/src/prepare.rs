@@ -7,16 +7,22 @@ use clap::{Args, ValueEnum};
 use maxv1_data::index::{IndexOptions, IndexRecord, build_index, category_counts, write_index};
 use maxv1_data::instructions::Instructions;
 use maxv1_data::nuscenes::{LoadOptions, NuScenes};
+use maxv1_data::robotcar::{RobotCarOptions, robotcar_index};
 use maxv1_data::splits::Split;
+use maxv1_data::vod::{VodOptions, vod_index};
 use maxv1_data::waypoints::{CategoryThresholds, HeadingCategory, TrajectoryFrame};
 
 use crate::progress::bar;
 
 /// Datasets `prepare` reads.
-#[derive(Debug, Clone, Copy, ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Dataset {
     /// nuScenes v1.0 (and anything in its format, e.g. `maxv1 synth` output).
     Nuscenes,
+    /// View-of-Delft, KITTI-style release (`lidar/{training,testing}/...`).
+    Vod,
+    /// One Oxford RobotCar traversal folder (`gps/ins.csv`, `stereo.timestamps`, `stereo/centre/`).
+    Robotcar,
 }
 
 /// Frames the waypoints can be written in.
@@ -34,15 +40,23 @@ pub struct PrepareArgs {
     /// Dataset format.
     #[arg(long, value_enum, default_value = "nuscenes")]
     pub dataset: Dataset,
-    /// Dataroot (holds the version folder, samples/, maps/).
-    #[arg(long)]
+    /// Dataset root: the nuScenes dataroot (version folder, samples/, maps/), the VoD root (holds
+    /// lidar/) or a RobotCar traversal folder.
+    #[arg(long, alias = "root")]
     pub dataroot: PathBuf,
-    /// Version folder, e.g. v1.0-trainval, v1.0-mini, v1.0-test, v1.0-synth.
+    /// nuScenes version folder, e.g. v1.0-trainval, v1.0-mini, v1.0-test, v1.0-synth.
     #[arg(long)]
-    pub version: String,
-    /// Split: train, val, test, mini_train, mini_val, train_detect, train_track, all.
+    pub version: Option<String>,
+    /// nuScenes: train, val, test, mini_train, mini_val, train_detect, train_track, all.
+    /// VoD: training, testing, all.
     #[arg(long, default_value = "all")]
-    pub split: Split,
+    pub split: String,
+    /// VoD: frames per second (10).
+    #[arg(long, default_value_t = 10.0)]
+    pub frame_rate: f64,
+    /// RobotCar: keep images at least this many seconds apart (0 keeps all).
+    #[arg(long, default_value_t = 0.5)]
+    pub interval: f64,
     /// Output index (JSON Lines).
     #[arg(long)]
     pub out: PathBuf,
@@ -66,32 +80,61 @@ pub struct PrepareArgs {
     pub lateral: f64,
 }
 
+fn write(a: &PrepareArgs, records: &[IndexRecord]) -> Result<()> {
+    if let Some(parent) = a.out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+    }
+    Ok(write_index(&a.out, records)?)
+}
+
 /// Loads, indexes and writes; returns the records.
 pub fn prepare(a: &PrepareArgs) -> Result<Vec<IndexRecord>> {
-    let Dataset::Nuscenes = a.dataset;
     if a.category_step > 9 {
         anyhow::bail!("--category-step must be 0..=9, got {}", a.category_step);
     }
+    let thresholds = CategoryThresholds { step: a.category_step, wait_distance: a.wait_distance, lateral: a.lateral };
+    if a.dataset != Dataset::Nuscenes {
+        if a.version.is_some() || a.instructions.is_some() || !matches!(a.frame, FrameArg::Ego) {
+            anyhow::bail!("--version, --instructions and --frame are nuScenes options");
+        }
+        let records = match a.dataset {
+            Dataset::Vod => vod_index(
+                &a.dataroot,
+                &VodOptions {
+                    split: a.split.parse().map_err(anyhow::Error::msg)?,
+                    frame_rate: a.frame_rate,
+                    thresholds,
+                    check_files: !a.no_check_files,
+                    ..VodOptions::default()
+                },
+            )?,
+            _ => robotcar_index(
+                &a.dataroot,
+                &RobotCarOptions { interval_s: a.interval, thresholds, check_files: !a.no_check_files },
+            )?,
+        };
+        write(a, &records)?;
+        return Ok(records);
+    }
+    let version = a.version.as_deref().context("--version is required for nuScenes (e.g. v1.0-trainval)")?;
+    let split: Split = a.split.parse().map_err(anyhow::Error::msg)?;
     let instructions = a.instructions.as_ref().map(|p| Instructions::from_csv(p)).transpose()?;
     let opts = IndexOptions {
-        split: a.split,
+        split,
         frame: match a.frame {
             FrameArg::Ego => TrajectoryFrame::Ego,
             FrameArg::Lidar => TrajectoryFrame::Lidar,
         },
-        thresholds: CategoryThresholds { step: a.category_step, wait_distance: a.wait_distance, lateral: a.lateral },
+        thresholds,
         check_files: !a.no_check_files,
         instructions,
     };
-    let db = NuScenes::load(&a.dataroot, &a.version, LoadOptions { annotations: false })?;
-    let n_scenes = (0..db.scene.len()).filter(|&i| a.split.contains(&db.scene.rows()[i].name)).count();
+    let db = NuScenes::load(&a.dataroot, version, LoadOptions { annotations: false })?;
+    let n_scenes = (0..db.scene.len()).filter(|&i| split.contains(&db.scene.rows()[i].name)).count();
     let pb = bar(n_scenes, "scenes");
     let records = build_index(&db, &opts, &|n| pb.set_position(n as u64))?;
     pb.finish_and_clear();
-    if let Some(parent) = a.out.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
-    }
-    write_index(&a.out, &records)?;
+    write(a, &records)?;
     Ok(records)
 }
 
@@ -107,10 +150,11 @@ pub fn run(a: PrepareArgs) -> Result<()> {
     let records = prepare(&a)?;
     let scenes = records.iter().map(|r| &r.scene).collect::<std::collections::BTreeSet<_>>().len();
     println!(
-        "indexed {} samples of {} scenes ({} {}) in {:.2} s -> {}",
+        "indexed {} samples of {} scenes ({:?} {} {}) in {:.2} s -> {}",
         records.len(),
         scenes,
-        a.version,
+        a.dataset,
+        a.version.as_deref().unwrap_or(""),
         a.split,
         t.elapsed().as_secs_f64(),
         a.out.display()

@@ -10,6 +10,8 @@
 //! - [`index`]: the JSON Lines sample index written by `maxv1 prepare`.
 //! - [`splits`], [`instructions`] (doScenes), [`prompt`] (the paper's prompt), [`sampler`]
 //!   (balanced sampling by heading category), [`pointcloud`] (`.pcd.bin` / KITTI `.bin`).
+//! - [`vod`] (View-of-Delft) and [`robotcar`] (Oxford RobotCar): the zero-shot datasets, indexed
+//!   in the same format.
 //! - [`synth`]: a synthetic driving world written in the exact nuScenes format, the embedded
 //!   default that runs without the real dataset.
 //!
@@ -31,10 +33,12 @@ pub mod instructions;
 pub mod nuscenes;
 pub mod pointcloud;
 pub mod prompt;
+pub mod robotcar;
 pub mod sampler;
 pub mod splits;
 pub mod synth;
 pub mod token;
+pub mod vod;
 pub mod waypoints;
 
 pub use error::{DataError, Result};

@@ -208,6 +208,24 @@ pub fn table_row(name: &str, l2_avg: &Horizons, l2_max: &Horizons) -> String {
 }
 
 impl Report {
+    /// The zero-shot table of the paper's Tables 5 and 6: L2_max (UniAD convention) of the raw
+    /// predictions (lambda = 1) next to the rescaled ones (lambda*).
+    pub fn zero_shot_markdown(&self, name: &str) -> String {
+        let m = &self.l2_max;
+        let mut s = String::from(
+            "| Model | lambda | L2_max 1s | 2s | 3s | Avg. | lambda* | L2_max 1s | 2s | 3s | Avg. |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
+        );
+        s.push_str(&format!("| {name} | 1.00 | {:.2} | {:.2} | {:.2} | {:.2} |", m.at_1s, m.at_2s, m.at_3s, m.avg));
+        match (self.lambda_star, &self.rescaled) {
+            (Some(l), Some(r)) => {
+                let r = &r.l2_max;
+                s.push_str(&format!(" {l:.2} | {:.2} | {:.2} | {:.2} | {:.2} |", r.at_1s, r.at_2s, r.at_3s, r.avg));
+            }
+            _ => s.push_str(" - | - | - | - | - |"),
+        }
+        s
+    }
+
     /// The Markdown table of this report: the model row, the rescaled row when asked, the
     /// collision rate when computed, and a line naming the protocol and counts.
     pub fn markdown(&self, name: &str, with_rescaled: bool) -> String {

@@ -1,0 +1,256 @@
+//! View-of-Delft (VoD) in its KITTI-style release (datasets.md; vod-devkit
+//! `vod/frame/transformations.py`).
+//!
+//! Layout: `lidar/{training,testing}/{image_2/<frame>.jpg, velodyne/<frame>.bin, calib/<frame>.txt,
+//! pose/<frame>.json}` with 5-digit frame numbers. `pose/<frame>.json` holds three JSON objects,
+//! one per line (`odomToCamera`, `mapToCamera`, `UTMToCamera`, each 16 row-major values); the
+//! devkit uses them as camera -> odom transforms, so the camera at frame k seen from frame t0 is
+//! `T_odom_cam(t0)^-1 * T_odom_cam(tk)`.
+//!
+//! Frames are 10 Hz (the lidar leads; there are no per-frame timestamps in this release), so the
+//! waypoint 0.5 s ahead is 5 frames ahead. A sequence is a run of consecutive frame numbers whose
+//! odometry moves by less than [`VodOptions::max_step`] per frame: a gap in the numbering or a jump
+//! of the odometry (which restarts at every recorded sequence) ends it. Waypoints are the
+//! camera's future positions in the current camera frame, turned from camera axes (x right, y
+//! down, z forward) into x forward, y left.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use nalgebra::{Matrix3x4, Matrix4};
+
+use crate::error::{DataError, Result};
+use crate::index::IndexRecord;
+use crate::waypoints::{CategoryThresholds, NUM_WAYPOINTS, Trajectory, TrajectoryFrame, categorize};
+
+/// Which part of the release.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum VodSplit {
+    /// `lidar/training`.
+    Training,
+    /// `lidar/testing`.
+    Testing,
+    /// Both (Max-V1 evaluates zero-shot on the whole dataset).
+    All,
+}
+
+impl std::str::FromStr for VodSplit {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "training" => Ok(VodSplit::Training),
+            "testing" => Ok(VodSplit::Testing),
+            "all" => Ok(VodSplit::All),
+            _ => Err(format!("unknown VoD split '{s}' (expected training, testing or all)")),
+        }
+    }
+}
+
+/// Options of the VoD index.
+#[derive(Debug, Clone)]
+pub struct VodOptions {
+    /// Part of the release.
+    pub split: VodSplit,
+    /// Frames per second (10 in VoD): frames per waypoint = rate x 0.5 s.
+    pub frame_rate: f64,
+    /// Largest plausible camera motion between consecutive frames (m); more ends a sequence.
+    pub max_step: f64,
+    /// Category thresholds.
+    pub thresholds: CategoryThresholds,
+    /// Check that every image and point cloud exists (and the cloud's length).
+    pub check_files: bool,
+}
+
+impl Default for VodOptions {
+    fn default() -> Self {
+        VodOptions {
+            split: VodSplit::All,
+            frame_rate: 10.0,
+            max_step: 5.0,
+            thresholds: CategoryThresholds::default(),
+            check_files: true,
+        }
+    }
+}
+
+/// KITTI calibration of one frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KittiCalib {
+    /// `P2`: the 3x4 projection of the colour camera.
+    pub p2: Matrix3x4<f64>,
+    /// `Tr_velo_to_cam` as a 4x4 `cam_from_lidar`.
+    pub cam_from_lidar: Matrix4<f64>,
+}
+
+fn bad(path: &Path, reason: impl Into<String>) -> DataError {
+    DataError::BadFile { path: path.to_path_buf(), reason: reason.into() }
+}
+
+fn read_text(path: &Path) -> Result<String> {
+    std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))
+}
+
+/// Reads a KITTI `calib/<frame>.txt` (keys `P2:` and `Tr_velo_to_cam:`, 12 values each).
+pub fn read_kitti_calib(path: &Path) -> Result<KittiCalib> {
+    let text = read_text(path)?;
+    let mut rows: BTreeMap<&str, Vec<f64>> = BTreeMap::new();
+    for (i, line) in text.lines().enumerate() {
+        let Some((key, values)) = line.split_once(':') else { continue };
+        let v: std::result::Result<Vec<f64>, _> = values.split_whitespace().map(str::parse).collect();
+        let v = v.map_err(|_| bad(path, format!("line {}: '{key}' has a non-numeric value", i + 1)))?;
+        rows.insert(key.trim(), v);
+    }
+    let get = |key: &str| -> Result<Matrix3x4<f64>> {
+        let v = rows.get(key).ok_or_else(|| bad(path, format!("no '{key}:' line")))?;
+        if v.len() != 12 {
+            return Err(bad(path, format!("'{key}' has {} values, expected 12", v.len())));
+        }
+        Ok(Matrix3x4::from_row_slice(v))
+    };
+    let tr = get("Tr_velo_to_cam")?;
+    let mut cam_from_lidar = Matrix4::identity();
+    cam_from_lidar.fixed_view_mut::<3, 4>(0, 0).copy_from(&tr);
+    Ok(KittiCalib { p2: get("P2")?, cam_from_lidar })
+}
+
+/// Reads `pose/<frame>.json` and returns `odomToCamera` (camera -> odom, as the devkit uses it).
+pub fn read_vod_pose(path: &Path) -> Result<Matrix4<f64>> {
+    let text = read_text(path)?;
+    for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+        let v: serde_json::Value = serde_json::from_str(line).map_err(|e| DataError::MalformedJson {
+            path: path.to_path_buf(),
+            line: i + 1,
+            column: e.column(),
+            message: e.to_string(),
+        })?;
+        if let Some(m) = v.get("odomToCamera") {
+            let vals: Vec<f64> = serde_json::from_value(m.clone())
+                .map_err(|e| bad(path, format!("line {}: odomToCamera: {e}", i + 1)))?;
+            if vals.len() != 16 || vals.iter().any(|x| !x.is_finite()) {
+                return Err(bad(
+                    path,
+                    format!("line {}: odomToCamera must be 16 finite numbers, got {}", i + 1, vals.len()),
+                ));
+            }
+            return Ok(Matrix4::from_row_slice(&vals));
+        }
+    }
+    Err(bad(path, "no odomToCamera object"))
+}
+
+struct Frame {
+    number: u32,
+    dir: PathBuf,
+    rel_dir: String,
+    id: String,
+    odom_from_cam: Matrix4<f64>,
+}
+
+fn split_dirs(split: VodSplit) -> &'static [&'static str] {
+    match split {
+        VodSplit::Training => &["training"],
+        VodSplit::Testing => &["testing"],
+        VodSplit::All => &["training", "testing"],
+    }
+}
+
+/// The frames of the chosen split, sorted by number (a frame is a file in `pose/`).
+fn frames(root: &Path, split: VodSplit) -> Result<Vec<Frame>> {
+    let mut out = Vec::new();
+    for part in split_dirs(split) {
+        let dir = root.join("lidar").join(part);
+        let pose_dir = dir.join("pose");
+        if !pose_dir.is_dir() {
+            // With `all`, a release may hold only one of the two parts.
+            if split == VodSplit::All {
+                continue;
+            }
+            return Err(DataError::MissingFile { path: pose_dir, table: "vod", token: part.to_string() });
+        }
+        let entries = std::fs::read_dir(&pose_dir).map_err(|e| DataError::io(&pose_dir, e))?;
+        for e in entries {
+            let e = e.map_err(|e| DataError::io(&pose_dir, e))?;
+            let name = e.file_name().to_string_lossy().into_owned();
+            let Some(id) = name.strip_suffix(".json") else { continue };
+            let number: u32 = id.parse().map_err(|_| bad(&e.path(), "pose file name is not a frame number"))?;
+            out.push(Frame {
+                number,
+                dir: dir.clone(),
+                rel_dir: format!("lidar/{part}"),
+                id: id.to_string(),
+                odom_from_cam: read_vod_pose(&e.path())?,
+            });
+        }
+    }
+    if out.is_empty() {
+        return Err(DataError::MissingFile { path: root.join("lidar"), table: "vod", token: "pose/*.json".into() });
+    }
+    out.sort_by_key(|f| f.number);
+    if let Some(w) = out.windows(2).find(|w| w[0].number == w[1].number) {
+        return Err(bad(&w[1].dir, format!("frame {} appears in both training and testing", w[1].id)));
+    }
+    Ok(out)
+}
+
+/// The VoD index: one record per frame with a pose, sequences split at gaps.
+pub fn vod_index(root: &Path, opts: &VodOptions) -> Result<Vec<IndexRecord>> {
+    if opts.frame_rate.is_nan() || opts.frame_rate <= 0.0 || (opts.frame_rate * 0.5).fract().abs() > 1e-9 {
+        return Err(DataError::InvalidOption(format!(
+            "--frame-rate {} must be a positive multiple of 2 (waypoints are 0.5 s apart)",
+            opts.frame_rate
+        )));
+    }
+    let step = (opts.frame_rate * 0.5).round() as usize;
+    let frames = frames(root, opts.split)?;
+    // Sequence boundaries.
+    let mut seq_start = vec![0usize; frames.len()];
+    for i in 1..frames.len() {
+        let (a, b) = (&frames[i - 1], &frames[i]);
+        let moved = (a.odom_from_cam.fixed_view::<3, 1>(0, 3) - b.odom_from_cam.fixed_view::<3, 1>(0, 3)).norm();
+        seq_start[i] = if b.number == a.number + 1 && moved <= opts.max_step { seq_start[i - 1] } else { i };
+    }
+    let mut out = Vec::with_capacity(frames.len());
+    for (i, f) in frames.iter().enumerate() {
+        let image = format!("{}/image_2/{}.jpg", f.rel_dir, f.id);
+        let lidar = format!("{}/velodyne/{}.bin", f.rel_dir, f.id);
+        if opts.check_files {
+            for rel in [&image, &lidar] {
+                let p = root.join(rel);
+                if !p.is_file() {
+                    return Err(DataError::MissingFile { path: p, table: "vod", token: f.id.clone() });
+                }
+            }
+            crate::pointcloud::check_len(&root.join(&lidar), crate::pointcloud::PointLayout::Kitti)?;
+        }
+        let inv = f
+            .odom_from_cam
+            .try_inverse()
+            .ok_or_else(|| bad(&f.dir.join("pose"), format!("frame {}: odomToCamera is singular", f.id)))?;
+        let mut t = Trajectory { points: [[0.0; 2]; NUM_WAYPOINTS], valid: [false; NUM_WAYPOINTS] };
+        for k in 0..NUM_WAYPOINTS {
+            let j = i + step * (k + 1);
+            if j >= frames.len() || seq_start[j] != seq_start[i] {
+                break;
+            }
+            let rel = inv * frames[j].odom_from_cam;
+            let (x_right, z_fwd) = (rel[(0, 3)], rel[(2, 3)]);
+            t.points[k] = [z_fwd, -x_right];
+            t.valid[k] = true;
+        }
+        out.push(IndexRecord {
+            dataset: "vod".into(),
+            sample_token: f.id.clone(),
+            scene: format!("vod-{:05}", frames[seq_start[i]].number),
+            timestamp: (f.number as f64 / opts.frame_rate * 1e6).round() as i64,
+            image,
+            lidar,
+            waypoints: t.points,
+            valid: t.valid,
+            category: categorize(&t, &opts.thresholds),
+            description: String::new(),
+            instruction: String::new(),
+            frame: TrajectoryFrame::Ego,
+        });
+    }
+    Ok(out)
+}
