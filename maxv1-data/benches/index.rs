@@ -5,11 +5,10 @@
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use maxv1_data::index::{IndexOptions, build_index};
-use maxv1_data::nuscenes::{LoadOptions, NuScenes};
+use maxv1_data::nuscenes::{LoadOptions, NuScenes, calibration};
 use maxv1_data::synth::sensors::{Camera, lidar_sweep, render};
 use maxv1_data::synth::world::SceneWorld;
 use maxv1_data::synth::{SynthConfig, generate};
-use nalgebra::Matrix3;
 
 fn index(c: &mut Criterion) {
     // A tenth of v1.0-trainval: 85 scenes x 40 samples, all 12 channels with sweeps
@@ -33,13 +32,8 @@ fn sensors(c: &mut Criterion) {
     let world = SceneWorld::generate(0, 3, 21.0);
     let ego = world.ego_pose(5.0);
     let (w, h) = (256u32, 144u32);
-    let (sx, sy) = (w as f64 / 1600.0, h as f64 / 900.0);
-    let k = Matrix3::new(1266.4 * sx, 0.0, 816.3 * sx, 0.0, 1266.4 * sy, 491.5 * sy, 0.0, 0.0, 1.0);
-    let cam_from = maxv1_data::geometry::pose_from_wxyz(
-        [1.70079118954, 0.0159456324149, 1.51095763913],
-        [0.4998015430569128, -0.5030316162024876, 0.4997798114386805, -0.49737083824542755],
-    )
-    .unwrap();
+    let k = calibration::cam_front_intrinsic(w, h);
+    let cam_from = calibration::ego_from_cam_front();
     let cam = Camera { width: w, height: h, k, global_from_cam: ego * cam_from };
     let mut g = c.benchmark_group("synth");
     g.bench_function("render_cam_front_256x144", |b| b.iter(|| render(&world, 5.0, &cam)));

@@ -45,11 +45,7 @@ mod tests {
     #[test]
     fn nuscenes_lidar_calibration_points_x_right() {
         // LIDAR_TOP of n015: about -90 deg yaw, so the lidar's +y axis points along ego +x.
-        let ego_from_lidar = pose_from_wxyz(
-            [0.985793, 0.0, 1.84019],
-            [0.706749235646644, -0.015300993788500868, 0.01739745181256607, -0.7070846669051719],
-        )
-        .unwrap();
+        let ego_from_lidar = crate::nuscenes::calibration::ego_from_lidar_top();
         let fwd = ego_from_lidar.rotation * Vector3::y();
         assert!(fwd.x > 0.99, "{fwd:?}");
         let right = ego_from_lidar.rotation * Vector3::x();

@@ -89,7 +89,11 @@ fn round_trip_synth_to_index() {
         if e.valid[0] {
             let (ex, ey) = (e.waypoints[0][0], e.waypoints[0][1]);
             let (lx, ly) = (l.waypoints[0][0], l.waypoints[0][1]);
-            assert!((ly - (ex - 0.985793)).abs() < 0.1 && (lx + ey).abs() < 0.1, "{e:?} {l:?}");
+            assert!(
+                (ly - (ex - maxv1_data::nuscenes::calibration::LIDAR_TOP_TRANSLATION[0])).abs() < 0.1
+                    && (lx + ey).abs() < 0.1,
+                "{e:?} {l:?}"
+            );
         }
     }
 }

@@ -185,28 +185,14 @@ pub fn render_sample(v: &SampleView) -> RgbImage {
 
 #[cfg(test)]
 mod tests {
-    use maxv1_data::geometry::pose_from_wxyz;
+    use maxv1_data::nuscenes::calibration;
 
     use super::*;
 
     fn nuscenes_camera() -> CameraModel {
         // Real n015 CAM_FRONT calibration, ego poses equal at both times.
-        let ego_from_cam = pose_from_wxyz(
-            [1.70079118954, 0.0159456324149, 1.51095763913],
-            [0.4998015430569128, -0.5030316162024876, 0.4997798114386805, -0.49737083824542755],
-        )
-        .unwrap();
-        let k = Matrix3::new(
-            1266.417203046554,
-            0.0,
-            816.2670197447984,
-            0.0,
-            1266.417203046554,
-            491.50706579294757,
-            0.0,
-            0.0,
-            1.0,
-        );
+        let ego_from_cam = calibration::ego_from_cam_front();
+        let k = calibration::cam_front_intrinsic(1600, 900);
         CameraModel { k, cam_from_ego: ego_from_cam.inverse() }
     }
 

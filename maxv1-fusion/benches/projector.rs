@@ -6,13 +6,12 @@
 use std::time::Instant;
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use maxv1_data::geometry::pose_from_wxyz;
+use maxv1_data::nuscenes::calibration;
 use maxv1_data::pointcloud::{PointCloud, PointLayout, map_points, read_points, write_points};
 use maxv1_data::synth::sensors::lidar_sweep;
 use maxv1_data::synth::world::SceneWorld;
 use maxv1_fusion::camera::{LidarToCamera, NuScenesChain};
 use maxv1_fusion::depth::{DepthMap, DepthOptions, DepthProjector, depth_map};
-use nalgebra::Matrix3;
 
 const REAL_SWEEP_POINTS: usize = 34_688;
 
@@ -23,16 +22,7 @@ struct Setup {
 }
 
 fn setup() -> Setup {
-    let ego_from_lidar = pose_from_wxyz(
-        [0.985793, 0.0, 1.84019],
-        [0.706749235646644, -0.015300993788500868, 0.01739745181256607, -0.7070846669051719],
-    )
-    .unwrap();
-    let ego_from_cam = pose_from_wxyz(
-        [1.70079118954, 0.0159456324149, 1.51095763913],
-        [0.4998015430569128, -0.5030316162024876, 0.4997798114386805, -0.49737083824542755],
-    )
-    .unwrap();
+    let (ego_from_lidar, ego_from_cam) = (calibration::ego_from_lidar_top(), calibration::ego_from_cam_front());
     let world = SceneWorld::generate(0, 0, 21.0);
     let (t_lidar, t_cam) = (5.0, 5.0 - 0.035);
     let global_from_ego_at_lidar = world.ego_pose(t_lidar);
@@ -48,18 +38,7 @@ fn setup() -> Setup {
         global_from_ego_at_cam: world.ego_pose(t_cam),
         ego_from_cam,
     };
-    let k = Matrix3::new(
-        1266.417203046554,
-        0.0,
-        816.2670197447984,
-        0.0,
-        1266.417203046554,
-        491.50706579294757,
-        0.0,
-        0.0,
-        1.0,
-    );
-    let cam = LidarToCamera::nuscenes(&chain, k, 1600, 900).unwrap();
+    let cam = LidarToCamera::nuscenes(&chain, calibration::cam_front_intrinsic(1600, 900), 1600, 900).unwrap();
     Setup { cloud: PointCloud { layout: PointLayout::NuScenes, data: pts }, cam, file }
 }
 

@@ -143,7 +143,20 @@ pub fn project_points(cloud: &impl Points, cam: &LidarToCamera, min_depth: f64) 
 pub fn depth_map_into(cloud: &impl Points, cam: &LidarToCamera, opts: &DepthOptions, map: &mut DepthMap) {
     assert!(map.width == cam.width && map.height == cam.height, "depth map size must match the camera");
     map.data.fill(0.0);
-    let data = &mut map.data;
+    scatter(cloud, cam, opts, &mut map.data, |_| {});
+}
+
+/// Algorithm 1's inner loop: the clamped depth of every point in view, minimum per pixel, into
+/// `data` (all-zero where nothing was written before); `first_hit(pixel)` is called once for each
+/// pixel that goes from empty to filled.
+#[inline(always)]
+fn scatter(
+    cloud: &impl Points,
+    cam: &LidarToCamera,
+    opts: &DepthOptions,
+    data: &mut [f32],
+    mut first_hit: impl FnMut(usize),
+) {
     let (d_max, kind) = (opts.d_max, opts.kind);
     for_each_in_view(cloud, cam, opts.min_depth, |p, pixel| {
         let d = match kind {
@@ -152,7 +165,10 @@ pub fn depth_map_into(cloud: &impl Points, cam: &LidarToCamera, opts: &DepthOpti
         };
         let d = (d as f32).clamp(MIN_STORED, d_max);
         let cur = &mut data[pixel];
-        if *cur == 0.0 || d < *cur {
+        if *cur == 0.0 {
+            first_hit(pixel);
+            *cur = d;
+        } else if d < *cur {
             *cur = d;
         }
     });
@@ -186,22 +202,8 @@ impl DepthProjector {
             }
         }
         self.touched.clear();
-        let (data, touched) = (&mut map.data, &mut self.touched);
-        let (d_max, kind) = (opts.d_max, opts.kind);
-        for_each_in_view(cloud, cam, opts.min_depth, |p, pixel| {
-            let d = match kind {
-                DepthKind::LidarRange => p.range,
-                DepthKind::CameraZ => p.z,
-            };
-            let d = (d as f32).clamp(MIN_STORED, d_max);
-            let cur = &mut data[pixel];
-            if *cur == 0.0 {
-                touched.push(pixel as u32);
-                *cur = d;
-            } else if d < *cur {
-                *cur = d;
-            }
-        });
+        let touched = &mut self.touched;
+        scatter(cloud, cam, opts, &mut map.data, |pixel| touched.push(pixel as u32));
         map
     }
 }

@@ -1,6 +1,7 @@
 //! The nuScenes v1.0 reader: typed tables ([`tables`]), loading with token indexes ([`db`]),
 //! and scene/sample walking ([`walk`]).
 
+pub mod calibration;
 mod db;
 #[allow(missing_docs)] // Field names are the files' own; see the devkit's schema document.
 pub mod tables;

@@ -11,21 +11,12 @@ use super::sensors::{Camera, lidar_sweep, render};
 use super::world::{Material, SceneWorld};
 use crate::error::{DataError, Result};
 use crate::geometry::{Pose, pose_from_wxyz, wxyz};
+use crate::nuscenes::calibration::*;
 use crate::nuscenes::tables::*;
 use crate::pointcloud::write_points;
 use crate::splits::Split;
 use crate::token::Token;
 
-/// Real n015 CAM_FRONT calibration (nuscenes.md).
-const CAM_T: [f64; 3] = [1.70079118954, 0.0159456324149, 1.51095763913];
-const CAM_Q: [f64; 4] = [0.4998015430569128, -0.5030316162024876, 0.4997798114386805, -0.49737083824542755];
-const CAM_K: [f64; 4] = [1266.417203046554, 1266.417203046554, 816.2670197447984, 491.50706579294757];
-/// Real n015 LIDAR_TOP calibration.
-const LIDAR_T: [f64; 3] = [0.985793, 0.0, 1.84019];
-const LIDAR_Q: [f64; 4] = [0.706749235646644, -0.015300993788500868, 0.01739745181256607, -0.7070846669051719];
-/// Sensor tokens, identical in every real log.
-const CAM_FRONT_SENSOR: &str = "725903f5b62f56118f4094b46a4470d8";
-const LIDAR_TOP_SENSOR: &str = "dc8b396651c05aedbb9cdaae573bb567";
 /// CAM_FRONT keyframes are ~35 ms before the LIDAR_TOP keyframe.
 const CAM_OFFSET_US: i64 = 35_000;
 /// First timestamp of scene 0; scenes are an hour apart.
@@ -183,8 +174,8 @@ fn rig(full: bool) -> Vec<Channel> {
         sensor,
     };
     let mut v = vec![
-        ch("CAM_FRONT", "camera", 6, -CAM_OFFSET_US, "jpg", Token::new(CAM_FRONT_SENSOR)),
-        ch("LIDAR_TOP", "lidar", 10, 0, "pcd.bin", Token::new(LIDAR_TOP_SENSOR)),
+        ch("CAM_FRONT", "camera", 6, -CAM_OFFSET_US, "jpg", Token::new(CAM_FRONT_SENSOR_TOKEN)),
+        ch("LIDAR_TOP", "lidar", 10, 0, "pcd.bin", Token::new(LIDAR_TOP_SENSOR_TOKEN)),
     ];
     if full {
         for (i, c) in
@@ -206,18 +197,17 @@ fn rig(full: bool) -> Vec<Channel> {
 /// front camera turned about the vertical, radars level and facing their side.
 fn calibration(c: &Channel, i: usize, width: u32, height: u32) -> ([f64; 3], [f64; 4], Vec<Vec<f64>>) {
     let k = |w: u32, h: u32| {
-        let (sx, sy) = (w as f64 / 1600.0, h as f64 / 900.0);
-        vec![vec![CAM_K[0] * sx, 0.0, CAM_K[2] * sx], vec![0.0, CAM_K[1] * sy, CAM_K[3] * sy], vec![0.0, 0.0, 1.0]]
+        let m = cam_front_intrinsic(w, h);
+        (0..3).map(|r| (0..3).map(|c| m[(r, c)]).collect()).collect::<Vec<Vec<f64>>>()
     };
     let yaw_of = [0.0f64, 55.0, -55.0, 180.0, 110.0, -110.0];
     match (c.modality, c.name) {
-        (_, "CAM_FRONT") => (CAM_T, CAM_Q, k(width, height)),
-        (_, "LIDAR_TOP") => (LIDAR_T, LIDAR_Q, vec![]),
+        (_, "CAM_FRONT") => (CAM_FRONT_TRANSLATION, CAM_FRONT_ROTATION, k(width, height)),
+        (_, "LIDAR_TOP") => (LIDAR_TOP_TRANSLATION, LIDAR_TOP_ROTATION, vec![]),
         ("camera", _) => {
             let yaw = yaw_of[i.saturating_sub(1).min(5)].to_radians();
-            let front = pose_from_wxyz(CAM_T, CAM_Q).expect("constant calibration is valid");
             let turn = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw);
-            (CAM_T, wxyz(&(turn * front.rotation)), k(1600, 900))
+            (CAM_FRONT_TRANSLATION, wxyz(&(turn * ego_from_cam_front().rotation)), k(1600, 900))
         }
         _ => {
             let yaw = (i as f64 * 72.0).to_radians();
