@@ -1,7 +1,24 @@
 //! # maxv1-model
 //!
-//! Reserved for the Qwen2.5-VL backbone in Burn, the waypoint head and KV-cached generation.
-//! This crate has no code yet: it is part of the workspace layout so the crate graph is fixed
-//! from the start (see `docs/architecture.md`), and it exports nothing that could be mistaken
-//! for a working implementation.
+//! The Qwen2.5-VL backbone of Max-V1. This crate holds so far the model-independent parts that
+//! turn an image and a prompt into model inputs, each matching transformers exactly:
+//!
+//! - [`preprocess`]: the image processor (smart_resize, Pillow-exact BICUBIC resize, CLIP
+//!   normalisation, patchify into `pixel_values [N, 1176]` and `image_grid_thw`);
+//! - [`positions`]: the vision tower's window index and segment boundaries, its 2-D rotary
+//!   position ids, and the language model's 3-D M-RoPE position ids with the rope delta
+//!   (`get_rope_index`).
+//!
+//! The Burn modules (vision tower, decoder, KV cache) and checkpoint loading are not here yet.
+//!
+//! ```
+//! use maxv1_model::preprocess::smart_resize;
+//! assert_eq!(smart_resize(480, 640, 28, 3136, 12_845_056).unwrap(), (476, 644));
+//! ```
 #![deny(missing_docs)]
+
+pub mod error;
+pub mod positions;
+pub mod preprocess;
+
+pub use error::{ModelError, Result};

@@ -1,0 +1,32 @@
+//! The error type of `maxv1-model`.
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong while preparing model inputs.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    /// An image the processor cannot take.
+    #[error("image of {height}x{width}: {reason}")]
+    BadImage {
+        /// Height (px).
+        height: u32,
+        /// Width (px).
+        width: u32,
+        /// What is wrong.
+        reason: String,
+    },
+    /// A configuration file that cannot be read.
+    #[error("{path}: {reason}")]
+    BadConfig {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+    /// Token ids and image grids that do not fit together.
+    #[error("prompt and images do not match: {0}")]
+    Mismatch(String),
+}
+
+/// Result alias of this crate.
+pub type Result<T, E = ModelError> = std::result::Result<T, E>;
