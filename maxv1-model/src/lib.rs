@@ -5,6 +5,8 @@
 //!
 //! - [`preprocess`]: the image processor (smart_resize, Pillow-exact BICUBIC resize, CLIP
 //!   normalisation, patchify into `pixel_values [N, 1176]` and `image_grid_thw`);
+//! - [`chat`]: the checkpoint's tokenizer and chat template, image-pad expansion and the
+//!   waypoint placeholder token;
 //! - [`positions`]: the vision tower's window index and segment boundaries, its 2-D rotary
 //!   position ids, and the language model's 3-D M-RoPE position ids with the rope delta
 //!   (`get_rope_index`).
@@ -17,6 +19,7 @@
 //! ```
 #![deny(missing_docs)]
 
+pub mod chat;
 pub mod error;
 pub mod positions;
 pub mod preprocess;

@@ -1,0 +1,172 @@
+//! Tokenizer and prompt (spec section 4): the checkpoint's `tokenizer.json` through the
+//! `tokenizers` crate, its chat template rendered with minijinja (`chat_template.jinja`, else
+//! `tokenizer_config.json`'s `chat_template`, else the Qwen2.5-VL template), `<|image_pad|>`
+//! expansion, and the waypoint placeholder token.
+
+use std::path::Path;
+
+use serde::Serialize;
+use tokenizers::{AddedToken, Tokenizer};
+
+use crate::error::{ModelError, Result};
+
+/// The Qwen2.5-VL chat template (the hub's), used when the checkpoint ships none.
+pub const QWEN2_5_VL_TEMPLATE: &str = concat!(
+    "{% set image_count = namespace(value=0) %}{% set video_count = namespace(value=0) %}{% for message in messages %}",
+    "{% if loop.first and message['role'] != 'system' %}<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n{% endif %}",
+    "<|im_start|>{{ message['role'] }}\n{% if message['content'] is string %}{{ message['content'] }}<|im_end|>\n",
+    "{% else %}{% for content in message['content'] %}{% if content['type'] == 'image' or 'image' in content or 'image_url' in content %}",
+    "{% set image_count.value = image_count.value + 1 %}{% if add_vision_id %}Picture {{ image_count.value }}: {% endif %}",
+    "<|vision_start|><|image_pad|><|vision_end|>{% elif content['type'] == 'video' or 'video' in content %}",
+    "{% set video_count.value = video_count.value + 1 %}{% if add_vision_id %}Video {{ video_count.value }}: {% endif %}",
+    "<|vision_start|><|video_pad|><|vision_end|>{% elif 'text' in content %}{{ content['text'] }}{% endif %}{% endfor %}<|im_end|>\n",
+    "{% endif %}{% endfor %}{% if add_generation_prompt %}<|im_start|>assistant\n{% endif %}"
+);
+
+/// The image placeholder the processor expands.
+pub const IMAGE_PAD: &str = "<|image_pad|>";
+/// Max-V1's waypoint placeholder.
+pub const WAYPOINT_TOKEN: &str = "<|waypoint|>";
+
+/// One part of a message.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "type", rename_all = "lowercase")]
+pub enum Part {
+    /// An image (its pixels travel separately).
+    Image,
+    /// Text.
+    Text {
+        /// The text.
+        text: String,
+    },
+}
+
+/// Message content: a plain string or a list of parts, as in transformers.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(untagged)]
+pub enum Content {
+    /// Plain text.
+    Text(String),
+    /// Images and text in order.
+    Parts(Vec<Part>),
+}
+
+/// One chat message.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Message {
+    /// `system`, `user` or `assistant`.
+    pub role: String,
+    /// Its content.
+    pub content: Content,
+}
+
+impl Message {
+    /// The Max-V1 user turn: the image first, then the prompt text.
+    pub fn user_with_image(text: impl Into<String>) -> Message {
+        Message { role: "user".into(), content: Content::Parts(vec![Part::Image, Part::Text { text: text.into() }]) }
+    }
+}
+
+/// A checkpoint's tokenizer and chat template.
+pub struct ChatTokenizer {
+    /// The tokenizer.
+    pub tokenizer: Tokenizer,
+    /// The chat template source.
+    pub template: String,
+}
+
+impl std::fmt::Debug for ChatTokenizer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ChatTokenizer").field("vocab_with_added", &self.tokenizer.get_vocab_size(true)).finish()
+    }
+}
+
+fn bad(path: &Path, reason: impl Into<String>) -> ModelError {
+    ModelError::BadConfig { path: path.to_path_buf(), reason: reason.into() }
+}
+
+impl ChatTokenizer {
+    /// Loads `dir/tokenizer.json` and the chat template of `dir`.
+    pub fn from_dir(dir: &Path) -> Result<ChatTokenizer> {
+        let tok_path = dir.join("tokenizer.json");
+        let tokenizer = Tokenizer::from_file(&tok_path).map_err(|e| bad(&tok_path, e.to_string()))?;
+        let jinja = dir.join("chat_template.jinja");
+        let cfg = dir.join("tokenizer_config.json");
+        let template = if jinja.is_file() {
+            std::fs::read_to_string(&jinja).map_err(|e| bad(&jinja, e.to_string()))?
+        } else if let Some(t) = cfg
+            .is_file()
+            .then(|| std::fs::read_to_string(&cfg).map_err(|e| bad(&cfg, e.to_string())))
+            .transpose()?
+            .map(|text| serde_json::from_str::<serde_json::Value>(&text).map_err(|e| bad(&cfg, e.to_string())))
+            .transpose()?
+            .and_then(|v| v.get("chat_template").and_then(|t| t.as_str()).map(String::from))
+        {
+            t
+        } else {
+            QWEN2_5_VL_TEMPLATE.to_string()
+        };
+        Ok(ChatTokenizer { tokenizer, template })
+    }
+
+    /// The conversation rendered by the chat template (as `apply_chat_template(...,
+    /// tokenize=False)`), with the assistant prompt appended when `add_generation_prompt`.
+    pub fn render(&self, messages: &[Message], add_generation_prompt: bool) -> Result<String> {
+        let mut env = minijinja::Environment::new();
+        // Templates are written for Python's jinja2: keep trailing newlines, no auto-escaping.
+        env.set_keep_trailing_newline(true);
+        env.add_template("chat", &self.template).map_err(|e| ModelError::Mismatch(format!("chat template: {e}")))?;
+        let ctx = minijinja::context! {
+            messages => minijinja::Value::from_serialize(messages),
+            add_generation_prompt => add_generation_prompt,
+            add_vision_id => false,
+        };
+        env.get_template("chat")
+            .and_then(|t| t.render(ctx))
+            .map_err(|e| ModelError::Mismatch(format!("chat template: {e}")))
+    }
+
+    /// Replaces the i-th `<|image_pad|>` with `merged_tokens[i]` copies (the processor's expansion).
+    pub fn expand_image_pads(text: &str, merged_tokens: &[usize]) -> Result<String> {
+        let parts: Vec<&str> = text.split(IMAGE_PAD).collect();
+        if parts.len() - 1 != merged_tokens.len() {
+            return Err(ModelError::Mismatch(format!(
+                "the prompt has {} image placeholders but {} images were given",
+                parts.len() - 1,
+                merged_tokens.len()
+            )));
+        }
+        let mut out = String::with_capacity(text.len() + merged_tokens.iter().sum::<usize>() * IMAGE_PAD.len());
+        for (i, p) in parts.iter().enumerate() {
+            out.push_str(p);
+            if let Some(&n) = merged_tokens.get(i) {
+                out.push_str(&IMAGE_PAD.repeat(n));
+            }
+        }
+        Ok(out)
+    }
+
+    /// Token ids of `text` (no special tokens added: the template holds them).
+    pub fn encode(&self, text: &str) -> Result<Vec<u32>> {
+        self.tokenizer
+            .encode(text, false)
+            .map(|e| e.get_ids().to_vec())
+            .map_err(|e| ModelError::Mismatch(format!("tokenizer: {e}")))
+    }
+
+    /// The id of a token string, if it is in the vocabulary.
+    pub fn token_id(&self, token: &str) -> Option<u32> {
+        self.tokenizer.token_to_id(token)
+    }
+
+    /// Adds the waypoint placeholder as a special token (not normalised) and returns its id:
+    /// `len(tokenizer)` for a new token, as transformers' `add_tokens` gives. The embedding must
+    /// already have that row (Qwen2.5-VL's has spare rows); never shrink it to the tokenizer.
+    pub fn add_waypoint_token(&mut self) -> u32 {
+        if let Some(id) = self.token_id(WAYPOINT_TOKEN) {
+            return id;
+        }
+        self.tokenizer.add_special_tokens(&[AddedToken::from(WAYPOINT_TOKEN, true).normalized(false)]);
+        self.token_id(WAYPOINT_TOKEN).expect("the token was just added")
+    }
+}
