@@ -5,6 +5,8 @@
 //!
 //! - [`preprocess`]: the image processor (smart_resize, Pillow-exact BICUBIC resize, CLIP
 //!   normalisation, patchify into `pixel_values [N, 1176]` and `image_grid_thw`);
+//! - [`config`]: the checkpoint's `config.json` in the hub's flat and transformers 5.x's nested
+//!   forms;
 //! - [`chat`]: the checkpoint's tokenizer and chat template, image-pad expansion and the
 //!   waypoint placeholder token;
 //! - [`positions`]: the vision tower's window index and segment boundaries, its 2-D rotary
@@ -20,6 +22,7 @@
 #![deny(missing_docs)]
 
 pub mod chat;
+pub mod config;
 pub mod error;
 pub mod positions;
 pub mod preprocess;

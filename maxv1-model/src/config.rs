@@ -1,0 +1,274 @@
+//! The checkpoint's `config.json`, in both forms (spec section 5): the hub's flat layout (text
+//! keys at the top level, `rope_scaling` + `rope_theta`) and transformers 5.x's nested one
+//! (`text_config`, `rope_parameters`), resolved into one architecture description.
+
+use std::path::Path;
+
+use serde::Serialize;
+use serde_json::Value;
+
+use crate::error::{ModelError, Result};
+
+/// The Qwen2 language model.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TextConfig {
+    /// Model width D.
+    pub hidden_size: usize,
+    /// Decoder layers.
+    pub num_hidden_layers: usize,
+    /// Query heads.
+    pub num_attention_heads: usize,
+    /// Key/value heads (GQA).
+    pub num_key_value_heads: usize,
+    /// MLP width.
+    pub intermediate_size: usize,
+    /// Embedding rows (more than the tokenizer's tokens).
+    pub vocab_size: usize,
+    /// RMSNorm epsilon.
+    pub rms_norm_eps: f64,
+    /// RoPE base.
+    pub rope_theta: f64,
+    /// M-RoPE split of the head_dim / 2 frequencies over (t, h, w).
+    pub mrope_section: [usize; 3],
+    /// Longest context.
+    pub max_position_embeddings: usize,
+    /// `lm_head` shares the embedding.
+    pub tie_word_embeddings: bool,
+}
+
+impl TextConfig {
+    /// Per-head width.
+    pub fn head_dim(&self) -> usize {
+        self.hidden_size / self.num_attention_heads
+    }
+}
+
+/// The Qwen2.5-ViT vision tower.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct VisionConfig {
+    /// Blocks.
+    pub depth: usize,
+    /// Width.
+    pub hidden_size: usize,
+    /// Heads.
+    pub num_heads: usize,
+    /// MLP width.
+    pub intermediate_size: usize,
+    /// Patch side (14).
+    pub patch_size: usize,
+    /// Frames per temporal patch (2).
+    pub temporal_patch_size: usize,
+    /// Merge side (2).
+    pub spatial_merge_size: usize,
+    /// Window side in pixels (112).
+    pub window_size: usize,
+    /// Blocks with full attention.
+    pub fullatt_block_indexes: Vec<usize>,
+    /// Width of the merged tokens (= the LLM width).
+    pub out_hidden_size: usize,
+    /// Input channels (3; 4 for RGB-D).
+    pub in_channels: usize,
+}
+
+/// A Qwen2.5-VL (or MiMo-VL) checkpoint's architecture.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct QwenVlConfig {
+    /// `model_type` (`qwen2_5_vl`).
+    pub model_type: String,
+    /// Language model.
+    pub text: TextConfig,
+    /// Vision tower.
+    pub vision: VisionConfig,
+    /// `<|image_pad|>`.
+    pub image_token_id: u32,
+    /// `<|video_pad|>`.
+    pub video_token_id: u32,
+    /// `<|vision_start|>`.
+    pub vision_start_token_id: u32,
+    /// `<|vision_end|>`.
+    pub vision_end_token_id: u32,
+}
+
+struct Reader<'a> {
+    path: &'a Path,
+    root: &'a Value,
+}
+
+impl Reader<'_> {
+    fn missing(&self, key: &str) -> ModelError {
+        ModelError::BadConfig { path: self.path.to_path_buf(), reason: format!("missing or invalid key '{key}'") }
+    }
+
+    /// A text key: `text_config.<key>` (transformers 5.x), else the top level (hub).
+    fn text(&self, key: &str) -> Option<&Value> {
+        self.root.get("text_config").and_then(|t| t.get(key)).or_else(|| self.root.get(key))
+    }
+
+    fn text_usize(&self, key: &str) -> Result<usize> {
+        self.text(key).and_then(Value::as_u64).map(|v| v as usize).ok_or_else(|| self.missing(key))
+    }
+
+    fn vision(&self) -> Result<&Value> {
+        self.root.get("vision_config").ok_or_else(|| self.missing("vision_config"))
+    }
+
+    fn vision_usize(&self, key: &str, default: Option<usize>) -> Result<usize> {
+        match self.vision()?.get(key).and_then(Value::as_u64) {
+            Some(v) => Ok(v as usize),
+            None => default.ok_or_else(|| self.missing(&format!("vision_config.{key}"))),
+        }
+    }
+
+    fn token(&self, key: &str) -> Result<u32> {
+        self.root.get(key).and_then(Value::as_u64).map(|v| v as u32).ok_or_else(|| self.missing(key))
+    }
+}
+
+impl QwenVlConfig {
+    /// Reads a `config.json`.
+    pub fn from_file(path: &Path) -> Result<QwenVlConfig> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| ModelError::BadConfig { path: path.to_path_buf(), reason: e.to_string() })?;
+        Self::from_json(&text, path)
+    }
+
+    /// Parses the text of a `config.json`; `path` names it in errors.
+    pub fn from_json(text: &str, path: &Path) -> Result<QwenVlConfig> {
+        let root: Value = serde_json::from_str(text)
+            .map_err(|e| ModelError::BadConfig { path: path.to_path_buf(), reason: e.to_string() })?;
+        let r = Reader { path, root: &root };
+        // RoPE: `rope_parameters` (5.x) or `rope_scaling` + `rope_theta` (hub).
+        let rope = r.text("rope_parameters").or_else(|| r.text("rope_scaling"));
+        let rope_theta = rope
+            .and_then(|p| p.get("rope_theta"))
+            .or_else(|| r.text("rope_theta"))
+            .and_then(Value::as_f64)
+            .ok_or_else(|| r.missing("rope_theta"))?;
+        let mrope: Vec<usize> = rope
+            .and_then(|p| p.get("mrope_section"))
+            .and_then(|v| serde_json::from_value(v.clone()).ok())
+            .ok_or_else(|| r.missing("rope_scaling.mrope_section"))?;
+        let mrope_section: [usize; 3] =
+            mrope.try_into().map_err(|_| r.missing("rope_scaling.mrope_section (3 values)"))?;
+        let tie = root
+            .get("tie_word_embeddings")
+            .or_else(|| r.text("tie_word_embeddings"))
+            .and_then(Value::as_bool)
+            .unwrap_or(false);
+        let text = TextConfig {
+            hidden_size: r.text_usize("hidden_size")?,
+            num_hidden_layers: r.text_usize("num_hidden_layers")?,
+            num_attention_heads: r.text_usize("num_attention_heads")?,
+            num_key_value_heads: r.text_usize("num_key_value_heads")?,
+            intermediate_size: r.text_usize("intermediate_size")?,
+            vocab_size: r.text_usize("vocab_size")?,
+            rms_norm_eps: r.text("rms_norm_eps").and_then(Value::as_f64).ok_or_else(|| r.missing("rms_norm_eps"))?,
+            rope_theta,
+            mrope_section,
+            max_position_embeddings: r.text_usize("max_position_embeddings")?,
+            tie_word_embeddings: tie,
+        };
+        let v = r.vision()?;
+        let vision = VisionConfig {
+            depth: r.vision_usize("depth", None)?,
+            hidden_size: r.vision_usize("hidden_size", None)?,
+            num_heads: r.vision_usize("num_heads", None)?,
+            intermediate_size: r.vision_usize("intermediate_size", None)?,
+            patch_size: r.vision_usize("patch_size", Some(14))?,
+            temporal_patch_size: r.vision_usize("temporal_patch_size", Some(2))?,
+            spatial_merge_size: r.vision_usize("spatial_merge_size", Some(2))?,
+            window_size: r.vision_usize("window_size", Some(112))?,
+            fullatt_block_indexes: v
+                .get("fullatt_block_indexes")
+                .and_then(|x| serde_json::from_value(x.clone()).ok())
+                .ok_or_else(|| r.missing("vision_config.fullatt_block_indexes"))?,
+            out_hidden_size: r.vision_usize("out_hidden_size", Some(text.hidden_size))?,
+            // The hub spells it `in_chans`, transformers 5.x `in_channels`.
+            in_channels: r.vision_usize("in_channels", None).or_else(|_| r.vision_usize("in_chans", Some(3)))?,
+        };
+        let cfg = QwenVlConfig {
+            model_type: root.get("model_type").and_then(Value::as_str).unwrap_or("qwen2_5_vl").to_string(),
+            text,
+            vision,
+            image_token_id: r.token("image_token_id")?,
+            video_token_id: r.token("video_token_id")?,
+            vision_start_token_id: r.token("vision_start_token_id")?,
+            vision_end_token_id: r.token("vision_end_token_id")?,
+        };
+        cfg.validate(path)?;
+        Ok(cfg)
+    }
+
+    fn validate(&self, path: &Path) -> Result<()> {
+        let bad = |reason: String| Err(ModelError::BadConfig { path: path.to_path_buf(), reason });
+        let t = &self.text;
+        if t.num_attention_heads == 0 || !t.hidden_size.is_multiple_of(t.num_attention_heads) {
+            return bad(format!(
+                "hidden_size {} is not a multiple of num_attention_heads {}",
+                t.hidden_size, t.num_attention_heads
+            ));
+        }
+        if t.num_key_value_heads == 0 || !t.num_attention_heads.is_multiple_of(t.num_key_value_heads) {
+            return bad(format!(
+                "num_attention_heads {} is not a multiple of num_key_value_heads {}",
+                t.num_attention_heads, t.num_key_value_heads
+            ));
+        }
+        if t.mrope_section.iter().sum::<usize>() * 2 != t.head_dim() {
+            return bad(format!("mrope_section {:?} must sum to head_dim / 2 = {}", t.mrope_section, t.head_dim() / 2));
+        }
+        let v = &self.vision;
+        if v.num_heads == 0 || !v.hidden_size.is_multiple_of(v.num_heads) {
+            return bad(format!("vision hidden_size {} is not a multiple of num_heads {}", v.hidden_size, v.num_heads));
+        }
+        if let Some(&b) = v.fullatt_block_indexes.iter().find(|&&b| b >= v.depth) {
+            return bad(format!("fullatt_block_indexes names block {b} of a {}-block tower", v.depth));
+        }
+        if v.out_hidden_size != t.hidden_size {
+            return bad(format!(
+                "vision out_hidden_size {} differs from the LLM hidden_size {}",
+                v.out_hidden_size, t.hidden_size
+            ));
+        }
+        Ok(())
+    }
+
+    /// Parameter count (unique tensors; a tied head counts once).
+    pub fn parameter_count(&self) -> u64 {
+        let (t, v) = (&self.text, &self.vision);
+        let (d, i, kv) =
+            (t.hidden_size as u64, t.intermediate_size as u64, (t.num_key_value_heads * t.head_dim()) as u64);
+        let layer = d * d + d + 2 * (kv * d + kv) + d * d + 3 * d * i + 2 * d;
+        let text = t.vocab_size as u64 * d * if t.tie_word_embeddings { 1 } else { 2 }
+            + t.num_hidden_layers as u64 * layer
+            + d;
+        let (vh, vi) = (v.hidden_size as u64, v.intermediate_size as u64);
+        let patch = vh * (v.in_channels * v.temporal_patch_size * v.patch_size * v.patch_size) as u64;
+        let block = 2 * vh + (3 * vh * vh + 3 * vh) + (vh * vh + vh) + 2 * (vi * vh + vi) + (vh * vi + vh);
+        let m = vh * (v.spatial_merge_size * v.spatial_merge_size) as u64;
+        let merger = vh + m * m + m + d * m + d;
+        text + patch + v.depth as u64 * block + merger
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn validation_names_the_problem() {
+        let good = include_str!("../tests/fixtures/config/qwen2_5_vl_3b_hub.json");
+        let p = Path::new("config.json");
+        let c = QwenVlConfig::from_json(good, p).unwrap();
+        assert_eq!(c.text.head_dim(), 128);
+        let broken = good.replace("\"mrope_section\": [16, 24, 24]", "\"mrope_section\": [16, 24, 20]");
+        assert!(QwenVlConfig::from_json(&broken, p).unwrap_err().to_string().contains("head_dim / 2 = 64"));
+        let broken = good.replace("\"num_key_value_heads\": 2,", "\"num_key_value_heads\": 3,");
+        assert!(QwenVlConfig::from_json(&broken, p).unwrap_err().to_string().contains("num_key_value_heads 3"));
+        let broken = good.replace("\"image_token_id\": 151655,", "");
+        let e = QwenVlConfig::from_json(&broken, p).unwrap_err().to_string();
+        assert!(e.contains("config.json") && e.contains("'image_token_id'"), "{e}");
+        let broken = good.replace("[7, 15, 23, 31]", "[7, 15, 23, 32]");
+        assert!(QwenVlConfig::from_json(&broken, p).unwrap_err().to_string().contains("block 32"));
+    }
+}
