@@ -1,7 +1,6 @@
 //! The sample index: one record per keyframe sample with its ground-truth waypoints, written as
 //! JSON Lines by `maxv1 prepare` and read back by training and evaluation.
 
-use std::io::{BufRead, BufWriter, Write};
 use std::path::Path;
 
 use rayon::prelude::*;
@@ -167,35 +166,12 @@ pub fn build_index(db: &NuScenes, opts: &IndexOptions, progress: &(dyn Fn(usize)
 
 /// Writes records as JSON Lines, atomically (temporary file, then rename).
 pub fn write_index(path: &Path, records: &[IndexRecord]) -> Result<()> {
-    let tmp = path.with_extension("jsonl.tmp");
-    let f = std::fs::File::create(&tmp).map_err(|e| DataError::io(&tmp, e))?;
-    let mut w = BufWriter::new(f);
-    for r in records {
-        serde_json::to_writer(&mut w, r).map_err(|e| DataError::io(&tmp, e.into()))?;
-        w.write_all(b"\n").map_err(|e| DataError::io(&tmp, e))?;
-    }
-    w.into_inner().map_err(|e| DataError::io(&tmp, e.into_error()))?.sync_all().map_err(|e| DataError::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| DataError::io(path, e))
+    crate::jsonl::write_atomic(path, records)
 }
 
 /// Reads `index.jsonl`; a bad line is reported with its line number.
 pub fn read_index(path: &Path) -> Result<Vec<IndexRecord>> {
-    let f = std::fs::File::open(path).map_err(|e| DataError::io(path, e))?;
-    let mut out = Vec::new();
-    for (i, line) in std::io::BufReader::new(f).lines().enumerate() {
-        let line = line.map_err(|e| DataError::io(path, e))?;
-        if line.trim().is_empty() {
-            continue;
-        }
-        let rec = serde_json::from_str(&line).map_err(|e| DataError::MalformedJson {
-            path: path.to_path_buf(),
-            line: i + 1,
-            column: e.column(),
-            message: e.to_string(),
-        })?;
-        out.push(rec);
-    }
-    Ok(out)
+    Ok(crate::jsonl::read(path)?.into_iter().map(|(_, r)| r).collect())
 }
 
 /// Samples per heading category, in [`HeadingCategory::ALL`] order.

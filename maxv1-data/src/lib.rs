@@ -30,6 +30,7 @@ pub mod error;
 pub mod geometry;
 pub mod index;
 pub mod instructions;
+pub mod jsonl;
 pub mod nuscenes;
 pub mod pointcloud;
 pub mod prompt;

@@ -7,7 +7,6 @@
 //! left out of the L2 figures; they are never scored as zeros.
 
 use std::collections::{HashMap, HashSet};
-use std::io::{BufRead, BufWriter, Write};
 use std::path::Path;
 
 use maxv1_data::index::IndexRecord;
@@ -67,15 +66,9 @@ impl PredictionRecord {
 
 /// Reads `pred.jsonl`, checking every successful record has 10 finite waypoints.
 pub fn read_predictions(path: &Path) -> Result<Vec<PredictionRecord>> {
-    let f = std::fs::File::open(path).map_err(|e| EvalError::io(path, e))?;
     let mut out = Vec::new();
-    for (i, line) in std::io::BufReader::new(f).lines().enumerate() {
-        let line = line.map_err(|e| EvalError::io(path, e))?;
-        if line.trim().is_empty() {
-            continue;
-        }
-        let bad = |reason: String| EvalError::BadPrediction { path: path.to_path_buf(), line: i + 1, reason };
-        let r: PredictionRecord = serde_json::from_str(&line).map_err(|e| bad(e.to_string()))?;
+    for (line, r) in maxv1_data::jsonl::read::<PredictionRecord>(path)? {
+        let bad = |reason: String| EvalError::BadPrediction { path: path.to_path_buf(), line, reason };
         if r.failed {
             if r.failure.is_none() {
                 return Err(bad(format!("sample {} is failed but has no \"failure\" kind", r.sample_token)));
@@ -96,16 +89,7 @@ pub fn read_predictions(path: &Path) -> Result<Vec<PredictionRecord>> {
 
 /// Writes a prediction file atomically.
 pub fn write_predictions(path: &Path, records: &[PredictionRecord]) -> Result<()> {
-    let tmp = path.with_extension("jsonl.tmp");
-    let f = std::fs::File::create(&tmp).map_err(|e| EvalError::io(&tmp, e))?;
-    let mut w = BufWriter::new(f);
-    for r in records {
-        serde_json::to_writer(&mut w, r).map_err(|e| EvalError::io(&tmp, e.into()))?;
-        w.write_all(b"\n").map_err(|e| EvalError::io(&tmp, e))?;
-    }
-    w.flush().map_err(|e| EvalError::io(&tmp, e))?;
-    drop(w);
-    std::fs::rename(&tmp, path).map_err(|e| EvalError::io(path, e))
+    Ok(maxv1_data::jsonl::write_atomic(path, records)?)
 }
 
 /// Ground truth and predictions joined on `sample_token`.

@@ -1,0 +1,44 @@
+//! JSON Lines files: the index, prediction files. Written atomically (a temporary file, synced,
+//! then renamed) so an interrupted run never leaves half a file where a good one was.
+
+use std::io::{BufRead, BufWriter, Write};
+use std::path::Path;
+
+use serde::Serialize;
+use serde::de::DeserializeOwned;
+
+use crate::error::{DataError, Result};
+
+/// Writes one JSON object per line, atomically.
+pub fn write_atomic<T: Serialize>(path: &Path, records: &[T]) -> Result<()> {
+    let tmp = path.with_extension("jsonl.tmp");
+    let f = std::fs::File::create(&tmp).map_err(|e| DataError::io(&tmp, e))?;
+    let mut w = BufWriter::new(f);
+    for r in records {
+        serde_json::to_writer(&mut w, r).map_err(|e| DataError::io(&tmp, e.into()))?;
+        w.write_all(b"\n").map_err(|e| DataError::io(&tmp, e))?;
+    }
+    w.into_inner().map_err(|e| DataError::io(&tmp, e.into_error()))?.sync_all().map_err(|e| DataError::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| DataError::io(path, e))
+}
+
+/// Reads every non-blank line as a `T`; a line that does not parse is a
+/// [`DataError::MalformedJson`] with its 1-based line number.
+pub fn read<T: DeserializeOwned>(path: &Path) -> Result<Vec<(usize, T)>> {
+    let f = std::fs::File::open(path).map_err(|e| DataError::io(path, e))?;
+    let mut out = Vec::new();
+    for (i, line) in std::io::BufReader::new(f).lines().enumerate() {
+        let line = line.map_err(|e| DataError::io(path, e))?;
+        if line.trim().is_empty() {
+            continue;
+        }
+        let rec = serde_json::from_str(&line).map_err(|e| DataError::MalformedJson {
+            path: path.to_path_buf(),
+            line: i + 1,
+            column: e.column(),
+            message: e.to_string(),
+        })?;
+        out.push((i + 1, rec));
+    }
+    Ok(out)
+}
