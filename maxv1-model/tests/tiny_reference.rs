@@ -1,0 +1,81 @@
+//! Everything before the network itself against transformers on the tiny random-weight
+//! checkpoints of `tools/qwen_tiny_reference.py`: both config forms, the parameter count of the
+//! saved tensors, the prompt ids, the vision window layout, and the 3-D M-RoPE positions.
+
+use std::path::{Path, PathBuf};
+
+use maxv1_model::chat::{ChatTokenizer, Message};
+use maxv1_model::config::QwenVlConfig;
+use maxv1_model::positions::{rope_index, window_layout};
+use maxv1_model::preprocess::{ImageProcessorConfig, preprocess};
+use safetensors::SafeTensors;
+
+fn fixtures() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
+}
+
+fn ints(st: &SafeTensors, name: &str) -> Vec<i64> {
+    let t = st.tensor(name).unwrap();
+    assert_eq!(t.dtype(), safetensors::Dtype::I64, "{name}");
+    bytemuck::pod_collect_to_vec(t.data())
+}
+
+/// Sum of the element counts of every tensor in the checkpoint's safetensors files.
+fn saved_parameters(dir: &Path) -> u64 {
+    let mut n = 0u64;
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        let name = p.file_name().unwrap().to_string_lossy().into_owned();
+        if name.starts_with("model") && name.ends_with(".safetensors") {
+            let bytes = std::fs::read(&p).unwrap();
+            let st = SafeTensors::deserialize(&bytes).unwrap();
+            n += st.tensors().iter().map(|(_, t)| t.shape().iter().product::<usize>() as u64).sum::<u64>();
+        }
+    }
+    n
+}
+
+#[test]
+fn inputs_and_positions_match_transformers() {
+    let image = image::open(fixtures().join("tiny/image.png")).unwrap().to_rgb8();
+    let pv = preprocess(&image, &ImageProcessorConfig::default()).unwrap();
+    let tok = ChatTokenizer::from_dir(&fixtures().join("tokenizer")).unwrap();
+    for (name, tied) in [("tied", true), ("untied", false)] {
+        let dir = fixtures().join("tiny").join(name);
+        let cfg = QwenVlConfig::from_file(&dir.join("config.json")).unwrap();
+        assert_eq!(cfg.text.tie_word_embeddings, tied, "{name}");
+        assert_eq!((cfg.text.hidden_size, cfg.text.num_key_value_heads, cfg.text.mrope_section), (128, 2, [4, 6, 6]));
+        assert_eq!((cfg.vision.depth, cfg.vision.fullatt_block_indexes.clone()), (4, vec![1, 3]));
+        assert_eq!(cfg.parameter_count(), saved_parameters(&dir), "{name}: parameter count vs the saved tensors");
+
+        let bytes = std::fs::read(dir.join("reference.safetensors")).unwrap();
+        let r = SafeTensors::deserialize(&bytes).unwrap();
+        let grid = ints(&r, "image_grid_thw");
+        assert_eq!(grid, pv.grid_thw.iter().map(|&v| v as i64).collect::<Vec<_>>());
+
+        // The prompt: chat template, image-pad expansion, ids.
+        let text = tok.render(&[Message::user_with_image("You want follow the road. Every 0.5s")], true).unwrap();
+        let expanded = ChatTokenizer::expand_image_pads(&text, &[pv.merged_tokens(2)]).unwrap();
+        let ids = tok.encode(&expanded).unwrap();
+        let want: Vec<u32> = ints(&r, "input_ids").iter().map(|&v| v as u32).collect();
+        assert_eq!(ids, want, "{name}: input ids");
+        let mm: Vec<i64> = ids.iter().map(|&i| (i == cfg.image_token_id) as i64).collect();
+        assert_eq!(mm, ints(&r, "mm_token_type_ids"));
+
+        // Vision window layout.
+        let grids = [pv.grid_thw];
+        let l = window_layout(&grids, 2, 14, cfg.vision.window_size as u32);
+        assert_eq!(l.window_index.iter().map(|&v| v as i64).collect::<Vec<_>>(), ints(&r, "window_index"));
+        assert_eq!(l.cu_window_seqlens.iter().map(|&v| v as i64).collect::<Vec<_>>(), ints(&r, "cu_window_seqlens"));
+        assert!(l.cu_window_seqlens.len() > 2, "the fixture has several windows");
+
+        // 3-D positions and the rope delta.
+        let p = rope_index(&ids, cfg.image_token_id, &grids, 2).unwrap();
+        let want = ints(&r, "position_ids"); // [3, 1, L]
+        let l_len = ids.len();
+        for axis in 0..3 {
+            assert_eq!(&p.positions[axis][..], &want[axis * l_len..(axis + 1) * l_len], "{name}: axis {axis}");
+        }
+        assert_eq!(vec![p.rope_delta], ints(&r, "rope_deltas"));
+    }
+}
