@@ -13,7 +13,10 @@
 //!   position ids, and the language model's 3-D M-RoPE position ids with the rope delta
 //!   (`get_rope_index`).
 //!
-//! The Burn modules (vision tower, decoder, KV cache) and checkpoint loading are not here yet.
+//! - [`weights`]: checkpoint tensors (single file or shards, both key spellings, bf16 / f32);
+//! - [`vision`]: the Qwen2.5-ViT vision tower in Burn.
+//!
+//! The language model (decoder, M-RoPE, KV cache) is not here yet.
 //!
 //! ```
 //! use maxv1_model::preprocess::smart_resize;
@@ -26,5 +29,7 @@ pub mod config;
 pub mod error;
 pub mod positions;
 pub mod preprocess;
+pub mod vision;
+pub mod weights;
 
 pub use error::{ModelError, Result};

@@ -79,3 +79,30 @@ fn inputs_and_positions_match_transformers() {
         assert_eq!(vec![p.rope_delta], ints(&r, "rope_deltas"));
     }
 }
+
+#[test]
+fn vision_tower_matches_transformers() {
+    use burn::tensor::{Device, Tensor, TensorData};
+    use maxv1_model::vision::VisionTower;
+    use maxv1_model::weights::Weights;
+    let device = Device::flex();
+    let image = image::open(fixtures().join("tiny/image.png")).unwrap().to_rgb8();
+    let pv = preprocess(&image, &ImageProcessorConfig::default()).unwrap();
+    for name in ["tied", "untied"] {
+        let dir = fixtures().join("tiny").join(name);
+        let cfg = QwenVlConfig::from_file(&dir.join("config.json")).unwrap();
+        let mut w = Weights::open(&dir).unwrap();
+        let tower = VisionTower::load(&mut w, &cfg.vision, &device).unwrap();
+        assert!(w.unused("visual.").is_empty(), "{name}: unused {:?}", w.unused("visual."));
+        let x = Tensor::<2>::from_data(TensorData::new(pv.data.clone(), [pv.patches(), pv.row_len]), &device);
+        let out: Vec<f32> = tower.forward(x, &[pv.grid_thw]).into_data().try_to_vec().unwrap();
+        let bytes = std::fs::read(dir.join("reference.safetensors")).unwrap();
+        let r = SafeTensors::deserialize(&bytes).unwrap();
+        let want: Vec<f32> = bytemuck::pod_collect_to_vec(r.tensor("vision_output").unwrap().data());
+        assert_eq!(out.len(), want.len());
+        let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let worst = out.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        eprintln!("{name}: vision output max |diff| {worst:.3e}, max |value| {scale:.3}");
+        assert!(worst <= 1e-4 * scale.max(1.0), "{name}: {worst}");
+    }
+}

@@ -1,0 +1,186 @@
+//! The Qwen2.5-ViT vision tower (spec section 2; transformers `modeling_qwen2_5_vl.py`,
+//! `Qwen2_5_VisionTransformerPretrainedModel`): patch embedding, 2-D rotary, window attention
+//! with full-attention blocks, SwiGLU MLPs with biases, the patch merger, and the reverse of the
+//! window order.
+
+use burn::module::{Module, Param};
+use burn::nn::Linear;
+use burn::tensor::activation::{gelu, silu, softmax};
+use burn::tensor::{Device, Int, Tensor, TensorData};
+
+use crate::config::VisionConfig;
+use crate::error::Result;
+use crate::positions::{vision_rotary_ids, window_layout};
+use crate::weights::Weights;
+
+/// RMSNorm in f32: `w * x / sqrt(mean(x^2) + eps)` (eps 1e-6, hard-coded in Qwen2.5-ViT).
+#[derive(Module, Debug)]
+pub struct RmsNorm {
+    /// Gain.
+    pub weight: Param<Tensor<1>>,
+}
+
+impl RmsNorm {
+    fn load(w: &mut Weights, key: &str, dim: usize, device: &Device) -> Result<Self> {
+        Ok(RmsNorm { weight: Param::from_tensor(w.take(&format!("{key}.weight"), [dim], device)?) })
+    }
+
+    /// # Shapes
+    /// `[.., dim] -> [.., dim]`
+    pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        let rms = (x.clone().powi_scalar(2).mean_dim(D - 1).add_scalar(1e-6)).sqrt();
+        x.div(rms).mul(self.weight.val().unsqueeze())
+    }
+}
+
+/// One vision block.
+#[derive(Module, Debug)]
+pub struct VisionBlock {
+    norm1: RmsNorm,
+    norm2: RmsNorm,
+    qkv: Linear,
+    proj: Linear,
+    gate_proj: Linear,
+    up_proj: Linear,
+    down_proj: Linear,
+}
+
+/// The vision tower.
+#[derive(Module, Debug)]
+pub struct VisionTower {
+    /// Patch embedding as a matrix `[3 * t * p * p, hidden]` (the Conv3d with stride = kernel).
+    patch_embed: Param<Tensor<2>>,
+    blocks: Vec<VisionBlock>,
+    ln_q: RmsNorm,
+    mlp0: Linear,
+    mlp2: Linear,
+    heads: usize,
+    hidden: usize,
+    merge: usize,
+    patch: usize,
+    window: usize,
+    full_attention: Vec<usize>,
+}
+
+fn rotate_half(x: Tensor<3>) -> Tensor<3> {
+    let [n, h, d] = x.dims();
+    let a = x.clone().narrow(2, 0, d / 2);
+    let b = x.narrow(2, d / 2, d / 2);
+    Tensor::cat(vec![b.neg(), a], 2).reshape([n, h, d])
+}
+
+/// Additive mask: 0 inside the same segment of `cu`, -inf elsewhere.
+fn segment_mask(cu: &[usize], n: usize, device: &Device) -> Tensor<2> {
+    let mut seg = vec![0usize; n];
+    for (i, w) in cu.windows(2).enumerate() {
+        seg[w[0]..w[1]].fill(i);
+    }
+    let data: Vec<f32> = (0..n * n).map(|k| if seg[k / n] == seg[k % n] { 0.0 } else { f32::NEG_INFINITY }).collect();
+    Tensor::from_data(TensorData::new(data, [n, n]), device)
+}
+
+impl VisionTower {
+    /// Loads `visual.*` from a checkpoint.
+    pub fn load(w: &mut Weights, cfg: &VisionConfig, device: &Device) -> Result<Self> {
+        let (h, i) = (cfg.hidden_size, cfg.intermediate_size);
+        let k = cfg.in_channels * cfg.temporal_patch_size * cfg.patch_size * cfg.patch_size;
+        let conv: Tensor<5> = w.take(
+            "visual.patch_embed.proj.weight",
+            [h, cfg.in_channels, cfg.temporal_patch_size, cfg.patch_size, cfg.patch_size],
+            device,
+        )?;
+        let mut blocks = Vec::with_capacity(cfg.depth);
+        for b in 0..cfg.depth {
+            let p = |s: &str| format!("visual.blocks.{b}.{s}");
+            blocks.push(VisionBlock {
+                norm1: RmsNorm::load(w, &p("norm1"), h, device)?,
+                norm2: RmsNorm::load(w, &p("norm2"), h, device)?,
+                qkv: w.linear(&p("attn.qkv"), h, 3 * h, true, device)?,
+                proj: w.linear(&p("attn.proj"), h, h, true, device)?,
+                gate_proj: w.linear(&p("mlp.gate_proj"), h, i, true, device)?,
+                up_proj: w.linear(&p("mlp.up_proj"), h, i, true, device)?,
+                down_proj: w.linear(&p("mlp.down_proj"), i, h, true, device)?,
+            });
+        }
+        let m = h * cfg.spatial_merge_size * cfg.spatial_merge_size;
+        Ok(VisionTower {
+            patch_embed: Param::from_tensor(conv.reshape([h, k]).transpose()),
+            blocks,
+            ln_q: RmsNorm::load(w, "visual.merger.ln_q", h, device)?,
+            mlp0: w.linear("visual.merger.mlp.0", m, m, true, device)?,
+            mlp2: w.linear("visual.merger.mlp.2", m, cfg.out_hidden_size, true, device)?,
+            heads: cfg.num_heads,
+            hidden: h,
+            merge: cfg.spatial_merge_size,
+            patch: cfg.patch_size,
+            window: cfg.window_size,
+            full_attention: cfg.fullatt_block_indexes.clone(),
+        })
+    }
+
+    /// The merged vision tokens, images concatenated in raster order.
+    ///
+    /// # Shapes
+    /// - `pixel_values`: `[N, 3 * t * p * p]` (from [`crate::preprocess::preprocess`])
+    /// - returns `[N / merge^2, out_hidden_size]`
+    pub fn forward(&self, pixel_values: Tensor<2>, grids: &[[u32; 3]]) -> Tensor<2> {
+        let device = pixel_values.device();
+        let [n, _] = pixel_values.dims();
+        let unit = self.merge * self.merge;
+        let hd = self.hidden / self.heads;
+        let layout = window_layout(grids, self.merge as u32, self.patch as u32, self.window as u32);
+        // 2-D rotary: inv_freq over head_dim / 2, (h, w) halves, emb = [f | f].
+        let dim = hd / 2;
+        let inv: Vec<f64> = (0..dim / 2).map(|k| 1.0 / 10000f64.powf(2.0 * k as f64 / dim as f64)).collect();
+        let ids = vision_rotary_ids(grids, self.merge as u32);
+        let mut cos = Vec::with_capacity(n * hd);
+        let mut sin = Vec::with_capacity(n * hd);
+        for [ph, pw] in &ids {
+            // Products and cos/sin in f32, as transformers computes them.
+            let f: Vec<f32> =
+                inv.iter().map(|&v| *ph as f32 * v as f32).chain(inv.iter().map(|&v| *pw as f32 * v as f32)).collect();
+            for _ in 0..2 {
+                cos.extend(f.iter().map(|x| x.cos()));
+                sin.extend(f.iter().map(|x| x.sin()));
+            }
+        }
+        // Window order: merged token window_index[i] goes to place i (with its 4 patches).
+        let patch_order: Vec<i64> =
+            layout.window_index.iter().flat_map(|&m| (0..unit).map(move |j| (m * unit + j) as i64)).collect();
+        let order = Tensor::<1, Int>::from_data(TensorData::new(patch_order, [n]), &device);
+        let cos = Tensor::<2>::from_data(TensorData::new(cos, [n, hd]), &device)
+            .select(0, order.clone())
+            .unsqueeze_dim::<3>(1);
+        let sin = Tensor::<2>::from_data(TensorData::new(sin, [n, hd]), &device)
+            .select(0, order.clone())
+            .unsqueeze_dim::<3>(1);
+        let mut x = pixel_values.matmul(self.patch_embed.val()).select(0, order);
+        let window_mask = segment_mask(&layout.cu_window_seqlens, n, &device);
+        let full_mask = segment_mask(&layout.cu_seqlens, n, &device);
+        let scale = (hd as f64).powf(-0.5);
+        for (b, blk) in self.blocks.iter().enumerate() {
+            let mask = if self.full_attention.contains(&b) { full_mask.clone() } else { window_mask.clone() };
+            let qkv = blk.qkv.forward(blk.norm1.forward(x.clone())).reshape([n, 3, self.heads, hd]);
+            let q = qkv.clone().narrow(1, 0, 1).reshape([n, self.heads, hd]);
+            let k = qkv.clone().narrow(1, 1, 1).reshape([n, self.heads, hd]);
+            let v = qkv.narrow(1, 2, 1).reshape([n, self.heads, hd]);
+            let q = q.clone() * cos.clone() + rotate_half(q) * sin.clone();
+            let k = k.clone() * cos.clone() + rotate_half(k) * sin.clone();
+            // [heads, N, hd]
+            let (q, k, v) = (q.swap_dims(0, 1), k.swap_dims(0, 1), v.swap_dims(0, 1));
+            let scores = q.matmul(k.swap_dims(1, 2)).mul_scalar(scale) + mask.unsqueeze_dim::<3>(0);
+            let attn = softmax(scores, 2).matmul(v).swap_dims(0, 1).reshape([n, self.hidden]);
+            x = x + blk.proj.forward(attn);
+            let h = blk.norm2.forward(x.clone());
+            x = x + blk.down_proj.forward(silu(blk.gate_proj.forward(h.clone())) * blk.up_proj.forward(h));
+        }
+        let m = n / unit;
+        let merged = self.mlp2.forward(gelu(self.mlp0.forward(self.ln_q.forward(x).reshape([m, self.hidden * unit]))));
+        // Back to raster order: out[window_index[i]] = merged[i].
+        let mut inverse = vec![0i64; m];
+        for (i, &w) in layout.window_index.iter().enumerate() {
+            inverse[w] = i as i64;
+        }
+        merged.select(0, Tensor::<1, Int>::from_data(TensorData::new(inverse, [m]), &device))
+    }
+}

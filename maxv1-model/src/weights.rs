@@ -1,0 +1,120 @@
+//! Reading a HuggingFace checkpoint folder: `model.safetensors`, or the shards listed in
+//! `model.safetensors.index.json`, memory-mapped; bf16 / f32 tensors upcast to f32 as they are
+//! taken. Both key spellings are accepted (`visual.*` / `model.*` of the hub files and
+//! `model.visual.*` / `model.language_model.*` of transformers' in-memory names). Every tensor
+//! is taken at most once with its expected shape, and [`Weights::unused`] lists what was not.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+use burn::module::Param;
+use burn::nn::Linear;
+use burn::tensor::{Device, Tensor, TensorData};
+use safetensors::{Dtype, SafeTensors};
+
+use crate::error::{ModelError, Result};
+
+/// The tensors of a checkpoint, by canonical key (hub spelling).
+pub struct Weights {
+    files: Vec<(PathBuf, memmap2::Mmap)>,
+    /// Canonical key -> (file index, key in the file).
+    keys: BTreeMap<String, (usize, String)>,
+    taken: BTreeSet<String>,
+}
+
+impl std::fmt::Debug for Weights {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Weights").field("tensors", &self.keys.len()).field("taken", &self.taken.len()).finish()
+    }
+}
+
+fn bad(path: &Path, reason: impl Into<String>) -> ModelError {
+    ModelError::BadConfig { path: path.to_path_buf(), reason: reason.into() }
+}
+
+/// The hub spelling of a key.
+fn canonical(key: &str) -> String {
+    if let Some(rest) = key.strip_prefix("model.visual.") {
+        format!("visual.{rest}")
+    } else if let Some(rest) = key.strip_prefix("model.language_model.") {
+        format!("model.{rest}")
+    } else {
+        key.to_string()
+    }
+}
+
+impl Weights {
+    /// Opens every safetensors file of a checkpoint folder.
+    pub fn open(dir: &Path) -> Result<Weights> {
+        let index = dir.join("model.safetensors.index.json");
+        let names: Vec<String> = if index.is_file() {
+            let text = std::fs::read_to_string(&index).map_err(|e| bad(&index, e.to_string()))?;
+            let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| bad(&index, e.to_string()))?;
+            let map = v.get("weight_map").and_then(|m| m.as_object()).ok_or_else(|| bad(&index, "no weight_map"))?;
+            map.values().filter_map(|f| f.as_str().map(String::from)).collect::<BTreeSet<_>>().into_iter().collect()
+        } else {
+            vec!["model.safetensors".into()]
+        };
+        let mut w = Weights { files: Vec::new(), keys: BTreeMap::new(), taken: BTreeSet::new() };
+        for name in names {
+            let path = dir.join(&name);
+            let f = std::fs::File::open(&path).map_err(|e| bad(&path, e.to_string()))?;
+            // SAFETY: read-only mapping of a checkpoint file for the lifetime of `Weights`.
+            let map = unsafe { memmap2::Mmap::map(&f) }.map_err(|e| bad(&path, e.to_string()))?;
+            let st = SafeTensors::deserialize(&map).map_err(|e| bad(&path, e.to_string()))?;
+            let i = w.files.len();
+            for key in st.names() {
+                if w.keys.insert(canonical(key), (i, key.to_string())).is_some() {
+                    return Err(bad(&path, format!("tensor '{key}' appears twice in the checkpoint")));
+                }
+            }
+            drop(st);
+            w.files.push((path, map));
+        }
+        Ok(w)
+    }
+
+    /// Takes tensor `key` (hub spelling) as f32, checking its shape.
+    pub fn take<const D: usize>(&mut self, key: &str, shape: [usize; D], device: &Device) -> Result<Tensor<D>> {
+        let (fi, file_key) = self.keys.get(key).cloned().ok_or_else(|| {
+            ModelError::Mismatch(format!("checkpoint has no tensor '{key}' (expected shape {shape:?})"))
+        })?;
+        let (path, map) = &self.files[fi];
+        let st = SafeTensors::deserialize(map).map_err(|e| bad(path, e.to_string()))?;
+        let t = st.tensor(&file_key).map_err(|e| bad(path, e.to_string()))?;
+        if t.shape() != shape {
+            return Err(ModelError::Mismatch(format!("tensor '{key}' has shape {:?}, expected {shape:?}", t.shape())));
+        }
+        let values: Vec<f32> = match t.dtype() {
+            Dtype::F32 => t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+            // bf16 is the top half of an f32.
+            Dtype::BF16 => t
+                .data()
+                .chunks_exact(2)
+                .map(|c| f32::from_bits((u16::from_le_bytes([c[0], c[1]]) as u32) << 16))
+                .collect(),
+            other => {
+                return Err(ModelError::Mismatch(format!(
+                    "tensor '{key}' has dtype {other:?}; bf16 and f32 are supported"
+                )));
+            }
+        };
+        if !self.taken.insert(key.to_string()) {
+            return Err(ModelError::Mismatch(format!("tensor '{key}' taken twice")));
+        }
+        Ok(Tensor::from_data(TensorData::new(values, shape), device))
+    }
+
+    /// A PyTorch `nn.Linear` (weight `[out, in]`) as a Burn `Linear` (weight `[in, out]`).
+    pub fn linear(&mut self, prefix: &str, d_in: usize, d_out: usize, bias: bool, device: &Device) -> Result<Linear> {
+        let weight = self.take(&format!("{prefix}.weight"), [d_out, d_in], device)?.transpose();
+        let bias =
+            if bias { Some(Param::from_tensor(self.take(&format!("{prefix}.bias"), [d_out], device)?)) } else { None };
+        Ok(Linear { weight: Param::from_tensor(weight), bias })
+    }
+
+    /// Keys starting with `prefix` that were never taken.
+    pub fn unused(&self, prefix: &str) -> Vec<String> {
+        self.keys.keys().filter(|k| k.starts_with(prefix) && !self.taken.contains(*k)).cloned().collect()
+    }
+}
