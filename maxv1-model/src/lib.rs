@@ -14,9 +14,8 @@
 //!   (`get_rope_index`).
 //!
 //! - [`weights`]: checkpoint tensors (single file or shards, both key spellings, bf16 / f32);
-//! - [`vision`]: the Qwen2.5-ViT vision tower in Burn.
-//!
-//! The language model (decoder, M-RoPE, KV cache) is not here yet.
+//! - [`vision`]: the Qwen2.5-ViT vision tower in Burn;
+//! - [`text`]: the Qwen2 decoder with M-RoPE, GQA and a KV cache.
 //!
 //! ```
 //! use maxv1_model::preprocess::smart_resize;
@@ -29,6 +28,7 @@ pub mod config;
 pub mod error;
 pub mod positions;
 pub mod preprocess;
+pub mod text;
 pub mod vision;
 pub mod weights;
 

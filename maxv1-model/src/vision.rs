@@ -13,22 +13,25 @@ use crate::error::Result;
 use crate::positions::{vision_rotary_ids, window_layout};
 use crate::weights::Weights;
 
-/// RMSNorm in f32: `w * x / sqrt(mean(x^2) + eps)` (eps 1e-6, hard-coded in Qwen2.5-ViT).
+/// RMSNorm in f32: `w * x / sqrt(mean(x^2) + eps)` (Qwen2.5-ViT hard-codes eps 1e-6).
 #[derive(Module, Debug)]
 pub struct RmsNorm {
     /// Gain.
     pub weight: Param<Tensor<1>>,
+    /// Epsilon.
+    pub eps: f64,
 }
 
 impl RmsNorm {
-    fn load(w: &mut Weights, key: &str, dim: usize, device: &Device) -> Result<Self> {
-        Ok(RmsNorm { weight: Param::from_tensor(w.take(&format!("{key}.weight"), [dim], device)?) })
+    /// Loads `key.weight`.
+    pub fn load(w: &mut Weights, key: &str, dim: usize, eps: f64, device: &Device) -> Result<Self> {
+        Ok(RmsNorm { weight: Param::from_tensor(w.take(&format!("{key}.weight"), [dim], device)?), eps })
     }
 
     /// # Shapes
     /// `[.., dim] -> [.., dim]`
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        let rms = (x.clone().powi_scalar(2).mean_dim(D - 1).add_scalar(1e-6)).sqrt();
+        let rms = (x.clone().powi_scalar(2).mean_dim(D - 1).add_scalar(self.eps)).sqrt();
         x.div(rms).mul(self.weight.val().unsqueeze())
     }
 }
@@ -62,7 +65,8 @@ pub struct VisionTower {
     full_attention: Vec<usize>,
 }
 
-fn rotate_half(x: Tensor<3>) -> Tensor<3> {
+/// `[-x2, x1]` over the last axis (the half-split, NeoX, rotary layout).
+pub(crate) fn rotate_half(x: Tensor<3>) -> Tensor<3> {
     let [n, h, d] = x.dims();
     let a = x.clone().narrow(2, 0, d / 2);
     let b = x.narrow(2, d / 2, d / 2);
@@ -93,8 +97,8 @@ impl VisionTower {
         for b in 0..cfg.depth {
             let p = |s: &str| format!("visual.blocks.{b}.{s}");
             blocks.push(VisionBlock {
-                norm1: RmsNorm::load(w, &p("norm1"), h, device)?,
-                norm2: RmsNorm::load(w, &p("norm2"), h, device)?,
+                norm1: RmsNorm::load(w, &p("norm1"), h, 1e-6, device)?,
+                norm2: RmsNorm::load(w, &p("norm2"), h, 1e-6, device)?,
                 qkv: w.linear(&p("attn.qkv"), h, 3 * h, true, device)?,
                 proj: w.linear(&p("attn.proj"), h, h, true, device)?,
                 gate_proj: w.linear(&p("mlp.gate_proj"), h, i, true, device)?,
@@ -106,7 +110,7 @@ impl VisionTower {
         Ok(VisionTower {
             patch_embed: Param::from_tensor(conv.reshape([h, k]).transpose()),
             blocks,
-            ln_q: RmsNorm::load(w, "visual.merger.ln_q", h, device)?,
+            ln_q: RmsNorm::load(w, "visual.merger.ln_q", h, 1e-6, device)?,
             mlp0: w.linear("visual.merger.mlp.0", m, m, true, device)?,
             mlp2: w.linear("visual.merger.mlp.2", m, cfg.out_hidden_size, true, device)?,
             heads: cfg.num_heads,

@@ -106,3 +106,110 @@ fn vision_tower_matches_transformers() {
         assert!(worst <= 1e-4 * scale.max(1.0), "{name}: {worst}");
     }
 }
+
+fn floats(st: &SafeTensors, name: &str) -> Vec<f32> {
+    bytemuck::pod_collect_to_vec(st.tensor(name).unwrap().data())
+}
+
+fn max_diff(a: &[f32], b: &[f32]) -> (f32, f32) {
+    assert_eq!(a.len(), b.len());
+    let scale = b.iter().fold(0f32, |m, v| m.max(v.abs()));
+    (a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max), scale)
+}
+
+#[test]
+fn decoder_hidden_states_logits_and_greedy_tokens_match_transformers() {
+    use burn::tensor::{Device, Tensor, TensorData};
+    use maxv1_model::text::{KvCache, TextModel};
+    use maxv1_model::vision::VisionTower;
+    use maxv1_model::weights::Weights;
+    let device = Device::flex();
+    let image = image::open(fixtures().join("tiny/image.png")).unwrap().to_rgb8();
+    let pv = preprocess(&image, &ImageProcessorConfig::default()).unwrap();
+    for name in ["tied", "untied"] {
+        let dir = fixtures().join("tiny").join(name);
+        let cfg = QwenVlConfig::from_file(&dir.join("config.json")).unwrap();
+        let mut w = Weights::open(&dir).unwrap();
+        let tower = VisionTower::load(&mut w, &cfg.vision, &device).unwrap();
+        let text = TextModel::load(&mut w, &cfg.text, &device).unwrap();
+        assert!(w.unused("").is_empty(), "{name}: unused tensors {:?}", w.unused(""));
+        let bytes = std::fs::read(dir.join("reference.safetensors")).unwrap();
+        let r = SafeTensors::deserialize(&bytes).unwrap();
+        let ids: Vec<u32> = ints(&r, "input_ids").iter().map(|&v| v as u32).collect();
+        let x = Tensor::<2>::from_data(TensorData::new(pv.data.clone(), [pv.patches(), pv.row_len]), &device);
+        let vision = tower.forward(x, &[pv.grid_thw]);
+        let rope = rope_index(&ids, cfg.image_token_id, &[pv.grid_thw], 2).unwrap();
+        let positions: Vec<[i64; 3]> = (0..ids.len()).map(|i| [0, 1, 2].map(|a| rope.positions[a][i])).collect();
+        let emb = text.embed(&ids, cfg.image_token_id, Some(vision)).unwrap();
+        let mut cache = KvCache::default();
+        let out = text.forward(emb, &positions, &mut cache);
+        for (i, h) in out.hidden_states.iter().enumerate() {
+            let got: Vec<f32> = h.clone().into_data().try_to_vec().unwrap();
+            let (d, s) = max_diff(&got, &floats(&r, &format!("hidden_states.{i}")));
+            eprintln!("{name}: hidden state {i} max |diff| {d:.2e} (scale {s:.2})");
+            assert!(d <= 1e-4 * s.max(1.0), "{name}: hidden state {i}");
+        }
+        let logits: Vec<f32> = out.logits.clone().into_data().try_to_vec().unwrap();
+        let (d, s) = max_diff(&logits, &floats(&r, "logits"));
+        eprintln!("{name}: logits max |diff| {d:.2e} (max |logit| {s:.2})");
+        assert!(d <= 1e-4 * s, "{name}: logits");
+
+        // Greedy decoding with the KV cache: one token at a time at position i + rope_delta.
+        let vocab = cfg.text.vocab_size;
+        let argmax = |row: &[f32]| {
+            row.iter().enumerate().fold((0, f32::MIN), |b, (i, &v)| if v > b.1 { (i, v) } else { b }).0 as u32
+        };
+        let mut next = argmax(&logits[(ids.len() - 1) * vocab..]);
+        let mut generated = vec![next];
+        let mut all = ids.clone();
+        for _ in 1..8 {
+            all.push(next);
+            let pos = all.len() as i64 - 1 + rope.rope_delta;
+            let e = text.embed(&[next], cfg.image_token_id, None).unwrap();
+            let o = text.forward(e, &[[pos; 3]], &mut cache);
+            next = argmax(&o.logits.into_data().try_to_vec::<f32>().unwrap());
+            generated.push(next);
+        }
+        let want: Vec<u32> = ints(&r, "generated").iter().map(|&v| v as u32).collect();
+        assert_eq!(generated, want, "{name}: greedy tokens");
+        assert_eq!(cache.len, ids.len() + 7);
+    }
+}
+
+#[test]
+fn kv_cache_decoding_equals_full_recomputation() {
+    use burn::tensor::Device;
+    use maxv1_model::text::{KvCache, TextModel};
+    use maxv1_model::weights::Weights;
+    let device = Device::flex();
+    let dir = fixtures().join("tiny/untied");
+    let cfg = QwenVlConfig::from_file(&dir.join("config.json")).unwrap();
+    let text = TextModel::load(&mut Weights::open(&dir).unwrap(), &cfg.text, &device).unwrap();
+    // A text-only sequence: positions are arange on all three axes.
+    let ids: Vec<u32> = vec![5, 17, 42, 99, 3, 250, 77, 12, 8, 301];
+    let pos = |i: usize| [i as i64; 3];
+    let full = text.forward(
+        text.embed(&ids, cfg.image_token_id, None).unwrap(),
+        &(0..ids.len()).map(pos).collect::<Vec<_>>(),
+        &mut KvCache::default(),
+    );
+    let full: Vec<f32> = full.logits.into_data().try_to_vec().unwrap();
+    // Prefill 6 tokens, then 4 single steps.
+    let mut cache = KvCache::default();
+    let mut stepped: Vec<f32> = text
+        .forward(
+            text.embed(&ids[..6], cfg.image_token_id, None).unwrap(),
+            &(0..6).map(pos).collect::<Vec<_>>(),
+            &mut cache,
+        )
+        .logits
+        .into_data()
+        .try_to_vec()
+        .unwrap();
+    for i in 6..ids.len() {
+        let o = text.forward(text.embed(&ids[i..=i], cfg.image_token_id, None).unwrap(), &[pos(i)], &mut cache);
+        stepped.extend(o.logits.into_data().try_to_vec::<f32>().unwrap());
+    }
+    let (d, s) = max_diff(&stepped, &full);
+    assert!(d <= 1e-5 * s.max(1.0), "cached vs full: {d}");
+}
