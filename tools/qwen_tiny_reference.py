@@ -102,6 +102,11 @@ for name, tied, shard in [("tied", True, None), ("untied", False, "400KB")]:
     model = Qwen2_5_VLForConditionalGeneration._from_config(config(tied), attn_implementation="eager")
     reinit(model)
     model.to(torch.bfloat16).save_pretrained(d, max_shard_size=shard) if shard else model.to(torch.bfloat16).save_pretrained(d)
+    # A checkpoint folder ships its tokenizer and image-processor settings too.
+    for f in ["tokenizer.json", "tokenizer_config.json"]:
+        shutil.copy(TOK / f, d / f)
+    (d / "preprocessor_config.json").write_text(json.dumps({"min_pixels": 3136, "max_pixels": 12845056, "patch_size": 14,
+                                                         "merge_size": 2, "temporal_patch_size": 2}) + "\n")
     if name == "untied":
         nested = json.loads((d / "config.json").read_text())
         (d / "config.json").write_text(json.dumps(flat_config(nested), indent=2) + "\n")

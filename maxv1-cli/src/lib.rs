@@ -11,6 +11,7 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
 mod demo;
+mod inspect;
 mod metrics;
 mod prepare;
 mod progress;
@@ -43,6 +44,9 @@ enum Command {
     /// Draw predicted (green) and ground-truth (orange) trajectories on the camera image and in
     /// bird's-eye view.
     Viz(viz::VizArgs),
+    /// Load a Qwen2.5-VL checkpoint and run one image + prompt: config, token count, image grid,
+    /// top tokens, optional greedy decoding and tensor dump.
+    Inspect(inspect::InspectArgs),
     /// Project a sample's LiDAR sweep into the front camera as a depth map (paper Algorithm 1).
     #[command(name = "project-lidar")]
     ProjectLidar(project_lidar::ProjectArgs),
@@ -74,6 +78,7 @@ where
         Command::Viz(a) => viz::run(a),
         Command::PlotL2(a) => metrics::plot(a),
         Command::ProjectLidar(a) => project_lidar::run(a),
+        Command::Inspect(a) => inspect::run(a),
     }
 }
 

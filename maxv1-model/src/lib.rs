@@ -15,7 +15,8 @@
 //!
 //! - [`weights`]: checkpoint tensors (single file or shards, both key spellings, bf16 / f32);
 //! - [`vision`]: the Qwen2.5-ViT vision tower in Burn;
-//! - [`text`]: the Qwen2 decoder with M-RoPE, GQA and a KV cache.
+//! - [`text`]: the Qwen2 decoder with M-RoPE, GQA and a KV cache;
+//! - [`backbone`]: a checkpoint folder behind one API (prepare, prefill, greedy decoding).
 //!
 //! ```
 //! use maxv1_model::preprocess::smart_resize;
@@ -23,6 +24,7 @@
 //! ```
 #![deny(missing_docs)]
 
+pub mod backbone;
 pub mod chat;
 pub mod config;
 pub mod error;

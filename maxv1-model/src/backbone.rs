@@ -1,0 +1,114 @@
+//! A whole Qwen2.5-VL checkpoint folder behind one small API: embed an image and a prompt, run
+//! the decoder over embeddings with a cache, read hidden states and logits.
+
+use std::path::{Path, PathBuf};
+
+use burn::tensor::{Device, Tensor, TensorData};
+use image::RgbImage;
+
+use crate::chat::{ChatTokenizer, Message};
+use crate::config::QwenVlConfig;
+use crate::error::{ModelError, Result};
+use crate::positions::rope_index;
+use crate::preprocess::{ImageProcessorConfig, PixelValues, preprocess};
+use crate::text::{KvCache, TextModel, TextOutput};
+use crate::vision::VisionTower;
+use crate::weights::Weights;
+
+/// A loaded checkpoint: config, tokenizer, image processor, vision tower and language model.
+#[derive(Debug)]
+pub struct Backbone {
+    /// The folder it was loaded from.
+    pub dir: PathBuf,
+    /// Architecture.
+    pub config: QwenVlConfig,
+    /// Tokenizer and chat template.
+    pub tokenizer: ChatTokenizer,
+    /// Image processor settings.
+    pub image_processor: ImageProcessorConfig,
+    /// Vision tower.
+    pub vision: VisionTower,
+    /// Language model.
+    pub text: TextModel,
+}
+
+/// A prompt ready for the decoder.
+#[derive(Debug)]
+pub struct Prepared {
+    /// Token ids, image pads expanded.
+    pub ids: Vec<u32>,
+    /// The preprocessed image.
+    pub pixels: PixelValues,
+    /// 3-D positions per token.
+    pub positions: Vec<[i64; 3]>,
+    /// Offset of decoding positions (`get_rope_index`'s delta).
+    pub rope_delta: i64,
+}
+
+impl Backbone {
+    /// Loads `config.json`, the tokenizer, `preprocessor_config.json` (defaults if absent) and
+    /// the weights; every tensor of the checkpoint must be used.
+    pub fn load(dir: &Path, device: &Device) -> Result<Backbone> {
+        let config = QwenVlConfig::from_file(&dir.join("config.json"))?;
+        let tokenizer = ChatTokenizer::from_dir(dir)?;
+        let pp = dir.join("preprocessor_config.json");
+        let image_processor =
+            if pp.is_file() { ImageProcessorConfig::from_file(&pp)? } else { ImageProcessorConfig::default() };
+        let mut w = Weights::open(dir)?;
+        let vision = VisionTower::load(&mut w, &config.vision, device)?;
+        let text = TextModel::load(&mut w, &config.text, device)?;
+        let unused = w.unused("");
+        if !unused.is_empty() {
+            return Err(ModelError::Mismatch(format!(
+                "{} checkpoint tensors were not used: {:?}",
+                unused.len(),
+                unused
+            )));
+        }
+        Ok(Backbone { dir: dir.to_path_buf(), config, tokenizer, image_processor, vision, text })
+    }
+
+    /// One user turn (the image, then `prompt`) through the chat template with the generation
+    /// prompt, as `processor.apply_chat_template(..., add_generation_prompt=True)`.
+    pub fn prepare(&self, image: &RgbImage, prompt: &str) -> Result<Prepared> {
+        let pixels = preprocess(image, &self.image_processor)?;
+        let text = self.tokenizer.render(&[Message::user_with_image(prompt)], true)?;
+        let merge = self.config.vision.spatial_merge_size as u32;
+        let expanded = ChatTokenizer::expand_image_pads(&text, &[pixels.merged_tokens(merge)])?;
+        let ids = self.tokenizer.encode(&expanded)?;
+        let rope = rope_index(&ids, self.config.image_token_id, &[pixels.grid_thw], merge)?;
+        let positions = (0..ids.len()).map(|i| [0, 1, 2].map(|a| rope.positions[a][i])).collect();
+        Ok(Prepared { ids, pixels, positions, rope_delta: rope.rope_delta })
+    }
+
+    /// Prefill: vision tower, embedding merge and the decoder over the whole prompt.
+    pub fn prefill(&self, p: &Prepared, cache: &mut KvCache, device: &Device) -> Result<TextOutput> {
+        let x = Tensor::<2>::from_data(
+            TensorData::new(p.pixels.data.clone(), [p.pixels.patches(), p.pixels.row_len]),
+            device,
+        );
+        let vision = self.vision.forward(x, &[p.pixels.grid_thw]);
+        let emb = self.text.embed(&p.ids, self.config.image_token_id, Some(vision))?;
+        Ok(self.text.forward(emb, &p.positions, cache))
+    }
+
+    /// Greedy decoding of `n` text tokens after a prefill whose last logits are `last`.
+    pub fn greedy(&self, p: &Prepared, last: &[f32], n: usize, cache: &mut KvCache) -> Result<Vec<u32>> {
+        let argmax = |row: &[f32]| {
+            row.iter().enumerate().fold((0, f32::MIN), |b, (i, &v)| if v > b.1 { (i, v) } else { b }).0 as u32
+        };
+        let mut out = Vec::with_capacity(n);
+        let mut next = argmax(last);
+        for step in 0..n {
+            out.push(next);
+            if step + 1 == n {
+                break;
+            }
+            let pos = (p.ids.len() + step) as i64 + p.rope_delta;
+            let o = self.text.forward(self.text.embed(&[next], self.config.image_token_id, None)?, &[[pos; 3]], cache);
+            next =
+                argmax(&o.logits.into_data().try_to_vec::<f32>().map_err(|e| ModelError::Mismatch(format!("{e:?}")))?);
+        }
+        Ok(out)
+    }
+}
