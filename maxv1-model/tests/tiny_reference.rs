@@ -80,33 +80,6 @@ fn inputs_and_positions_match_transformers() {
     }
 }
 
-#[test]
-fn vision_tower_matches_transformers() {
-    use burn::tensor::{Device, Tensor, TensorData};
-    use maxv1_model::vision::VisionTower;
-    use maxv1_model::weights::Weights;
-    let device = Device::flex();
-    let image = image::open(fixtures().join("tiny/image.png")).unwrap().to_rgb8();
-    let pv = preprocess(&image, &ImageProcessorConfig::default()).unwrap();
-    for name in ["tied", "untied"] {
-        let dir = fixtures().join("tiny").join(name);
-        let cfg = QwenVlConfig::from_file(&dir.join("config.json")).unwrap();
-        let mut w = Weights::open(&dir).unwrap();
-        let tower = VisionTower::load(&mut w, &cfg.vision, &device).unwrap();
-        assert!(w.unused("visual.").is_empty(), "{name}: unused {:?}", w.unused("visual."));
-        let x = Tensor::<2>::from_data(TensorData::new(pv.data.clone(), [pv.patches(), pv.row_len]), &device);
-        let out: Vec<f32> = tower.forward(x, &[pv.grid_thw]).into_data().try_to_vec().unwrap();
-        let bytes = std::fs::read(dir.join("reference.safetensors")).unwrap();
-        let r = SafeTensors::deserialize(&bytes).unwrap();
-        let want: Vec<f32> = bytemuck::pod_collect_to_vec(r.tensor("vision_output").unwrap().data());
-        assert_eq!(out.len(), want.len());
-        let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
-        let worst = out.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
-        eprintln!("{name}: vision output max |diff| {worst:.3e}, max |value| {scale:.3}");
-        assert!(worst <= 1e-4 * scale.max(1.0), "{name}: {worst}");
-    }
-}
-
 fn floats(st: &SafeTensors, name: &str) -> Vec<f32> {
     bytemuck::pod_collect_to_vec(st.tensor(name).unwrap().data())
 }
@@ -118,61 +91,49 @@ fn max_diff(a: &[f32], b: &[f32]) -> (f32, f32) {
 }
 
 #[test]
-fn decoder_hidden_states_logits_and_greedy_tokens_match_transformers() {
+fn vision_decoder_and_greedy_tokens_match_transformers() {
     use burn::tensor::{Device, Tensor, TensorData};
-    use maxv1_model::text::{KvCache, TextModel};
-    use maxv1_model::vision::VisionTower;
-    use maxv1_model::weights::Weights;
+    use maxv1_model::backbone::Backbone;
+    use maxv1_model::text::KvCache;
     let device = Device::flex();
     let image = image::open(fixtures().join("tiny/image.png")).unwrap().to_rgb8();
-    let pv = preprocess(&image, &ImageProcessorConfig::default()).unwrap();
     for name in ["tied", "untied"] {
         let dir = fixtures().join("tiny").join(name);
-        let cfg = QwenVlConfig::from_file(&dir.join("config.json")).unwrap();
-        let mut w = Weights::open(&dir).unwrap();
-        let tower = VisionTower::load(&mut w, &cfg.vision, &device).unwrap();
-        let text = TextModel::load(&mut w, &cfg.text, &device).unwrap();
-        assert!(w.unused("").is_empty(), "{name}: unused tensors {:?}", w.unused(""));
+        // Loading fails if any checkpoint tensor is left unused.
+        let bb = Backbone::load(&dir, &device).unwrap();
         let bytes = std::fs::read(dir.join("reference.safetensors")).unwrap();
         let r = SafeTensors::deserialize(&bytes).unwrap();
-        let ids: Vec<u32> = ints(&r, "input_ids").iter().map(|&v| v as u32).collect();
-        let x = Tensor::<2>::from_data(TensorData::new(pv.data.clone(), [pv.patches(), pv.row_len]), &device);
-        let vision = tower.forward(x, &[pv.grid_thw]);
-        let rope = rope_index(&ids, cfg.image_token_id, &[pv.grid_thw], 2).unwrap();
-        let positions: Vec<[i64; 3]> = (0..ids.len()).map(|i| [0, 1, 2].map(|a| rope.positions[a][i])).collect();
-        let emb = text.embed(&ids, cfg.image_token_id, Some(vision)).unwrap();
+        let p = bb.prepare(&image, "You want follow the road. Every 0.5s").unwrap();
+        assert_eq!(p.ids.iter().map(|&v| v as i64).collect::<Vec<_>>(), ints(&r, "input_ids"));
+
+        let x = Tensor::<2>::from_data(
+            TensorData::new(p.pixels.data.clone(), [p.pixels.patches(), p.pixels.row_len]),
+            &device,
+        );
+        let vision: Vec<f32> = bb.vision.forward(x, &[p.pixels.grid_thw]).into_data().try_to_vec().unwrap();
+        let (d, s) = max_diff(&vision, &floats(&r, "vision_output"));
+        eprintln!("{name}: vision output max |diff| {d:.2e} (scale {s:.2})");
+        assert!(d <= 1e-4 * s.max(1.0), "{name}: vision output");
+
         let mut cache = KvCache::default();
-        let out = text.forward(emb, &positions, &mut cache);
+        let out = bb.prefill(&p, &mut cache, &device).unwrap();
         for (i, h) in out.hidden_states.iter().enumerate() {
             let got: Vec<f32> = h.clone().into_data().try_to_vec().unwrap();
             let (d, s) = max_diff(&got, &floats(&r, &format!("hidden_states.{i}")));
             eprintln!("{name}: hidden state {i} max |diff| {d:.2e} (scale {s:.2})");
             assert!(d <= 1e-4 * s.max(1.0), "{name}: hidden state {i}");
         }
-        let logits: Vec<f32> = out.logits.clone().into_data().try_to_vec().unwrap();
+        let logits: Vec<f32> = out.logits.into_data().try_to_vec().unwrap();
         let (d, s) = max_diff(&logits, &floats(&r, "logits"));
         eprintln!("{name}: logits max |diff| {d:.2e} (max |logit| {s:.2})");
         assert!(d <= 1e-4 * s, "{name}: logits");
 
-        // Greedy decoding with the KV cache: one token at a time at position i + rope_delta.
-        let vocab = cfg.text.vocab_size;
-        let argmax = |row: &[f32]| {
-            row.iter().enumerate().fold((0, f32::MIN), |b, (i, &v)| if v > b.1 { (i, v) } else { b }).0 as u32
-        };
-        let mut next = argmax(&logits[(ids.len() - 1) * vocab..]);
-        let mut generated = vec![next];
-        let mut all = ids.clone();
-        for _ in 1..8 {
-            all.push(next);
-            let pos = all.len() as i64 - 1 + rope.rope_delta;
-            let e = text.embed(&[next], cfg.image_token_id, None).unwrap();
-            let o = text.forward(e, &[[pos; 3]], &mut cache);
-            next = argmax(&o.logits.into_data().try_to_vec::<f32>().unwrap());
-            generated.push(next);
-        }
+        // Greedy decoding with the KV cache, one token at a time at position i + rope_delta.
+        let last = &logits[(p.ids.len() - 1) * bb.config.text.vocab_size..];
+        let generated = bb.greedy(&p, last, 8, &mut cache).unwrap();
         let want: Vec<u32> = ints(&r, "generated").iter().map(|&v| v as u32).collect();
         assert_eq!(generated, want, "{name}: greedy tokens");
-        assert_eq!(cache.len, ids.len() + 7);
+        assert_eq!(cache.len, p.ids.len() + 7);
     }
 }
 
