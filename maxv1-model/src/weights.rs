@@ -118,3 +118,40 @@ impl Weights {
         self.keys.keys().filter(|k| k.starts_with(prefix) && !self.taken.contains(*k)).cloned().collect()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::collections::HashMap;
+
+    use safetensors::tensor::TensorView;
+
+    use super::*;
+
+    #[test]
+    fn both_key_spellings_shapes_and_unused() {
+        let d = std::env::temp_dir().join(format!("maxv1-weights-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        let a: Vec<u8> = [1.0f32, 2.0, 3.0, 4.0].iter().flat_map(|v| v.to_le_bytes()).collect();
+        // bf16 1.5 = 0x3FC0.
+        let b: Vec<u8> = [0x3FC0u16, 0x3FC0].iter().flat_map(|v| v.to_le_bytes()).collect();
+        let mut t = HashMap::new();
+        t.insert("model.visual.blocks.0.norm1.weight".to_string(), TensorView::new(Dtype::F32, vec![4], &a).unwrap());
+        t.insert("model.language_model.norm.weight".to_string(), TensorView::new(Dtype::BF16, vec![2], &b).unwrap());
+        t.insert("lm_head.weight".to_string(), TensorView::new(Dtype::F32, vec![2, 2], &a).unwrap());
+        safetensors::serialize_to_file(t, None, &d.join("model.safetensors")).unwrap();
+        let device = Device::flex();
+        let mut w = Weights::open(&d).unwrap();
+        let v: Vec<f32> =
+            w.take("visual.blocks.0.norm1.weight", [4], &device).unwrap().into_data().try_to_vec().unwrap();
+        assert_eq!(v, vec![1.0, 2.0, 3.0, 4.0]);
+        let n: Vec<f32> = w.take("model.norm.weight", [2], &device).unwrap().into_data().try_to_vec().unwrap();
+        assert_eq!(n, vec![1.5, 1.5]);
+        let e = w.take::<1>("lm_head.weight", [4], &device).unwrap_err().to_string();
+        assert!(e.contains("'lm_head.weight'") && e.contains("[2, 2]") && e.contains("[4]"), "{e}");
+        let e = w.take::<1>("model.embed_tokens.weight", [4], &device).unwrap_err().to_string();
+        assert!(e.contains("no tensor 'model.embed_tokens.weight'"), "{e}");
+        assert_eq!(w.unused(""), vec!["lm_head.weight".to_string()]);
+        assert!(w.take::<1>("model.norm.weight", [2], &device).unwrap_err().to_string().contains("taken twice"));
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+}
