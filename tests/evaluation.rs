@@ -2,7 +2,7 @@
 
 use std::path::Path;
 
-use maxv1_e2e::maxv1;
+use maxv1_e2e::{maxv1, synth_and_index};
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
@@ -11,23 +11,7 @@ fn s(p: &Path) -> &str {
 #[test]
 fn metrics_viz_and_plot_on_the_synthetic_world() {
     let d = tempfile::tempdir().unwrap();
-    let root = d.path().join("w");
-    maxv1(&[
-        "synth",
-        "--out",
-        s(&root),
-        "--scenes",
-        "5",
-        "--samples-per-scene",
-        "16",
-        "--image-size",
-        "128x72",
-        "--lidar-azimuth-steps",
-        "8",
-    ])
-    .unwrap();
-    let index = d.path().join("all.jsonl");
-    maxv1(&["prepare", "--dataroot", s(&root), "--version", "v1.0-synth", "--out", s(&index)]).unwrap();
+    let (root, index) = synth_and_index(d.path(), 5, 16, "128x72", 8).unwrap();
     let oracle = root.join("oracle.jsonl");
 
     // The oracle against the index, with collision from the world's annotations.
@@ -114,23 +98,7 @@ fn metrics_viz_and_plot_on_the_synthetic_world() {
 #[test]
 fn project_lidar_writes_npy_png_and_overlay() {
     let d = tempfile::tempdir().unwrap();
-    let root = d.path().join("w");
-    maxv1(&[
-        "synth",
-        "--out",
-        s(&root),
-        "--scenes",
-        "2",
-        "--samples-per-scene",
-        "3",
-        "--image-size",
-        "320x180",
-        "--lidar-azimuth-steps",
-        "256",
-    ])
-    .unwrap();
-    let index = d.path().join("i.jsonl");
-    maxv1(&["prepare", "--dataroot", s(&root), "--version", "v1.0-synth", "--out", s(&index)]).unwrap();
+    let (root, index) = synth_and_index(d.path(), 2, 3, "320x180", 256).unwrap();
     let tok = maxv1_data::index::read_index(&index).unwrap()[1].sample_token.clone();
     let (npy, png, over) = (d.path().join("d.npy"), d.path().join("d.png"), d.path().join("o.png"));
     maxv1(&["project-lidar", "--dataroot", s(&root), "--sample", &tok, "--out", s(&npy), "--overlay", s(&over)])
