@@ -14,11 +14,20 @@ use safetensors::{Dtype, SafeTensors};
 
 use crate::error::{ModelError, Result};
 
-/// The tensors of a checkpoint, by canonical key (hub spelling).
+/// Where one tensor lives: its file, dtype, shape and byte range in the mapping.
+#[derive(Debug, Clone)]
+struct Entry {
+    file: usize,
+    dtype: Dtype,
+    shape: Vec<usize>,
+    bytes: std::ops::Range<usize>,
+}
+
+/// The tensors of a checkpoint, by canonical key (hub spelling). Each file's header is parsed
+/// once, at [`Weights::open`]; taking a tensor only reads its bytes from the mapping.
 pub struct Weights {
     files: Vec<(PathBuf, memmap2::Mmap)>,
-    /// Canonical key -> (file index, key in the file).
-    keys: BTreeMap<String, (usize, String)>,
+    keys: BTreeMap<String, Entry>,
     taken: BTreeSet<String>,
 }
 
@@ -62,9 +71,18 @@ impl Weights {
             // SAFETY: read-only mapping of a checkpoint file for the lifetime of `Weights`.
             let map = unsafe { memmap2::Mmap::map(&f) }.map_err(|e| bad(&path, e.to_string()))?;
             let st = SafeTensors::deserialize(&map).map_err(|e| bad(&path, e.to_string()))?;
-            let i = w.files.len();
-            for key in st.names() {
-                if w.keys.insert(canonical(key), (i, key.to_string())).is_some() {
+            let file = w.files.len();
+            let base = map.as_ptr() as usize;
+            for (key, view) in st.tensors() {
+                // The view borrows the mapping: its offset from the mapping's start is stable.
+                let start = view.data().as_ptr() as usize - base;
+                let entry = Entry {
+                    file,
+                    dtype: view.dtype(),
+                    shape: view.shape().to_vec(),
+                    bytes: start..start + view.data().len(),
+                };
+                if w.keys.insert(canonical(&key), entry).is_some() {
                     return Err(bad(&path, format!("tensor '{key}' appears twice in the checkpoint")));
                 }
             }
@@ -76,23 +94,19 @@ impl Weights {
 
     /// Takes tensor `key` (hub spelling) as f32, checking its shape.
     pub fn take<const D: usize>(&mut self, key: &str, shape: [usize; D], device: &Device) -> Result<Tensor<D>> {
-        let (fi, file_key) = self.keys.get(key).cloned().ok_or_else(|| {
+        let e = self.keys.get(key).ok_or_else(|| {
             ModelError::Mismatch(format!("checkpoint has no tensor '{key}' (expected shape {shape:?})"))
         })?;
-        let (path, map) = &self.files[fi];
-        let st = SafeTensors::deserialize(map).map_err(|e| bad(path, e.to_string()))?;
-        let t = st.tensor(&file_key).map_err(|e| bad(path, e.to_string()))?;
-        if t.shape() != shape {
-            return Err(ModelError::Mismatch(format!("tensor '{key}' has shape {:?}, expected {shape:?}", t.shape())));
+        if e.shape != shape {
+            return Err(ModelError::Mismatch(format!("tensor '{key}' has shape {:?}, expected {shape:?}", e.shape)));
         }
-        let values: Vec<f32> = match t.dtype() {
-            Dtype::F32 => t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+        let data = &self.files[e.file].1[e.bytes.clone()];
+        let values: Vec<f32> = match e.dtype {
+            Dtype::F32 => data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
             // bf16 is the top half of an f32.
-            Dtype::BF16 => t
-                .data()
-                .chunks_exact(2)
-                .map(|c| f32::from_bits((u16::from_le_bytes([c[0], c[1]]) as u32) << 16))
-                .collect(),
+            Dtype::BF16 => {
+                data.chunks_exact(2).map(|c| f32::from_bits((u16::from_le_bytes([c[0], c[1]]) as u32) << 16)).collect()
+            }
             other => {
                 return Err(ModelError::Mismatch(format!(
                     "tensor '{key}' has dtype {other:?}; bf16 and f32 are supported"
