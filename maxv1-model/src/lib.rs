@@ -1,7 +1,8 @@
 //! # maxv1-model
 //!
-//! The Qwen2.5-VL backbone of Max-V1. This crate holds so far the model-independent parts that
-//! turn an image and a prompt into model inputs, each matching transformers exactly:
+//! The Max-V1 model: the Qwen2.5-VL backbone in Burn, numerically equal to transformers, and the
+//! waypoint formulation on top of it. The parts that turn an image and a prompt into model
+//! inputs, each matching transformers exactly:
 //!
 //! - [`preprocess`]: the image processor (smart_resize, Pillow-exact BICUBIC resize, CLIP
 //!   normalisation, patchify into `pixel_values [N, 1176]` and `image_grid_thw`);
@@ -16,7 +17,11 @@
 //! - [`weights`]: checkpoint tensors (single file or shards, both key spellings, bf16 / f32);
 //! - [`vision`]: the Qwen2.5-ViT vision tower in Burn;
 //! - [`text`]: the Qwen2 decoder with M-RoPE, GQA and a KV cache;
-//! - [`backbone`]: a checkpoint folder behind one API (prepare, prefill, greedy decoding).
+//! - [`backbone`]: a checkpoint folder behind one API (prepare, prefill, greedy decoding);
+//! - [`planner`]: Max-V1 itself: waypoint tokens, the waypoint head, teacher-forced and
+//!   KV-cached waypoint decoding, the text baseline, RGB-D input;
+//! - [`export`]: writing checkpoints back in the HF layout (f32 or bf16), random initialisation;
+//! - [`presets`]: the built-in `tiny` model of the demo and the tests.
 //!
 //! ```
 //! use maxv1_model::preprocess::smart_resize;
@@ -28,8 +33,11 @@ pub mod backbone;
 pub mod chat;
 pub mod config;
 pub mod error;
+pub mod export;
+pub mod planner;
 pub mod positions;
 pub mod preprocess;
+pub mod presets;
 pub mod text;
 pub mod vision;
 pub mod weights;

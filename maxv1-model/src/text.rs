@@ -10,6 +10,7 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use crate::config::TextConfig;
 use crate::error::{ModelError, Result};
+use crate::export::{NamedTensor, push, push_linear};
 use crate::vision::{RmsNorm, rotate_half};
 use crate::weights::Weights;
 
@@ -88,7 +89,7 @@ impl TextModel {
         let lm_head =
             if cfg.tie_word_embeddings { None } else { Some(w.linear("lm_head", d, cfg.vocab_size, false, device)?) };
         Ok(TextModel {
-            embed_tokens: Param::from_tensor(w.take("model.embed_tokens.weight", [cfg.vocab_size, d], device)?),
+            embed_tokens: w.param("model.embed_tokens.weight", [cfg.vocab_size, d], device)?,
             layers,
             norm: RmsNorm::load(w, "model.norm", d, cfg.rms_norm_eps, device)?,
             lm_head,
@@ -170,6 +171,59 @@ impl TextModel {
     /// # Shapes
     /// `x`: `[L, D]`, `positions`: L -> hidden states and logits of the L new tokens
     pub fn forward(&self, x: Tensor<2>, positions: &[[i64; 3]], cache: &mut KvCache) -> TextOutput {
+        let hidden_states = self.run(x, positions, cache, true);
+        let logits = self.logits(hidden_states.last().expect("the final state").clone());
+        TextOutput { hidden_states, logits }
+    }
+
+    /// As [`TextModel::forward`], but only the final normalised hidden state `[L, D]` and no
+    /// logits: the waypoint head reads hidden states, and a `[L, 151936]` logits matrix would
+    /// dominate the cost of a step.
+    pub fn hidden(&self, x: Tensor<2>, positions: &[[i64; 3]], cache: &mut KvCache) -> Tensor<2> {
+        self.run(x, positions, cache, false).pop().expect("the final state")
+    }
+
+    /// The LM head (the tied embedding when there is no `lm_head`): `[L, D] -> [L, vocab rows]`.
+    pub fn logits(&self, h: Tensor<2>) -> Tensor<2> {
+        match &self.lm_head {
+            Some(head) => head.forward(h),
+            None => h.matmul(self.embed_tokens.val().transpose()),
+        }
+    }
+
+    /// Rows of the embedding (`vocab_size`).
+    pub fn vocab_rows(&self) -> usize {
+        self.embed_tokens.val().dims()[0]
+    }
+
+    /// Width D.
+    pub fn width(&self) -> usize {
+        self.embed_tokens.val().dims()[1]
+    }
+
+    /// Appends the language model's tensors in the checkpoint's layout and key spelling.
+    pub fn export(&self, out: &mut Vec<NamedTensor>) {
+        push(out, "model.embed_tokens.weight", self.embed_tokens.val());
+        for (l, layer) in self.layers.iter().enumerate() {
+            let k = |s: &str| format!("model.layers.{l}.{s}");
+            push(out, &k("input_layernorm.weight"), layer.input_layernorm.weight.val());
+            push(out, &k("post_attention_layernorm.weight"), layer.post_attention_layernorm.weight.val());
+            push_linear(out, &k("self_attn.q_proj"), &layer.q_proj);
+            push_linear(out, &k("self_attn.k_proj"), &layer.k_proj);
+            push_linear(out, &k("self_attn.v_proj"), &layer.v_proj);
+            push_linear(out, &k("self_attn.o_proj"), &layer.o_proj);
+            push_linear(out, &k("mlp.gate_proj"), &layer.gate_proj);
+            push_linear(out, &k("mlp.up_proj"), &layer.up_proj);
+            push_linear(out, &k("mlp.down_proj"), &layer.down_proj);
+        }
+        push(out, "model.norm.weight", self.norm.weight.val());
+        if let Some(head) = &self.lm_head {
+            push_linear(out, "lm_head", head);
+        }
+    }
+
+    /// The decoder layers and the final norm; with `all`, the input of every layer too.
+    fn run(&self, x: Tensor<2>, positions: &[[i64; 3]], cache: &mut KvCache, all: bool) -> Vec<Tensor<2>> {
         let device = x.device();
         let [l, d] = x.dims();
         let (hd, heads, kvh) = (self.head_dim, self.heads, self.kv_heads);
@@ -180,7 +234,10 @@ impl TextModel {
         let mask: Vec<f32> =
             (0..l * total).map(|k| if k % total <= past + k / total { 0.0 } else { f32::NEG_INFINITY }).collect();
         let mask = Tensor::<2>::from_data(TensorData::new(mask, [l, total]), &device).unsqueeze_dim::<3>(0);
-        let mut hidden = vec![x.clone()];
+        let mut hidden = Vec::new();
+        if all {
+            hidden.push(x.clone());
+        }
         let mut x = x;
         for (li, layer) in self.layers.iter().enumerate() {
             let h = layer.input_layernorm.forward(x.clone());
@@ -208,17 +265,12 @@ impl TextModel {
             x = x + layer.o_proj.forward(attn);
             let h = layer.post_attention_layernorm.forward(x.clone());
             x = x + layer.down_proj.forward(silu(layer.gate_proj.forward(h.clone())) * layer.up_proj.forward(h));
-            if li + 1 < self.layers.len() {
+            if all && li + 1 < self.layers.len() {
                 hidden.push(x.clone());
             }
         }
         cache.len = total;
-        let x = self.norm.forward(x);
-        hidden.push(x.clone());
-        let logits = match &self.lm_head {
-            Some(head) => head.forward(x),
-            None => x.matmul(self.embed_tokens.val().transpose()),
-        };
-        TextOutput { hidden_states: hidden, logits }
+        hidden.push(self.norm.forward(x));
+        hidden
     }
 }

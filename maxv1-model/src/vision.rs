@@ -7,11 +7,15 @@ use burn::module::{Module, Param};
 use burn::nn::Linear;
 use burn::tensor::activation::{gelu, silu, softmax};
 use burn::tensor::{Device, Int, Tensor, TensorData};
+use rand::SeedableRng;
 
 use crate::config::VisionConfig;
 use crate::error::Result;
+use crate::export::{NamedTensor, push, push_linear};
 use crate::positions::{vision_rotary_ids, window_layout};
-use crate::weights::Weights;
+use crate::weights::{Weights, param};
+
+const PATCH_EMBED: &str = "visual.patch_embed.proj.weight";
 
 /// RMSNorm in f32: `w * x / sqrt(mean(x^2) + eps)` (Qwen2.5-ViT hard-codes eps 1e-6).
 #[derive(Module, Debug)]
@@ -25,7 +29,7 @@ pub struct RmsNorm {
 impl RmsNorm {
     /// Loads `key.weight`.
     pub fn load(w: &mut Weights, key: &str, dim: usize, eps: f64, device: &Device) -> Result<Self> {
-        Ok(RmsNorm { weight: Param::from_tensor(w.take(&format!("{key}.weight"), [dim], device)?), eps })
+        Ok(RmsNorm { weight: w.param(&format!("{key}.weight"), [dim], device)?, eps })
     }
 
     /// # Shapes
@@ -61,6 +65,8 @@ pub struct VisionTower {
     hidden: usize,
     merge: usize,
     patch: usize,
+    temporal: usize,
+    in_channels: usize,
     window: usize,
     full_attention: Vec<usize>,
 }
@@ -88,11 +94,8 @@ impl VisionTower {
     pub fn load(w: &mut Weights, cfg: &VisionConfig, device: &Device) -> Result<Self> {
         let (h, i) = (cfg.hidden_size, cfg.intermediate_size);
         let k = cfg.in_channels * cfg.temporal_patch_size * cfg.patch_size * cfg.patch_size;
-        let conv: Tensor<5> = w.take(
-            "visual.patch_embed.proj.weight",
-            [h, cfg.in_channels, cfg.temporal_patch_size, cfg.patch_size, cfg.patch_size],
-            device,
-        )?;
+        let conv: Tensor<5> =
+            w.take(PATCH_EMBED, [h, cfg.in_channels, cfg.temporal_patch_size, cfg.patch_size, cfg.patch_size], device)?;
         let mut blocks = Vec::with_capacity(cfg.depth);
         for b in 0..cfg.depth {
             let p = |s: &str| format!("visual.blocks.{b}.{s}");
@@ -108,7 +111,7 @@ impl VisionTower {
         }
         let m = h * cfg.spatial_merge_size * cfg.spatial_merge_size;
         Ok(VisionTower {
-            patch_embed: Param::from_tensor(conv.reshape([h, k]).transpose()),
+            patch_embed: param(PATCH_EMBED, conv.reshape([h, k]).transpose()),
             blocks,
             ln_q: RmsNorm::load(w, "visual.merger.ln_q", h, 1e-6, device)?,
             mlp0: w.linear("visual.merger.mlp.0", m, m, true, device)?,
@@ -117,9 +120,60 @@ impl VisionTower {
             hidden: h,
             merge: cfg.spatial_merge_size,
             patch: cfg.patch_size,
+            temporal: cfg.temporal_patch_size,
+            in_channels: cfg.in_channels,
             window: cfg.window_size,
             full_attention: cfg.fullatt_block_indexes.clone(),
         })
+    }
+
+    /// Input channels of the patch embedding (3, or 4 with the depth channel).
+    pub fn in_channels(&self) -> usize {
+        self.in_channels
+    }
+
+    /// Adds a fourth (depth) input channel to the patch embedding for RGB-D input (the paper's
+    /// LiDAR ablation). The checkpoint's RGB weights are kept; the depth weights are
+    /// Xavier-uniform initialised from `seed` with the fan-in and fan-out of the 4-channel
+    /// Conv3d, `U(+-sqrt(6 / (fan_in + fan_out)))`. A patch row is laid out channel-major
+    /// (`c * t*p*p + ti * p*p + ...`, the Conv3d's `[C, T, P, P]` flattened), so the depth block
+    /// is appended after the three colour blocks and its `t` temporal copies see the same
+    /// (duplicated) depth frame, as the colour channels do.
+    pub fn with_depth_channel(mut self, seed: u64) -> Self {
+        assert_eq!(self.in_channels, 3, "the patch embedding already has {} channels", self.in_channels);
+        let block = self.temporal * self.patch * self.patch;
+        let fan_in = 4 * block;
+        let fan_out = self.hidden * block;
+        let bound = (6.0 / (fan_in + fan_out) as f64).sqrt() as f32;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let depth: Vec<f32> =
+            (0..block * self.hidden).map(|_| rand::RngExt::random_range(&mut rng, -bound..bound)).collect();
+        // Built as the Conv3d's [hidden, 4 * block] and transposed, the layout a loaded 4-channel
+        // checkpoint has, so a saved and reloaded RGB-D tower computes bit for bit the same.
+        let w = self.patch_embed.val().transpose();
+        let depth = Tensor::<2>::from_data(TensorData::new(depth, [self.hidden, block]), &w.device());
+        self.patch_embed = param(PATCH_EMBED, Tensor::cat(vec![w, depth], 1).transpose());
+        self.in_channels = 4;
+        self
+    }
+
+    /// Appends this tower's tensors in the checkpoint's layout and key spelling.
+    pub fn export(&self, out: &mut Vec<NamedTensor>) {
+        let (h, p) = (self.hidden, self.patch);
+        push(out, PATCH_EMBED, self.patch_embed.val().transpose().reshape([h, self.in_channels, self.temporal, p, p]));
+        for (b, blk) in self.blocks.iter().enumerate() {
+            let k = |s: &str| format!("visual.blocks.{b}.{s}");
+            push(out, &k("norm1.weight"), blk.norm1.weight.val());
+            push(out, &k("norm2.weight"), blk.norm2.weight.val());
+            push_linear(out, &k("attn.qkv"), &blk.qkv);
+            push_linear(out, &k("attn.proj"), &blk.proj);
+            push_linear(out, &k("mlp.gate_proj"), &blk.gate_proj);
+            push_linear(out, &k("mlp.up_proj"), &blk.up_proj);
+            push_linear(out, &k("mlp.down_proj"), &blk.down_proj);
+        }
+        push(out, "visual.merger.ln_q.weight", self.ln_q.weight.val());
+        push_linear(out, "visual.merger.mlp.0", &self.mlp0);
+        push_linear(out, "visual.merger.mlp.2", &self.mlp2);
     }
 
     /// The merged vision tokens, images concatenated in raster order.

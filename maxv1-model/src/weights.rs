@@ -7,7 +7,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
-use burn::module::Param;
+use burn::module::{Param, ParamId};
 use burn::nn::Linear;
 use burn::tensor::{Device, Tensor, TensorData};
 use safetensors::{Dtype, SafeTensors};
@@ -52,6 +52,20 @@ fn canonical(key: &str) -> String {
     }
 }
 
+/// A trainable parameter whose [`ParamId`] is a hash of its checkpoint key, not a random number:
+/// the optimizer state saved with a training checkpoint is keyed by these ids, so a resumed run
+/// finds each moment again although its parameters were created anew.
+pub fn param<const D: usize>(key: &str, tensor: Tensor<D>) -> Param<Tensor<D>> {
+    let mut p = Param::from_tensor(tensor);
+    p.id = ParamId::from(stable_hash(key));
+    p
+}
+
+/// FNV-1a: stable across runs, platforms and Rust versions (unlike `DefaultHasher`).
+fn stable_hash(s: &str) -> u64 {
+    s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3))
+}
+
 impl Weights {
     /// Opens every safetensors file of a checkpoint folder.
     pub fn open(dir: &Path) -> Result<Weights> {
@@ -64,9 +78,17 @@ impl Weights {
         } else {
             vec!["model.safetensors".into()]
         };
+        Weights::open_files(names.iter().map(|n| dir.join(n)))
+    }
+
+    /// Opens one safetensors file.
+    pub fn open_file(path: &Path) -> Result<Weights> {
+        Weights::open_files(std::iter::once(path.to_path_buf()))
+    }
+
+    fn open_files(paths: impl Iterator<Item = PathBuf>) -> Result<Weights> {
         let mut w = Weights { files: Vec::new(), keys: BTreeMap::new(), taken: BTreeSet::new() };
-        for name in names {
-            let path = dir.join(&name);
+        for path in paths {
             let f = std::fs::File::open(&path).map_err(|e| bad(&path, e.to_string()))?;
             // SAFETY: read-only mapping of a checkpoint file for the lifetime of `Weights`.
             let map = unsafe { memmap2::Mmap::map(&f) }.map_err(|e| bad(&path, e.to_string()))?;
@@ -90,6 +112,11 @@ impl Weights {
             w.files.push((path, map));
         }
         Ok(w)
+    }
+
+    /// The stored shape of `key`, if the checkpoint has it.
+    pub fn shape(&self, key: &str) -> Option<&[usize]> {
+        self.keys.get(key).map(|e| e.shape.as_slice())
     }
 
     /// Takes tensor `key` (hub spelling) as f32, checking its shape.
@@ -119,12 +146,17 @@ impl Weights {
         Ok(Tensor::from_data(TensorData::new(values, shape), device))
     }
 
+    /// Tensor `key` as a trainable parameter whose id is derived from the key (see [`param`]).
+    pub fn param<const D: usize>(&mut self, key: &str, shape: [usize; D], device: &Device) -> Result<Param<Tensor<D>>> {
+        Ok(param(key, self.take(key, shape, device)?))
+    }
+
     /// A PyTorch `nn.Linear` (weight `[out, in]`) as a Burn `Linear` (weight `[in, out]`).
     pub fn linear(&mut self, prefix: &str, d_in: usize, d_out: usize, bias: bool, device: &Device) -> Result<Linear> {
-        let weight = self.take(&format!("{prefix}.weight"), [d_out, d_in], device)?.transpose();
-        let bias =
-            if bias { Some(Param::from_tensor(self.take(&format!("{prefix}.bias"), [d_out], device)?)) } else { None };
-        Ok(Linear { weight: Param::from_tensor(weight), bias })
+        let key = format!("{prefix}.weight");
+        let weight = param(&key, self.take(&key, [d_out, d_in], device)?.transpose());
+        let bias = if bias { Some(self.param(&format!("{prefix}.bias"), [d_out], device)?) } else { None };
+        Ok(Linear { weight, bias })
     }
 
     /// Keys starting with `prefix` that were never taken.

@@ -157,36 +157,83 @@ impl PixelValues {
 
 /// Preprocesses one RGB image.
 pub fn preprocess(image: &RgbImage, cfg: &ImageProcessorConfig) -> Result<PixelValues> {
+    let (img, _) = resized(image, cfg)?;
+    Ok(patchify(&normalized_planes(&img, cfg), img.width() as usize, img.height() as usize, cfg))
+}
+
+/// The size smart_resize gives `image` (`(width, height)`): an RGB-D caller projects its depth
+/// map at this size, so the sparse depth is never resampled.
+pub fn resized_size(width: u32, height: u32, cfg: &ImageProcessorConfig) -> Result<(u32, u32)> {
+    let (h, w) = smart_resize(height, width, cfg.factor(), cfg.min_pixels, cfg.max_pixels)?;
+    Ok((w, h))
+}
+
+/// Metres that map to 1.0 in the depth channel of RGB-D input.
+pub const DEPTH_RANGE_M: f32 = 80.0;
+
+/// Preprocesses an RGB-D image (the paper's LiDAR ablation): the three colour channels exactly
+/// as [`preprocess`], then a fourth channel `min(d, 80 m) / 80 m`, with 0 where no LiDAR point
+/// falls (no mean subtraction, so "no depth" is exactly zero and contributes nothing through the
+/// Xavier-initialised depth weights). `depth` is row-major at the resized size
+/// ([`resized_size`]), 0 = no return.
+pub fn preprocess_rgbd(image: &RgbImage, depth: &[f32], cfg: &ImageProcessorConfig) -> Result<PixelValues> {
+    let (img, (h, w)) = resized(image, cfg)?;
+    if depth.len() != (h * w) as usize {
+        return Err(ModelError::BadImage {
+            height: image.height(),
+            width: image.width(),
+            reason: format!(
+                "the depth map has {} values, expected {w}x{h} = {} (the resized size)",
+                depth.len(),
+                h * w
+            ),
+        });
+    }
+    let [r, g, b] = normalized_planes(&img, cfg);
+    let d = depth.iter().map(|&v| if v.is_finite() && v > 0.0 { v.min(DEPTH_RANGE_M) / DEPTH_RANGE_M } else { 0.0 });
+    Ok(patchify(&[r, g, b, d.collect()], w as usize, h as usize, cfg))
+}
+
+/// The image at its smart_resize size (a copy only when the size changes) and that size `(h, w)`.
+fn resized<'a>(
+    image: &'a RgbImage,
+    cfg: &ImageProcessorConfig,
+) -> Result<(std::borrow::Cow<'a, RgbImage>, (u32, u32))> {
     let (h0, w0) = (image.height(), image.width());
     let (h, w) = smart_resize(h0, w0, cfg.factor(), cfg.min_pixels, cfg.max_pixels)?;
-    let resized;
-    let img = if (h, w) == (h0, w0) {
-        image
+    if (h, w) == (h0, w0) {
+        Ok((std::borrow::Cow::Borrowed(image), (h, w)))
     } else {
-        resized = resize_bicubic(image, w, h);
-        &resized
-    };
-    let (p, m, t) = (cfg.patch_size as usize, cfg.merge_size as usize, cfg.temporal_patch_size as usize);
-    let (gh, gw) = (h as usize / p, w as usize / p);
-    let row_len = 3 * t * p * p;
-    // Rescale then normalise, in f32 as transformers does: f32(f64(x) / 255), (x - mean) / std.
-    let planes: [Vec<f32>; 3] = std::array::from_fn(|c| {
+        Ok((std::borrow::Cow::Owned(resize_bicubic(image, w, h)), (h, w)))
+    }
+}
+
+/// Rescale then normalise, in f32 as transformers does: f32(f64(x) / 255), (x - mean) / std.
+fn normalized_planes(img: &RgbImage, cfg: &ImageProcessorConfig) -> [Vec<f32>; 3] {
+    std::array::from_fn(|c| {
         img.pixels()
             .map(|px| ((px.0[c] as f64 * (1.0 / 255.0)) as f32 - cfg.image_mean[c]) / cfg.image_std[c])
             .collect()
-    });
+    })
+}
+
+/// Cuts channel planes (`w x h` each) into patch rows.
+fn patchify(planes: &[Vec<f32>], w: usize, h: usize, cfg: &ImageProcessorConfig) -> PixelValues {
+    let (p, m, t) = (cfg.patch_size as usize, cfg.merge_size as usize, cfg.temporal_patch_size as usize);
+    let (gh, gw) = (h / p, w / p);
+    let row_len = planes.len() * t * p * p;
     let mut data = Vec::with_capacity(gh * gw * row_len);
     // Rows: merge blocks in raster order, then (0,0), (0,1), (1,0), (1,1) inside a block.
-    // Columns: c * (t*p*p) + ti * (p*p) + py * p + px.
+    // Columns: c * (t*p*p) + ti * (p*p) + py * p + px (a still image is its own t copies).
     for bh in 0..gh / m {
         for bw in 0..gw / m {
             for mh in 0..m {
                 for mw in 0..m {
                     let (py0, px0) = ((bh * m + mh) * p, (bw * m + mw) * p);
-                    for plane in &planes {
+                    for plane in planes {
                         for _ in 0..t {
                             for py in 0..p {
-                                let row = (py0 + py) * w as usize + px0;
+                                let row = (py0 + py) * w + px0;
                                 data.extend_from_slice(&plane[row..row + p]);
                             }
                         }
@@ -195,7 +242,7 @@ pub fn preprocess(image: &RgbImage, cfg: &ImageProcessorConfig) -> Result<PixelV
             }
         }
     }
-    Ok(PixelValues { data, grid_thw: [1, gh as u32, gw as u32], row_len })
+    PixelValues { data, grid_thw: [1, gh as u32, gw as u32], row_len }
 }
 
 #[cfg(test)]

@@ -1,0 +1,205 @@
+//! Writing checkpoints back in the HuggingFace layout: the same keys (hub spelling), the same
+//! `[out, in]` PyTorch orientation of linear weights and the same Conv3d shape of the patch
+//! embedding as the files we load, so `Qwen2_5_VLForConditionalGeneration.from_pretrained` reads
+//! what maxv1 fine-tuned. Also the random initialisation of a checkpoint from its config (the
+//! built-in `tiny` model).
+
+use std::path::Path;
+
+use burn::nn::Linear;
+use burn::tensor::Tensor;
+use rand::SeedableRng;
+use safetensors::Dtype;
+use safetensors::tensor::TensorView;
+
+use crate::config::QwenVlConfig;
+use crate::error::{ModelError, Result};
+
+/// One tensor by its checkpoint key, row-major f32.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NamedTensor {
+    /// Key (hub spelling).
+    pub key: String,
+    /// Shape.
+    pub shape: Vec<usize>,
+    /// Values.
+    pub data: Vec<f32>,
+}
+
+/// Appends `t` under `key`.
+pub(crate) fn push<const D: usize>(out: &mut Vec<NamedTensor>, key: &str, t: Tensor<D>) {
+    let shape = t.dims().to_vec();
+    let data = t.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 tensor data");
+    out.push(NamedTensor { key: key.to_string(), shape, data });
+}
+
+/// Appends a Burn `Linear` (`[in, out]`) as PyTorch's `prefix.weight` `[out, in]` (+ `.bias`).
+pub(crate) fn push_linear(out: &mut Vec<NamedTensor>, prefix: &str, l: &Linear) {
+    push(out, &format!("{prefix}.weight"), l.weight.val().transpose());
+    if let Some(b) = &l.bias {
+        push(out, &format!("{prefix}.bias"), b.val());
+    }
+}
+
+/// Storage precision of a written checkpoint.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SaveDtype {
+    /// Exact: training checkpoints (resume must continue bit for bit).
+    F32,
+    /// Half the size, the hub's precision; rounded to nearest even.
+    Bf16,
+}
+
+/// f32 -> bf16 with round-to-nearest-even (as PyTorch's `.to(torch.bfloat16)`); NaN stays NaN.
+pub fn f32_to_bf16(x: f32) -> u16 {
+    let bits = x.to_bits();
+    if x.is_nan() {
+        return ((bits >> 16) as u16) | 0x40;
+    }
+    let round = 0x7fff + ((bits >> 16) & 1);
+    ((bits + round) >> 16) as u16
+}
+
+/// Writes `tensors` to one safetensors file, atomically (a temporary file renamed into place).
+pub fn save_safetensors(path: &Path, tensors: &[NamedTensor], dtype: SaveDtype) -> Result<()> {
+    let io = |e: std::io::Error| ModelError::BadConfig { path: path.to_path_buf(), reason: e.to_string() };
+    let bytes: Vec<Vec<u8>> = tensors
+        .iter()
+        .map(|t| match dtype {
+            SaveDtype::F32 => t.data.iter().flat_map(|v| v.to_le_bytes()).collect(),
+            SaveDtype::Bf16 => t.data.iter().flat_map(|&v| f32_to_bf16(v).to_le_bytes()).collect(),
+        })
+        .collect();
+    let st_dtype = match dtype {
+        SaveDtype::F32 => Dtype::F32,
+        SaveDtype::Bf16 => Dtype::BF16,
+    };
+    let mut views = Vec::with_capacity(tensors.len());
+    for (t, b) in tensors.iter().zip(&bytes) {
+        let view = TensorView::new(st_dtype, t.shape.clone(), b).map_err(|e| ModelError::BadConfig {
+            path: path.to_path_buf(),
+            reason: format!("tensor '{}': {e}", t.key),
+        })?;
+        views.push((t.key.clone(), view));
+    }
+    let mut meta = std::collections::HashMap::new();
+    meta.insert("format".to_string(), "pt".to_string());
+    let tmp = path.with_extension("safetensors.tmp");
+    safetensors::serialize_to_file(views, Some(meta), &tmp)
+        .map_err(|e| ModelError::BadConfig { path: tmp.clone(), reason: e.to_string() })?;
+    std::fs::rename(&tmp, path).map_err(io)
+}
+
+/// Every tensor key and shape of a Qwen2.5-VL checkpoint with this config, in load order.
+pub fn hf_layout(cfg: &QwenVlConfig) -> Vec<(String, Vec<usize>)> {
+    let (v, t) = (&cfg.vision, &cfg.text);
+    let mut out = Vec::new();
+    let linear = |out: &mut Vec<(String, Vec<usize>)>, prefix: String, d_in: usize, d_out: usize, bias: bool| {
+        out.push((format!("{prefix}.weight"), vec![d_out, d_in]));
+        if bias {
+            out.push((format!("{prefix}.bias"), vec![d_out]));
+        }
+    };
+    out.push((
+        "visual.patch_embed.proj.weight".into(),
+        vec![v.hidden_size, v.in_channels, v.temporal_patch_size, v.patch_size, v.patch_size],
+    ));
+    let (h, i) = (v.hidden_size, v.intermediate_size);
+    for b in 0..v.depth {
+        let k = |s: &str| format!("visual.blocks.{b}.{s}");
+        out.push((k("norm1.weight"), vec![h]));
+        out.push((k("norm2.weight"), vec![h]));
+        linear(&mut out, k("attn.qkv"), h, 3 * h, true);
+        linear(&mut out, k("attn.proj"), h, h, true);
+        linear(&mut out, k("mlp.gate_proj"), h, i, true);
+        linear(&mut out, k("mlp.up_proj"), h, i, true);
+        linear(&mut out, k("mlp.down_proj"), i, h, true);
+    }
+    let m = h * v.spatial_merge_size * v.spatial_merge_size;
+    out.push(("visual.merger.ln_q.weight".into(), vec![h]));
+    linear(&mut out, "visual.merger.mlp.0".into(), m, m, true);
+    linear(&mut out, "visual.merger.mlp.2".into(), m, v.out_hidden_size, true);
+    let (d, i) = (t.hidden_size, t.intermediate_size);
+    let kv = t.num_key_value_heads * t.head_dim();
+    out.push(("model.embed_tokens.weight".into(), vec![t.vocab_size, d]));
+    for l in 0..t.num_hidden_layers {
+        let k = |s: &str| format!("model.layers.{l}.{s}");
+        out.push((k("input_layernorm.weight"), vec![d]));
+        out.push((k("post_attention_layernorm.weight"), vec![d]));
+        linear(&mut out, k("self_attn.q_proj"), d, d, true);
+        linear(&mut out, k("self_attn.k_proj"), d, kv, true);
+        linear(&mut out, k("self_attn.v_proj"), d, kv, true);
+        linear(&mut out, k("self_attn.o_proj"), d, d, false);
+        linear(&mut out, k("mlp.gate_proj"), d, i, false);
+        linear(&mut out, k("mlp.up_proj"), d, i, false);
+        linear(&mut out, k("mlp.down_proj"), i, d, false);
+    }
+    out.push(("model.norm.weight".into(), vec![d]));
+    if !t.tie_word_embeddings {
+        linear(&mut out, "lm_head".into(), d, t.vocab_size, false);
+    }
+    out
+}
+
+/// Standard normal samples (Box-Muller; `rand` 0.10 has no normal distribution of its own).
+pub(crate) fn normal(rng: &mut impl rand::Rng, n: usize, std: f32) -> Vec<f32> {
+    use rand::RngExt;
+    let mut out = Vec::with_capacity(n + 1);
+    while out.len() < n {
+        let u1: f64 = rng.random_range(f64::EPSILON..1.0);
+        let u2: f64 = rng.random();
+        let r = (-2.0 * u1.ln()).sqrt();
+        let a = std::f64::consts::TAU * u2;
+        out.push((r * a.cos()) as f32 * std);
+        out.push((r * a.sin()) as f32 * std);
+    }
+    out.truncate(n);
+    out
+}
+
+/// A random checkpoint as transformers' `_init_weights` draws one: linear and embedding weights
+/// from N(0, 0.02), biases 0, norm gains 1. Deterministic for a seed.
+pub fn random_weights(cfg: &QwenVlConfig, seed: u64) -> Vec<NamedTensor> {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    hf_layout(cfg)
+        .into_iter()
+        .map(|(key, shape)| {
+            let n = shape.iter().product();
+            let is_norm = key.contains("norm") || key.contains("ln_q");
+            let data = if is_norm {
+                vec![1.0; n]
+            } else if key.ends_with(".bias") {
+                vec![0.0; n]
+            } else {
+                normal(&mut rng, n, 0.02)
+            };
+            NamedTensor { key, shape, data }
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bf16_rounding_is_nearest_even() {
+        assert_eq!(f32_to_bf16(1.0), 0x3F80);
+        // 1 + 2^-8 lies halfway between two bf16 values: ties go to the even mantissa (1.0).
+        assert_eq!(f32_to_bf16(1.0 + 1.0 / 256.0), 0x3F80);
+        // 1 + 3 * 2^-8 is halfway too: rounds up to the even 1 + 2^-6.
+        assert_eq!(f32_to_bf16(1.0 + 3.0 / 256.0), 0x3F82);
+        assert_eq!(f32_to_bf16(-2.5), 0xC020);
+        assert!(f32::from_bits((f32_to_bf16(f32::NAN) as u32) << 16).is_nan());
+    }
+
+    #[test]
+    fn normal_samples_have_the_asked_spread() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let v = normal(&mut rng, 20_001, 0.5);
+        assert_eq!(v.len(), 20_001);
+        let mean = v.iter().sum::<f32>() / v.len() as f32;
+        let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f32>() / v.len() as f32;
+        assert!(mean.abs() < 0.02 && (var.sqrt() - 0.5).abs() < 0.01, "{mean} {}", var.sqrt());
+    }
+}
