@@ -66,24 +66,9 @@ pub struct MetricsArgs {
     pub name: String,
 }
 
-/// The version folder: given, or the only folder of the dataroot that holds a `scene.json`.
+/// The version folder of a dataroot (see [`maxv1_data::nuscenes::resolve_version`]).
 pub fn resolve_version(dataroot: &Path, version: Option<&str>) -> Result<String> {
-    if let Some(v) = version {
-        return Ok(v.to_string());
-    }
-    let found: Vec<String> = std::fs::read_dir(dataroot)
-        .with_context(|| format!("reading {}", dataroot.display()))?
-        .filter_map(|e| e.ok())
-        .filter(|e| e.path().join("scene.json").is_file())
-        .filter_map(|e| e.file_name().into_string().ok())
-        .collect();
-    match found.as_slice() {
-        [one] => Ok(one.clone()),
-        [] => anyhow::bail!("{} has no version folder with a scene.json: pass --version", dataroot.display()),
-        many => {
-            anyhow::bail!("{} has several version folders ({}): pass --version", dataroot.display(), many.join(", "))
-        }
-    }
+    Ok(maxv1_data::nuscenes::resolve_version(dataroot, version)?)
 }
 
 /// Future ground-truth agents of every sample, for the collision rate.

@@ -1,7 +1,24 @@
 //! # maxv1-train
 //!
-//! Reserved for fine-tuning with scheduled and balanced sampling, checkpoints and resume.
-//! This crate has no code yet: it is part of the workspace layout so the crate graph is fixed
-//! from the start (see `docs/architecture.md`), and it exports nothing that could be mistaken
-//! for a working implementation.
+//! Fine-tuning Max-V1 and running it: the part of the workspace that drives the data, model,
+//! loss and eval crates together.
+//!
+//! - [`config`]: every setting of a run (TOML / JSON file, defaults of the paper);
+//! - [`examples`]: index records to model inputs (RGB or RGB-D), loaded in parallel ahead of
+//!   the training thread;
+//! - [`scheduled_sampling`]: the two-pass input mixing with probability p_ss;
+//! - [`trainer`]: the loop (balanced sampling, L2 distance loss or cross-entropy, AdamW,
+//!   global-norm clipping, validation, `metrics.jsonl`, loss curve);
+//! - [`checkpoint`]: atomic checkpoints that resume exactly;
+//! - [`predict`]: batched inference into maxv1-eval's prediction records.
 #![deny(missing_docs)]
+
+pub mod checkpoint;
+pub mod config;
+pub mod error;
+pub mod examples;
+pub mod predict;
+pub mod scheduled_sampling;
+pub mod trainer;
+
+pub use error::{Result, TrainError};

@@ -7,5 +7,5 @@ mod db;
 pub mod tables;
 mod walk;
 
-pub use db::{LoadOptions, NuScenes, Table, read_table};
+pub use db::{LoadOptions, NuScenes, Table, read_table, resolve_version};
 pub use walk::{CAM_FRONT, KeyframeLookup, KeyframeSample, LIDAR_TOP, SceneSamples, SensorFrame};

@@ -1,0 +1,138 @@
+//! Training checkpoints. A checkpoint folder is a complete model folder (the backbone in the HF
+//! layout, the head, tokenizer, configs; loadable by `maxv1 predict` and by transformers) plus
+//! what resuming needs: the AdamW moments (`optimizer.bpk`, Burn's burnpack record, keyed by
+//! the parameters' stable ids) and `state.json` (step, epoch, best validation). Data order and
+//! scheduled-sampling draws are pure functions of the seed and the step, so nothing else is
+//! needed to continue exactly.
+//!
+//! Every write goes to a temporary folder that is renamed into place, and `latest` (a one-line
+//! file naming the newest checkpoint) is replaced atomically after it: an interrupted write
+//! never damages the previous checkpoint.
+
+use std::path::{Path, PathBuf};
+
+use burn::optim::ModuleOptimizer;
+use maxv1_model::export::SaveDtype;
+use maxv1_model::planner::{MaxV1, Processor};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, TrainError};
+
+/// The file in a run folder that names its newest checkpoint.
+pub const LATEST: &str = "latest";
+/// Optimizer state inside a checkpoint.
+pub const OPTIMIZER_FILE: &str = "optimizer.bpk";
+/// Loop state inside a checkpoint.
+pub const STATE_FILE: &str = "state.json";
+
+/// Where the loop stands.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TrainState {
+    /// Optimizer steps done.
+    pub step: usize,
+    /// Samples consumed.
+    pub samples_seen: usize,
+    /// Best validation L2 (L2_avg, mean of 1/2/3 s) so far.
+    pub best_val: Option<f64>,
+    /// Step of the best validation.
+    pub best_step: Option<usize>,
+}
+
+fn ckpt_err(path: &Path, reason: impl std::fmt::Display) -> TrainError {
+    TrainError::Checkpoint { path: path.to_path_buf(), reason: reason.to_string() }
+}
+
+/// Writes `model` (+ optimizer and state when given) to `dir`, replacing it atomically.
+pub fn save_to(
+    dir: &Path,
+    model: &MaxV1,
+    processor: &Processor,
+    optim: Option<&ModuleOptimizer>,
+    state: &TrainState,
+) -> Result<()> {
+    let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or("checkpoint");
+    let parent = dir.parent().unwrap_or(Path::new("."));
+    std::fs::create_dir_all(parent).map_err(|e| TrainError::io(parent, e))?;
+    let tmp = parent.join(format!(".{name}.tmp"));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
+    }
+    model.save(processor, &tmp, SaveDtype::F32)?;
+    if let Some(o) = optim {
+        o.save(tmp.join(OPTIMIZER_FILE)).map_err(|e| ckpt_err(&tmp, format!("optimizer state: {e:?}")))?;
+    }
+    let st = tmp.join(STATE_FILE);
+    std::fs::write(&st, serde_json::to_string_pretty(state).expect("json")).map_err(|e| TrainError::io(&st, e))?;
+    // Replace: move the old folder aside first, so a crash leaves one complete copy.
+    let old = parent.join(format!(".{name}.old"));
+    if dir.exists() {
+        if old.exists() {
+            std::fs::remove_dir_all(&old).map_err(|e| TrainError::io(&old, e))?;
+        }
+        std::fs::rename(dir, &old).map_err(|e| TrainError::io(dir, e))?;
+    }
+    std::fs::rename(&tmp, dir).map_err(|e| TrainError::io(dir, e))?;
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(|e| TrainError::io(&old, e))?;
+    }
+    Ok(())
+}
+
+/// Writes the checkpoint of step `state.step` under `run/checkpoints/` and points `latest` at
+/// it; keeps the newest `keep` step checkpoints.
+pub fn save_step(
+    run: &Path,
+    model: &MaxV1,
+    processor: &Processor,
+    optim: &ModuleOptimizer,
+    state: &TrainState,
+    keep: usize,
+) -> Result<PathBuf> {
+    let rel = format!("checkpoints/step-{:07}", state.step);
+    let dir = run.join(&rel);
+    save_to(&dir, model, processor, Some(optim), state)?;
+    let latest = run.join(LATEST);
+    let tmp = run.join(".latest.tmp");
+    std::fs::write(&tmp, format!("{rel}\n")).map_err(|e| TrainError::io(&tmp, e))?;
+    std::fs::rename(&tmp, &latest).map_err(|e| TrainError::io(&latest, e))?;
+    prune(&run.join("checkpoints"), keep.max(1))?;
+    Ok(dir)
+}
+
+fn prune(dir: &Path, keep: usize) -> Result<()> {
+    let mut steps: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| TrainError::io(dir, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("step-")))
+        .collect();
+    steps.sort();
+    let n = steps.len().saturating_sub(keep);
+    for p in &steps[..n] {
+        std::fs::remove_dir_all(p).map_err(|e| TrainError::io(p, e))?;
+    }
+    Ok(())
+}
+
+/// The checkpoint a path means: a run folder (its `latest`), or a model folder itself.
+pub fn resolve(path: &Path) -> Result<PathBuf> {
+    let latest = path.join(LATEST);
+    if latest.is_file() {
+        let rel = std::fs::read_to_string(&latest).map_err(|e| TrainError::io(&latest, e))?;
+        let dir = path.join(rel.trim());
+        if !dir.join("model.safetensors").is_file() && !dir.join("model.safetensors.index.json").is_file() {
+            return Err(ckpt_err(&dir, format!("named by {} but holds no model", latest.display())));
+        }
+        return Ok(dir);
+    }
+    if path.join("model.safetensors").is_file() || path.join("model.safetensors.index.json").is_file() {
+        return Ok(path.to_path_buf());
+    }
+    Err(ckpt_err(path, "neither a run folder (no 'latest') nor a model folder (no model.safetensors)"))
+}
+
+/// Reads `state.json` of a checkpoint.
+pub fn read_state(dir: &Path) -> Result<TrainState> {
+    let p = dir.join(STATE_FILE);
+    let text = std::fs::read_to_string(&p).map_err(|e| TrainError::io(&p, e))?;
+    serde_json::from_str(&text).map_err(|e| ckpt_err(&p, e))
+}

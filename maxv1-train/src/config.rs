@@ -1,0 +1,247 @@
+//! The training configuration: one struct, read from a TOML or JSON file (`--config`), every
+//! key optional with the default below, overridden by command-line flags. The resolved
+//! configuration is written to `OUT/train_config.json` so every run can be repeated.
+
+use std::path::{Path, PathBuf};
+
+use maxv1_model::planner::Mode;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, TrainError};
+
+/// Learning-rate shape after warmup.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LrSchedule {
+    /// Constant.
+    Constant,
+    /// Cosine decay to 0 at the last step.
+    Cosine,
+    /// Linear decay to 0 at the last step (HF Trainer's default).
+    Linear,
+}
+
+/// Scheduled sampling (paper: 0.4, +0.1 per epoch, capped at 0.6).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ScheduledSamplingConfig {
+    /// Off: pure teacher forcing.
+    pub enabled: bool,
+    /// p_ss in the first epoch.
+    pub start: f64,
+    /// Added per epoch.
+    pub per_epoch: f64,
+    /// Upper bound.
+    pub cap: f64,
+}
+
+impl Default for ScheduledSamplingConfig {
+    fn default() -> Self {
+        ScheduledSamplingConfig { enabled: true, start: 0.4, per_epoch: 0.1, cap: 0.6 }
+    }
+}
+
+impl ScheduledSamplingConfig {
+    /// p_ss of epoch `e` (0-based).
+    pub fn p(&self, epoch: usize) -> f64 {
+        if !self.enabled { 0.0 } else { (self.start + self.per_epoch * epoch as f64).min(self.cap).clamp(0.0, 1.0) }
+    }
+}
+
+/// Every setting of a training run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// A checkpoint folder (Qwen2.5-VL / MiMo-VL, or one written by `maxv1 train`), or `tiny`.
+    pub model: String,
+    /// Training index (`maxv1 prepare`).
+    pub index: PathBuf,
+    /// Dataroot the index's image paths are relative to.
+    pub dataroot: PathBuf,
+    /// Held-out index for validation (none: no validation).
+    pub val_index: Option<PathBuf>,
+    /// Validate on at most this many held-out samples (evenly spaced); none: all.
+    pub val_limit: Option<usize>,
+    /// `regression` (Max-V1) or `text` (the token baseline).
+    pub mode: Mode,
+    /// RGB-D input (LiDAR depth as a fourth channel).
+    pub fusion: bool,
+    /// Image budget (pixels after smart_resize); none: the checkpoint's preprocessor config.
+    pub max_pixels: Option<u64>,
+    /// Include the scene description in the prompt.
+    pub use_description: bool,
+    /// Epochs (one epoch = as many draws as the index has samples).
+    pub epochs: usize,
+    /// Stop after this many optimizer steps (none: all epochs).
+    pub max_steps: Option<usize>,
+    /// Samples per micro-batch.
+    pub batch_size: usize,
+    /// Micro-batches per optimizer step.
+    pub grad_accum: usize,
+    /// Peak learning rate (paper: 1e-5).
+    pub lr: f64,
+    /// AdamW decoupled weight decay.
+    pub weight_decay: f32,
+    /// AdamW betas.
+    pub betas: [f32; 2],
+    /// AdamW epsilon.
+    pub eps: f32,
+    /// Linear warmup from 0 over this many steps.
+    pub warmup_steps: usize,
+    /// Shape after warmup.
+    pub schedule: LrSchedule,
+    /// Clip the global gradient norm (PyTorch's `clip_grad_norm_`); none: no clipping.
+    pub grad_clip: Option<f32>,
+    /// Scheduled sampling schedule.
+    pub scheduled_sampling: ScheduledSamplingConfig,
+    /// Balanced sampling by heading category (p = 1 / n_i); off: uniform shuffle.
+    pub balanced_sampling: bool,
+    /// Train only the language model and head (vision tower frozen).
+    pub freeze_vision: bool,
+    /// Seed of the head initialisation, data order and scheduled sampling.
+    pub seed: u64,
+    /// Backend (`flex`; see the README for the others).
+    pub backend: String,
+    /// Output folder.
+    pub out: PathBuf,
+    /// Log a metrics line every N steps.
+    pub log_every: usize,
+    /// Write a checkpoint every N steps (0: at the end of each epoch and of the run only).
+    pub checkpoint_every: usize,
+    /// Validate every N steps (0: at the end of each epoch).
+    pub val_every: usize,
+    /// Keep this many step checkpoints (the best one is kept apart).
+    pub keep_checkpoints: usize,
+    /// Images decoded and tokenised ahead of the training thread (batches).
+    pub prefetch: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            model: "tiny".into(),
+            index: PathBuf::from("train.jsonl"),
+            dataroot: PathBuf::from("."),
+            val_index: None,
+            val_limit: None,
+            mode: Mode::Regression,
+            fusion: false,
+            max_pixels: None,
+            use_description: true,
+            epochs: 1,
+            max_steps: None,
+            batch_size: 8,
+            grad_accum: 1,
+            lr: 1e-5,
+            weight_decay: 0.0,
+            betas: [0.9, 0.999],
+            eps: 1e-8,
+            warmup_steps: 0,
+            schedule: LrSchedule::Constant,
+            grad_clip: Some(1.0),
+            scheduled_sampling: ScheduledSamplingConfig::default(),
+            balanced_sampling: true,
+            freeze_vision: false,
+            seed: 0,
+            backend: "flex".into(),
+            out: PathBuf::from("maxv1-run"),
+            log_every: 1,
+            checkpoint_every: 0,
+            val_every: 0,
+            keep_checkpoints: 2,
+            prefetch: 2,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Reads a `.toml` or `.json` file; unknown keys are errors (a typo must not be ignored).
+    pub fn from_file(path: &Path) -> Result<TrainConfig> {
+        let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
+        let bad = |reason: String| TrainError::Config { path: Some(path.to_path_buf()), reason };
+        match path.extension().and_then(|e| e.to_str()) {
+            Some("toml") => toml::from_str(&text).map_err(|e| bad(e.to_string())),
+            Some("json") => serde_json::from_str(&text).map_err(|e| bad(e.to_string())),
+            _ => Err(bad("the configuration file must end in .toml or .json".into())),
+        }
+    }
+
+    /// Checks the values that no run can use.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |reason: &str| Err(TrainError::Config { path: None, reason: reason.into() });
+        if self.batch_size == 0 || self.grad_accum == 0 {
+            return bad("batch_size and grad_accum must be at least 1");
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            return bad("lr must be a positive number");
+        }
+        if self.epochs == 0 && self.max_steps.is_none() {
+            return bad("epochs must be at least 1");
+        }
+        if self.log_every == 0 {
+            return bad("log_every must be at least 1");
+        }
+        let ss = &self.scheduled_sampling;
+        if !(0.0..=1.0).contains(&ss.start) || !(0.0..=1.0).contains(&ss.cap) {
+            return bad("scheduled_sampling.start and .cap are probabilities in [0, 1]");
+        }
+        if self.backend != "flex" {
+            return bad("this build trains on the flex CPU backend only (see README: backends)");
+        }
+        Ok(())
+    }
+
+    /// Learning rate at optimizer step `step` (0-based) of `total`.
+    pub fn lr_at(&self, step: usize, total: usize) -> f64 {
+        if step < self.warmup_steps {
+            return self.lr * (step + 1) as f64 / self.warmup_steps as f64;
+        }
+        let span = total.saturating_sub(self.warmup_steps).max(1) as f64;
+        let done = (step - self.warmup_steps) as f64 / span;
+        match self.schedule {
+            LrSchedule::Constant => self.lr,
+            LrSchedule::Cosine => self.lr * 0.5 * (1.0 + (std::f64::consts::PI * done).cos()),
+            LrSchedule::Linear => self.lr * (1.0 - done),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn paper_schedule_of_scheduled_sampling() {
+        let ss = ScheduledSamplingConfig::default();
+        let p: Vec<f64> = (0..5).map(|e| ss.p(e)).collect();
+        assert!((p[0] - 0.4).abs() < 1e-12 && (p[1] - 0.5).abs() < 1e-12);
+        assert!((p[2] - 0.6).abs() < 1e-12 && (p[4] - 0.6).abs() < 1e-12);
+        assert_eq!(ScheduledSamplingConfig { enabled: false, ..ss }.p(3), 0.0);
+    }
+
+    #[test]
+    fn lr_warmup_and_decay() {
+        let c = TrainConfig { lr: 1.0, warmup_steps: 4, schedule: LrSchedule::Cosine, ..Default::default() };
+        assert_eq!(c.lr_at(0, 14), 0.25);
+        assert_eq!(c.lr_at(3, 14), 1.0);
+        assert_eq!(c.lr_at(4, 14), 1.0);
+        assert!((c.lr_at(9, 14) - 0.5).abs() < 1e-12);
+        let l = TrainConfig { lr: 2.0, schedule: LrSchedule::Linear, ..Default::default() };
+        assert_eq!(l.lr_at(5, 10), 1.0);
+    }
+
+    #[test]
+    fn files_in_both_formats_and_unknown_keys() {
+        let d = tempfile::tempdir().unwrap();
+        let t = d.path().join("run.toml");
+        std::fs::write(&t, "lr = 2e-5\nbatch_size = 4\n[scheduled_sampling]\ncap = 0.5\n").unwrap();
+        let c = TrainConfig::from_file(&t).unwrap();
+        assert_eq!((c.lr, c.batch_size, c.scheduled_sampling.cap, c.epochs), (2e-5, 4, 0.5, 1));
+        let j = d.path().join("run.json");
+        std::fs::write(&j, r#"{"mode": "text", "epochs": 8}"#).unwrap();
+        assert_eq!(TrainConfig::from_file(&j).unwrap().mode, Mode::Text);
+        std::fs::write(&t, "learning_rate = 1e-5\n").unwrap();
+        let e = TrainConfig::from_file(&t).unwrap_err().to_string();
+        assert!(e.contains("run.toml") && e.contains("learning_rate"), "{e}");
+    }
+}

@@ -1,0 +1,541 @@
+//! The training loop: balanced sampling of the index, two-pass scheduled sampling, the L2
+//! distance loss (or the text baseline's cross-entropy), AdamW with warmup / decay and global
+//! gradient-norm clipping, validation with maxv1-eval's metrics, checkpoints that resume
+//! exactly, `metrics.jsonl` and a loss-curve picture.
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::optim::{AdamWConfig, GradientsAccumulator, GradientsParams, ModuleOptimizer};
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use maxv1_data::index::{IndexRecord, read_index};
+use maxv1_data::prompt::PromptBuilder;
+use maxv1_data::sampler::{BalancedSampler, SamplingMode};
+use maxv1_data::waypoints::HeadingCategory;
+use maxv1_eval::l2::Horizons;
+use maxv1_eval::plot::plot_curves;
+use maxv1_eval::report::{ReportOptions, build_report};
+use maxv1_loss::{IGNORE_INDEX, distance_loss, next_token_cross_entropy};
+use maxv1_model::planner::{MaxV1, Mode, NUM_WAYPOINTS, Processor};
+use serde::{Deserialize, Serialize};
+
+use crate::checkpoint::{OPTIMIZER_FILE, TrainState, read_state, resolve, save_step, save_to};
+use crate::config::TrainConfig;
+use crate::error::{Result, TrainError};
+use crate::examples::{DepthSource, Example, ExampleSource, prefetch};
+use crate::predict::{predict, spread};
+use crate::scheduled_sampling::{mix, stream, teacher_forcing};
+
+/// One line of `metrics.jsonl` per logged step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StepLog {
+    /// Optimizer steps done (1-based).
+    pub step: usize,
+    /// Epoch of this step (0-based).
+    pub epoch: usize,
+    /// Loss of the step (mean over its samples).
+    pub loss: f64,
+    /// Learning rate used.
+    pub lr: f64,
+    /// Scheduled-sampling probability of the epoch.
+    pub p_ss: f64,
+    /// Training throughput of the step.
+    pub samples_per_s: f64,
+    /// Fraction of the placeholders (with ground truth) that were fed a prediction.
+    pub ss_fraction: f64,
+    /// Heading categories of the step's samples.
+    pub categories: BTreeMap<String, usize>,
+}
+
+/// One validation, logged as `{"step", "epoch", "val": {...}}`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ValLog {
+    /// Optimizer steps done.
+    pub step: usize,
+    /// Epoch.
+    pub epoch: usize,
+    /// Figures.
+    pub val: ValFigures,
+}
+
+/// Validation figures (maxv1-eval, valid-step protocol).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ValFigures {
+    /// Samples evaluated.
+    pub n: usize,
+    /// ST-P3 convention.
+    pub l2_avg: Horizons,
+    /// UniAD convention.
+    pub l2_max: Horizons,
+    /// Unparsable text answers (text mode).
+    pub failed: usize,
+    /// Tokens decoded per trajectory.
+    pub tokens_per_trajectory: f64,
+}
+
+/// What a run is about to do.
+#[derive(Debug, Clone)]
+pub struct RunInfo {
+    /// The model folder it starts from.
+    pub model_dir: PathBuf,
+    /// First step (0, or the resumed checkpoint's).
+    pub start_step: usize,
+    /// Last step.
+    pub total_steps: usize,
+    /// Optimizer steps per epoch.
+    pub steps_per_epoch: usize,
+    /// Training samples.
+    pub train_samples: usize,
+    /// Text mode: samples left out for an incomplete ground truth.
+    pub dropped_incomplete: usize,
+    /// Validation samples per validation.
+    pub val_samples: usize,
+    /// Parameters of the model.
+    pub parameters: usize,
+    /// Training samples per heading category.
+    pub category_counts: [usize; 4],
+}
+
+/// Receives the progress of a run (the CLI draws a progress bar; tests record).
+pub trait Observer {
+    /// Before the first step.
+    fn start(&mut self, _info: &RunInfo) {}
+    /// After each optimizer step.
+    fn step(&mut self, _log: &StepLog) {}
+    /// After each validation.
+    fn validation(&mut self, _log: &ValLog) {}
+    /// A checkpoint was written.
+    fn checkpoint(&mut self, _dir: &Path) {}
+}
+
+/// An observer that ignores everything.
+pub struct Quiet;
+impl Observer for Quiet {}
+
+/// How a run ended.
+#[derive(Debug, Clone)]
+pub struct Summary {
+    /// Steps done.
+    pub steps: usize,
+    /// Loss of the last step.
+    pub last_loss: Option<f64>,
+    /// Last validation.
+    pub last_val: Option<ValFigures>,
+    /// Best validation L2_avg (mean of 1/2/3 s) and its step.
+    pub best: Option<(f64, usize)>,
+    /// The newest checkpoint.
+    pub last_checkpoint: Option<PathBuf>,
+    /// Stopped by the stop flag (Ctrl-C).
+    pub interrupted: bool,
+}
+
+/// Reads the configuration of an existing run folder (to resume it).
+pub fn run_config(run: &Path) -> Result<TrainConfig> {
+    TrainConfig::from_file(&run.join("train_config.json"))
+}
+
+/// Global gradient norm, then scaling: PyTorch's `clip_grad_norm_` (Burn's own clipping is
+/// per parameter tensor).
+struct GradNorm<'a> {
+    grads: &'a mut GradientsParams,
+    sum_sq: f64,
+    scale: Option<f32>,
+}
+
+impl ModuleVisitor for GradNorm<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        match self.scale {
+            None => {
+                if let Some(g) = self.grads.get::<D>(param.id) {
+                    self.sum_sq += g.powi_scalar(2).sum().into_scalar::<f64>();
+                }
+            }
+            Some(s) => {
+                if let Some(g) = self.grads.remove::<D>(param.id) {
+                    self.grads.register(param.id, g.mul_scalar(s));
+                }
+            }
+        }
+    }
+}
+
+/// Clips `grads` to a global L2 norm of `max`; returns the norm before clipping.
+fn clip_global_norm(model: &MaxV1, grads: &mut GradientsParams, max: f32) -> f64 {
+    let mut v = GradNorm { grads, sum_sq: 0.0, scale: None };
+    model.visit(&mut v);
+    let norm = v.sum_sq.sqrt();
+    if norm > max as f64 {
+        v.scale = Some((max as f64 / (norm + 1e-6)) as f32);
+        model.visit(&mut v);
+    }
+    norm
+}
+
+fn tensor2(rows: &[[f32; 2]; NUM_WAYPOINTS], device: &Device) -> Tensor<2> {
+    Tensor::from_data(TensorData::new(rows.iter().flatten().copied().collect::<Vec<_>>(), [NUM_WAYPOINTS, 2]), device)
+}
+
+/// Loss of one micro-batch (mean over its samples), and the placeholders fed predictions /
+/// the placeholders that could have been.
+fn batch_loss(
+    model: &MaxV1,
+    batch: &[Example],
+    mode: Mode,
+    p_ss: f64,
+    seed: u64,
+    step: usize,
+    first: usize,
+) -> Result<(Tensor<1>, usize, usize)> {
+    let device = model.device();
+    // The first pass of scheduled sampling runs without autodiff: it only supplies inputs.
+    let inference = (mode == Mode::Regression && p_ss > 0.0).then(|| model.valid());
+    let mut losses = Vec::with_capacity(batch.len());
+    let (mut fed, mut eligible) = (0, 0);
+    for (k, ex) in batch.iter().enumerate() {
+        let loss = match mode {
+            Mode::Regression => {
+                let tf = teacher_forcing(&ex.target);
+                let prev = match &inference {
+                    None => tf,
+                    Some(m) => {
+                        let first_pass = m.forward_waypoints(&ex.sample, tensor2(&tf, &m.device()))?;
+                        let v = first_pass.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| {
+                            maxv1_model::ModelError::Mismatch(format!("first pass of {}: {e:?}", ex.token))
+                        })?;
+                        let pred: [[f32; 2]; NUM_WAYPOINTS] = std::array::from_fn(|t| [v[2 * t], v[2 * t + 1]]);
+                        let m = mix(&ex.target, &ex.valid, &pred, p_ss, &mut stream(seed, step, first + k));
+                        fed += m.from_prediction;
+                        m.prev
+                    }
+                };
+                eligible += ex.valid[..NUM_WAYPOINTS - 1].iter().filter(|v| **v).count();
+                let pred = model.forward_waypoints(&ex.sample, tensor2(&prev, &device))?;
+                let valid: Vec<f32> = ex.valid.iter().map(|&v| if v { 1.0 } else { 0.0 }).collect();
+                let valid = Tensor::<2>::from_data(TensorData::new(valid, [1, NUM_WAYPOINTS]), &device);
+                distance_loss(pred.unsqueeze_dim(0), tensor2(&ex.target, &device).unsqueeze_dim(0), valid, None)
+            }
+            Mode::Text => {
+                let logits = model.answer_logits(&ex.sample)?; // [n, V]: row r predicts ids[prompt_len + r]
+                let [n, v] = logits.dims();
+                // next_token_cross_entropy shifts by one: label r + 1 is scored at row r.
+                let mut labels = vec![IGNORE_INDEX];
+                labels.extend(ex.sample.ids[ex.sample.prompt_len..].iter().map(|&t| t as i64));
+                let padded = Tensor::cat(vec![logits, Tensor::zeros([1, v], &device)], 0).unsqueeze_dim(0);
+                let labels = Tensor::<2, Int>::from_data(TensorData::new(labels, [1, n + 1]), &device);
+                next_token_cross_entropy(padded, labels)
+            }
+        };
+        losses.push(loss);
+    }
+    let n = losses.len();
+    Ok((Tensor::cat(losses, 0).sum().div_scalar(n as f32), fed, eligible))
+}
+
+struct MetricsFile {
+    path: PathBuf,
+    file: std::fs::File,
+}
+
+impl MetricsFile {
+    /// Opens `metrics.jsonl` for appending, first dropping lines after `keep_until` (a resumed
+    /// run logs those steps again).
+    fn open(path: &Path, keep_until: usize) -> Result<(MetricsFile, Vec<StepLog>, Vec<ValLog>)> {
+        let (mut steps, mut vals, mut kept) = (Vec::new(), Vec::new(), String::new());
+        if let Ok(text) = std::fs::read_to_string(path) {
+            for line in text.lines() {
+                let v: serde_json::Value = match serde_json::from_str(line) {
+                    Ok(v) => v,
+                    Err(_) => continue,
+                };
+                if v["step"].as_u64().is_some_and(|s| s as usize <= keep_until) {
+                    if v.get("val").is_some() {
+                        vals.extend(serde_json::from_value::<ValLog>(v).ok());
+                    } else {
+                        steps.extend(serde_json::from_value::<StepLog>(v).ok());
+                    }
+                    kept.push_str(line);
+                    kept.push('\n');
+                }
+            }
+        }
+        std::fs::write(path, kept).map_err(|e| TrainError::io(path, e))?;
+        let file = std::fs::OpenOptions::new().append(true).open(path).map_err(|e| TrainError::io(path, e))?;
+        Ok((MetricsFile { path: path.to_path_buf(), file }, steps, vals))
+    }
+
+    fn write(&mut self, v: &impl Serialize) -> Result<()> {
+        let line = serde_json::to_string(v).expect("json");
+        writeln!(self.file, "{line}").and_then(|_| self.file.flush()).map_err(|e| TrainError::io(&self.path, e))
+    }
+}
+
+fn loss_curve(path: &Path, steps: &[StepLog], vals: &[ValLog]) -> Result<()> {
+    let loss: Vec<[f64; 2]> = steps.iter().map(|s| [s.step as f64, s.loss]).collect();
+    let val: Vec<[f64; 2]> = vals.iter().map(|v| [v.step as f64, v.val.l2_avg.avg]).collect();
+    let img = plot_curves(&[("train loss".into(), loss), ("val L2_avg (m)".into(), val)], "Max-V1 training");
+    img.save(path).map_err(|e| TrainError::io(path, std::io::Error::other(e.to_string())))
+}
+
+/// Runs (or with `resume`, continues) the training described by `cfg`. Writes into `cfg.out`:
+/// `train_config.json`, `metrics.jsonl`, `loss_curve.png`, `checkpoints/step-N/`, `latest`,
+/// `best/`. Returns when the steps are done, or early, after a checkpoint, when `stop` is set.
+pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &AtomicBool) -> Result<Summary> {
+    cfg.validate()?;
+    let out = &cfg.out;
+    std::fs::create_dir_all(out).map_err(|e| TrainError::io(out, e))?;
+    let device = Device::flex().autodiff();
+
+    // Where the weights come from, and the loop state.
+    let (model_dir, state) = if resume {
+        let dir = resolve(out)?;
+        let state = read_state(&dir)?;
+        (dir, state)
+    } else {
+        if out.join(crate::checkpoint::LATEST).exists() {
+            return Err(TrainError::Config {
+                path: None,
+                reason: format!(
+                    "{} already holds a training run: resume it with --resume {0}, or choose another --out",
+                    out.display()
+                ),
+            });
+        }
+        let dir = if cfg.model == "tiny" {
+            let d = out.join("tiny-init");
+            maxv1_model::presets::write_tiny(&d, cfg.seed)?;
+            d
+        } else {
+            PathBuf::from(&cfg.model)
+        };
+        (dir, TrainState::default())
+    };
+    let cfg_path = out.join("train_config.json");
+    std::fs::write(&cfg_path, serde_json::to_string_pretty(cfg).expect("json"))
+        .map_err(|e| TrainError::io(&cfg_path, e))?;
+
+    let mut processor = Processor::from_dir(&model_dir, cfg.mode, cfg.fusion)?;
+    if processor.settings.mode != cfg.mode || processor.settings.fusion != cfg.fusion {
+        return Err(TrainError::Config {
+            path: Some(model_dir.join(maxv1_model::planner::SETTINGS_FILE)),
+            reason: format!(
+                "the checkpoint was trained with mode {:?}, fusion {}; the run asks for mode {:?}, fusion {}",
+                processor.settings.mode, processor.settings.fusion, cfg.mode, cfg.fusion
+            ),
+        });
+    }
+    if let Some(mp) = cfg.max_pixels {
+        processor.image_processor.max_pixels = mp;
+        processor.image_processor.min_pixels = processor.image_processor.min_pixels.min(mp);
+    }
+    let mut model = MaxV1::load(&model_dir, &processor, cfg.seed, &device)?;
+    if cfg.freeze_vision {
+        model.vision = model.vision.freeze();
+    }
+    let parameters = model.num_params();
+    let mut optim: ModuleOptimizer = AdamWConfig::new()
+        .with_beta_1(cfg.betas[0])
+        .with_beta_2(cfg.betas[1])
+        .with_epsilon(cfg.eps)
+        .with_weight_decay(cfg.weight_decay)
+        .init();
+    if resume {
+        let p = model_dir.join(OPTIMIZER_FILE);
+        optim = optim
+            .load(&p)
+            .map_err(|e| TrainError::Checkpoint { path: p.clone(), reason: format!("optimizer state: {e:?}") })?;
+    }
+    let processor = Arc::new(processor);
+
+    // Data.
+    let depth = |root: &Path| -> Result<Option<DepthSource>> {
+        if cfg.fusion { Ok(Some(DepthSource::nuscenes(root, None)?)) } else { Ok(None) }
+    };
+    let mut records = read_index(&cfg.index)?;
+    let before = records.len();
+    if cfg.mode == Mode::Text {
+        // A text answer cannot mask a missing step: train the baseline on complete futures.
+        records.retain(|r| r.valid.iter().all(|&v| v));
+    }
+    let dropped_incomplete = before - records.len();
+    if records.is_empty() {
+        return Err(TrainError::Config {
+            path: Some(cfg.index.clone()),
+            reason: "no training samples (after leaving out incomplete futures in text mode)".into(),
+        });
+    }
+    let prompts = PromptBuilder { use_description: cfg.use_description };
+    let categories: Vec<HeadingCategory> = records.iter().map(|r| r.category).collect();
+    let mode = if cfg.balanced_sampling { SamplingMode::WithReplacement } else { SamplingMode::Uniform };
+    let sampler = BalancedSampler::new(&categories, mode, cfg.seed);
+    let source =
+        Arc::new(ExampleSource { records, dataroot: cfg.dataroot.clone(), prompts, depth: depth(&cfg.dataroot)? });
+    let val: Option<(ExampleSource, Vec<usize>)> = match &cfg.val_index {
+        None => None,
+        Some(p) => {
+            let records: Vec<IndexRecord> = read_index(p)?;
+            let idx = spread(records.len(), cfg.val_limit);
+            Some((
+                ExampleSource { records, dataroot: cfg.dataroot.clone(), prompts, depth: depth(&cfg.dataroot)? },
+                idx,
+            ))
+        }
+    };
+
+    let per_step = cfg.batch_size * cfg.grad_accum;
+    let n = source.records.len();
+    let steps_per_epoch = (n / per_step).max(1);
+    let total_steps = cfg.max_steps.unwrap_or(usize::MAX).min(cfg.epochs.max(1) * steps_per_epoch);
+    obs.start(&RunInfo {
+        model_dir: model_dir.clone(),
+        start_step: state.step,
+        total_steps,
+        steps_per_epoch,
+        train_samples: n,
+        dropped_incomplete,
+        val_samples: val.as_ref().map_or(0, |v| v.1.len()),
+        parameters,
+        category_counts: sampler.category_counts(),
+    });
+
+    let (mut metrics, mut step_logs, mut val_logs) = MetricsFile::open(&out.join("metrics.jsonl"), state.step)?;
+    let mut state = state;
+    let mut last_checkpoint = if resume { Some(model_dir.clone()) } else { None };
+    let mut last_loss = None;
+    let mut last_val = val_logs.last().map(|v| v.val.clone());
+    let mut interrupted = false;
+
+    let validate = |model: &MaxV1, step: usize, epoch: usize| -> Result<Option<ValLog>> {
+        let Some((src, idx)) = &val else { return Ok(None) };
+        let inference = model.valid();
+        let p = predict(&inference, &processor, src, idx, cfg.batch_size, &|_| {})?;
+        let gt: Vec<IndexRecord> = idx.iter().map(|&i| src.records[i].clone()).collect();
+        let opts = ReportOptions { allow_missing: false, ..Default::default() };
+        let report = build_report(&gt, &p.records, None, &opts)?;
+        Ok(Some(ValLog {
+            step,
+            epoch,
+            val: ValFigures {
+                n: report.n_samples,
+                l2_avg: report.l2_avg,
+                l2_max: report.l2_max,
+                failed: report.n_failed,
+                tokens_per_trajectory: p.tokens_per_trajectory,
+            },
+        }))
+    };
+
+    let mut epoch = state.step / steps_per_epoch;
+    while state.step < total_steps && !interrupted {
+        let order = sampler.epoch(epoch as u64);
+        let first_step = state.step % steps_per_epoch;
+        let last_step = steps_per_epoch.min(first_step + (total_steps - state.step));
+        // Micro-batches of this epoch from the current step on; indices wrap so every batch is full.
+        let batches: Vec<Vec<usize>> = (first_step * cfg.grad_accum..last_step * cfg.grad_accum)
+            .map(|m| (0..cfg.batch_size).map(|j| order[(m * cfg.batch_size + j) % order.len()]).collect())
+            .collect();
+        let mut stream_of_batches =
+            prefetch(source.clone(), processor.clone(), batches, true, cfg.prefetch * cfg.grad_accum);
+        let p_ss = if cfg.mode == Mode::Regression { cfg.scheduled_sampling.p(epoch) } else { 0.0 };
+        let mut validated_this_epoch = false;
+        for _ in first_step..last_step {
+            let t0 = Instant::now();
+            let lr = cfg.lr_at(state.step, total_steps);
+            let mut accumulator = GradientsAccumulator::new();
+            let (mut loss_sum, mut fed, mut eligible) = (0.0, 0, 0);
+            let mut cats: BTreeMap<String, usize> = BTreeMap::new();
+            for micro in 0..cfg.grad_accum {
+                let batch = stream_of_batches.next().ok_or_else(|| TrainError::Config {
+                    path: None,
+                    reason: "the data loader stopped early".into(),
+                })??;
+                for ex in &batch {
+                    *cats.entry(ex.category.name().to_string()).or_default() += 1;
+                }
+                let (loss, f, e) =
+                    batch_loss(&model, &batch, cfg.mode, p_ss, cfg.seed, state.step, micro * cfg.batch_size)?;
+                let value = loss.clone().into_scalar::<f64>();
+                if !value.is_finite() {
+                    return Err(TrainError::Diverged {
+                        step: state.step + 1,
+                        loss: value,
+                        last_checkpoint: last_checkpoint.clone(),
+                    });
+                }
+                loss_sum += value;
+                fed += f;
+                eligible += e;
+                let grads = loss.div_scalar(cfg.grad_accum as f32).backward();
+                accumulator.accumulate(&model, GradientsParams::from_grads(grads, &model));
+            }
+            let mut grads = accumulator.grads();
+            if let Some(max) = cfg.grad_clip {
+                clip_global_norm(&model, &mut grads, max);
+            }
+            model = optim.step(lr, model, grads);
+            state.step += 1;
+            state.samples_seen += per_step;
+            let loss = loss_sum / cfg.grad_accum as f64;
+            last_loss = Some(loss);
+            let log = StepLog {
+                step: state.step,
+                epoch,
+                loss,
+                lr,
+                p_ss,
+                samples_per_s: per_step as f64 / t0.elapsed().as_secs_f64(),
+                ss_fraction: if eligible == 0 { 0.0 } else { fed as f64 / eligible as f64 },
+                categories: cats,
+            };
+            obs.step(&log);
+            if state.step % cfg.log_every == 0 || state.step == total_steps {
+                metrics.write(&log)?;
+                step_logs.push(log);
+            }
+            let epoch_end = state.step % steps_per_epoch == 0 || state.step == total_steps;
+            let stop_now = stop.load(Ordering::SeqCst);
+            let val_now = if cfg.val_every > 0 { state.step % cfg.val_every == 0 } else { epoch_end };
+            if val_now || (epoch_end && !validated_this_epoch && state.step == total_steps) {
+                if let Some(v) = validate(&model, state.step, epoch)? {
+                    validated_this_epoch = true;
+                    metrics.write(&v)?;
+                    obs.validation(&v);
+                    if state.best_val.is_none_or(|b| v.val.l2_avg.avg < b) {
+                        state.best_val = Some(v.val.l2_avg.avg);
+                        state.best_step = Some(state.step);
+                        save_to(&out.join("best"), &model, &processor, None, &state)?;
+                    }
+                    last_val = Some(v.val.clone());
+                    val_logs.push(v);
+                }
+            }
+            let ckpt_now =
+                (cfg.checkpoint_every > 0 && state.step % cfg.checkpoint_every == 0) || epoch_end || stop_now;
+            if ckpt_now {
+                let dir = save_step(out, &model, &processor, &optim, &state, cfg.keep_checkpoints)?;
+                obs.checkpoint(&dir);
+                last_checkpoint = Some(dir);
+            }
+            if epoch_end {
+                loss_curve(&out.join("loss_curve.png"), &step_logs, &val_logs)?;
+            }
+            if stop_now {
+                interrupted = true;
+                break;
+            }
+        }
+        epoch += 1;
+    }
+    Ok(Summary {
+        steps: state.step,
+        last_loss,
+        last_val,
+        best: state.best_val.zip(state.best_step),
+        last_checkpoint,
+        interrupted,
+    })
+}

@@ -1,0 +1,53 @@
+//! A small synthetic world and its index, shared by the training tests.
+
+use std::path::{Path, PathBuf};
+
+use maxv1_data::index::{IndexOptions, IndexRecord, build_index, write_index};
+use maxv1_data::nuscenes::{LoadOptions, NuScenes};
+use maxv1_data::splits::Split;
+use maxv1_data::synth::{SynthConfig, generate};
+use maxv1_data::waypoints::{CategoryThresholds, TrajectoryFrame};
+use maxv1_train::config::TrainConfig;
+
+/// `scenes x samples` synthetic keyframes at 128x72 under `dir/world`, indexed into
+/// `dir/index.jsonl`; returns the dataroot, the index path and its records.
+pub fn world(dir: &Path, scenes: usize, samples: usize, seed: u64) -> (PathBuf, PathBuf, Vec<IndexRecord>) {
+    let root = dir.join("world");
+    let cfg = SynthConfig {
+        scenes,
+        samples_per_scene: samples,
+        width: 128,
+        height: 72,
+        seed,
+        lidar_azimuth_steps: 16,
+        val_fraction: 0.0,
+        ..Default::default()
+    };
+    generate(&root, &cfg, &|_| {}).unwrap();
+    let db = NuScenes::load(&root, "v1.0-synth", LoadOptions { annotations: false }).unwrap();
+    let opts = IndexOptions {
+        split: Split::All,
+        frame: TrajectoryFrame::Ego,
+        thresholds: CategoryThresholds::default(),
+        check_files: true,
+        instructions: None,
+    };
+    let records = build_index(&db, &opts, &|_| {}).unwrap();
+    let index = dir.join("index.jsonl");
+    write_index(&index, &records).unwrap();
+    (root, index, records)
+}
+
+/// A fast configuration on the tiny preset.
+pub fn tiny_run(root: &Path, index: &Path, out: &Path) -> TrainConfig {
+    TrainConfig {
+        model: "tiny".into(),
+        index: index.to_path_buf(),
+        dataroot: root.to_path_buf(),
+        out: out.to_path_buf(),
+        batch_size: 2,
+        lr: 1e-3,
+        use_description: false,
+        ..Default::default()
+    }
+}

@@ -1,0 +1,138 @@
+//! The training loop's guarantees: exact resume, balanced and scheduled sampling applied,
+//! divergence stops with the last good checkpoint, Ctrl-C checkpoints, runs are not overwritten.
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::sync::atomic::AtomicBool;
+
+use maxv1_data::sampler::{BalancedSampler, SamplingMode};
+use maxv1_train::TrainError;
+use maxv1_train::checkpoint::resolve;
+use maxv1_train::config::TrainConfig;
+use maxv1_train::trainer::{Quiet, StepLog, run_config, train};
+
+fn steps(run: &std::path::Path) -> Vec<StepLog> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .filter(|l| !l.contains("\"val\""))
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+#[test]
+fn ten_plus_resume_plus_ten_equals_twenty() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (root, index, _) = common::world(tmp.path(), 2, 12, 5);
+    let base =
+        TrainConfig { max_steps: Some(20), epochs: 10, ..common::tiny_run(&root, &index, &tmp.path().join("a")) };
+    let no = AtomicBool::new(false);
+    let a = train(&base, false, &mut Quiet, &no).unwrap();
+    assert_eq!(a.steps, 20);
+
+    let b_cfg = TrainConfig { max_steps: Some(10), out: tmp.path().join("b"), ..base.clone() };
+    train(&b_cfg, false, &mut Quiet, &no).unwrap();
+    // Resume as the CLI does: the run's own configuration, with a new step budget.
+    let resumed = TrainConfig { max_steps: Some(20), ..run_config(&b_cfg.out).unwrap() };
+    let b = train(&resumed, true, &mut Quiet, &no).unwrap();
+    assert_eq!(b.steps, 20);
+
+    let la = steps(&base.out);
+    let lb = steps(&b_cfg.out);
+    assert_eq!(la.len(), 20);
+    assert_eq!(lb.len(), 20, "the resumed run logs steps 11-20 once");
+    for (x, y) in la.iter().zip(&lb) {
+        assert_eq!((x.step, x.loss, x.lr, x.p_ss, &x.categories), (y.step, y.loss, y.lr, y.p_ss, &y.categories));
+    }
+    let weights = |run: &std::path::Path| std::fs::read(resolve(run).unwrap().join("model.safetensors")).unwrap();
+    assert!(weights(&base.out) == weights(&b_cfg.out), "final weights differ");
+    let head = |run: &std::path::Path| std::fs::read(resolve(run).unwrap().join("waypoint_head.safetensors")).unwrap();
+    assert!(head(&base.out) == head(&b_cfg.out));
+    // The loss went down, and a loss curve was drawn.
+    assert!(la[19].loss < la[0].loss, "{} -> {}", la[0].loss, la[19].loss);
+    assert!(base.out.join("loss_curve.png").is_file());
+}
+
+#[test]
+fn balanced_and_scheduled_sampling_are_applied() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (root, index, records) = common::world(tmp.path(), 3, 10, 2);
+    let n = records.len();
+    let cfg = TrainConfig { epochs: 3, batch_size: n / 2, ..common::tiny_run(&root, &index, &tmp.path().join("r")) };
+    train(&cfg, false, &mut Quiet, &AtomicBool::new(false)).unwrap();
+    let logs = steps(&cfg.out);
+    assert_eq!(logs.len(), 6, "2 steps per epoch");
+    // p_ss follows the paper's schedule, and about that share of inputs came from predictions.
+    for (l, p) in logs.iter().zip([0.4, 0.4, 0.5, 0.5, 0.6, 0.6]) {
+        assert!((l.p_ss - p).abs() < 1e-12, "step {}: p_ss {}", l.step, l.p_ss);
+        assert!(l.ss_fraction > 0.0 && l.ss_fraction < 1.0, "step {}: {}", l.step, l.ss_fraction);
+    }
+    let fed: f64 = logs.iter().map(|l| l.ss_fraction).sum::<f64>() / 6.0;
+    assert!((fed - 0.5).abs() < 0.15, "mean share fed predictions {fed}");
+    // The samples drawn are exactly the balanced sampler's draws, epoch by epoch.
+    let cats: Vec<_> = records.iter().map(|r| r.category).collect();
+    let sampler = BalancedSampler::new(&cats, SamplingMode::WithReplacement, cfg.seed);
+    for epoch in 0..3 {
+        let order = sampler.epoch(epoch);
+        let mut want: BTreeMap<String, usize> = BTreeMap::new();
+        for &i in &order[..2 * (n / 2)] {
+            *want.entry(records[i].category.name().to_string()).or_default() += 1;
+        }
+        let mut got: BTreeMap<String, usize> = BTreeMap::new();
+        for l in &logs[2 * epoch as usize..2 * epoch as usize + 2] {
+            for (k, v) in &l.categories {
+                *got.entry(k.clone()).or_default() += v;
+            }
+        }
+        assert_eq!(got, want, "epoch {epoch}");
+    }
+    // With scheduled sampling off, every input is the ground truth.
+    let off = TrainConfig {
+        max_steps: Some(1),
+        out: tmp.path().join("off"),
+        scheduled_sampling: maxv1_train::config::ScheduledSamplingConfig { enabled: false, ..Default::default() },
+        ..cfg
+    };
+    train(&off, false, &mut Quiet, &AtomicBool::new(false)).unwrap();
+    assert_eq!(steps(&off.out)[0].ss_fraction, 0.0);
+    assert_eq!(steps(&off.out)[0].p_ss, 0.0);
+}
+
+#[test]
+fn divergence_stops_with_the_last_good_checkpoint() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (root, index, _) = common::world(tmp.path(), 1, 12, 3);
+    let cfg = TrainConfig {
+        lr: 1e30,
+        grad_clip: None,
+        max_steps: Some(6),
+        epochs: 6,
+        checkpoint_every: 1,
+        ..common::tiny_run(&root, &index, &tmp.path().join("nan"))
+    };
+    match train(&cfg, false, &mut Quiet, &AtomicBool::new(false)) {
+        Err(TrainError::Diverged { step, loss, last_checkpoint }) => {
+            assert!(!loss.is_finite());
+            let ckpt = last_checkpoint.expect("step 1 was checkpointed");
+            assert!(ckpt.ends_with(format!("step-{:07}", step - 1)), "{} at step {step}", ckpt.display());
+            assert!(ckpt.join("model.safetensors").is_file());
+            let msg = TrainError::Diverged { step, loss, last_checkpoint: Some(ckpt) }.to_string();
+            assert!(msg.contains("last good checkpoint"), "{msg}");
+        }
+        other => panic!("expected divergence, got {other:?}"),
+    }
+}
+
+#[test]
+fn stop_flag_checkpoints_and_an_existing_run_is_not_overwritten() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (root, index, _) = common::world(tmp.path(), 1, 12, 4);
+    let cfg = TrainConfig { max_steps: Some(50), epochs: 50, ..common::tiny_run(&root, &index, &tmp.path().join("s")) };
+    let s = train(&cfg, false, &mut Quiet, &AtomicBool::new(true)).unwrap();
+    assert!(s.interrupted);
+    assert_eq!(s.steps, 1);
+    assert!(resolve(&cfg.out).unwrap().ends_with("step-0000001"));
+    let e = train(&cfg, false, &mut Quiet, &AtomicBool::new(false)).unwrap_err().to_string();
+    assert!(e.contains("already holds a training run") && e.contains("--resume"), "{e}");
+}
