@@ -1,7 +1,7 @@
 //! `maxv1 demo`: the main job on the embedded synthetic world.
 
 use std::collections::HashMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
@@ -16,6 +16,9 @@ use maxv1_eval::plot::plot_per_step;
 use maxv1_eval::predictions::{PredictionRecord, read_predictions, write_predictions};
 use maxv1_eval::report::{Report, ReportOptions, build_report, table_header, table_row};
 
+use maxv1_model::planner::Mode;
+use maxv1_train::config::{LrSchedule, TrainConfig};
+
 use crate::metrics::{load_agents, write_report};
 use crate::prepare::{Dataset, FrameArg, PrepareArgs, counts_line, prepare};
 use crate::synth::{SynthArgs, synthesize};
@@ -29,9 +32,36 @@ pub struct DemoArgs {
     /// A smaller world (12 scenes) for a fast look.
     #[arg(long)]
     pub quick: bool,
-    /// World seed.
+    /// World and training seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Also train and evaluate the text baseline (waypoints as text, cross-entropy).
+    #[arg(long)]
+    pub with_text_baseline: bool,
+    /// Training epochs (default: 3, or 1 with --quick).
+    #[arg(long)]
+    pub epochs: Option<usize>,
+}
+
+/// The demo's training run: the tiny preset from scratch, so a higher learning rate than the
+/// paper's 1e-5 for fine-tuning a pre-trained 3B model, with warmup and cosine decay.
+fn demo_config(a: &DemoArgs, world: &Path, mode: Mode, name: &str) -> TrainConfig {
+    TrainConfig {
+        model: "tiny".into(),
+        index: a.out.join("train.jsonl"),
+        val_index: Some(a.out.join("val.jsonl")),
+        val_limit: Some(64),
+        dataroot: world.to_path_buf(),
+        out: a.out.join(name),
+        mode,
+        epochs: a.epochs.unwrap_or(if a.quick { 1 } else { 3 }),
+        batch_size: 8,
+        lr: if mode == Mode::Text { 2e-3 } else { 1e-3 },
+        warmup_steps: 20,
+        schedule: LrSchedule::Cosine,
+        seed: a.seed,
+        ..TrainConfig::default()
+    }
 }
 
 fn stage(n: usize, what: &str) {
@@ -43,8 +73,17 @@ pub fn run(a: DemoArgs) -> Result<()> {
     let total = Instant::now();
     let mut timings = serde_json::Map::new();
     let world = a.out.join("world");
-    let scenes = if a.quick { 12 } else { 40 };
-    println!("maxv1 demo: Max-V1 data pipeline on the embedded synthetic world -> {}", a.out.display());
+    let scenes = 40;
+    println!("maxv1 demo: Max-V1 on the embedded synthetic world -> {}", a.out.display());
+    if a.out.join("model").exists() || a.out.join("text-baseline").exists() {
+        // The demo owns its folder: a rerun starts its training from scratch.
+        for d in ["model", "text-baseline"] {
+            let p = a.out.join(d);
+            if p.exists() {
+                std::fs::remove_dir_all(&p).with_context(|| format!("removing {}", p.display()))?;
+            }
+        }
+    }
 
     stage(1, &format!("synthetic driving world: {scenes} scenes x 40 keyframes (20 s each), nuScenes format"));
     let t = Instant::now();
@@ -111,17 +150,68 @@ pub fn run(a: DemoArgs) -> Result<()> {
         }
     }
 
-    stage(4, "blind baselines vs the oracle from the world parameters, held-out scenes (maxv1 metrics)");
+    let mut stage_no = 3;
+    let mut next_stage = |what: &str| {
+        stage_no += 1;
+        stage(stage_no, what);
+    };
+    next_stage("training a tiny Qwen2.5-VL-architecture model from scratch: next waypoint prediction, L2 loss");
+    let t = Instant::now();
+    let cfg = demo_config(&a, &world, Mode::Regression, "model");
+    println!(
+        "    {} epochs, batch {}, AdamW lr {:.0e} (warmup {}, cosine), scheduled sampling p_ss {:.1} +{:.1}/epoch (cap {:.1}), balanced sampling",
+        cfg.epochs,
+        cfg.batch_size,
+        cfg.lr,
+        cfg.warmup_steps,
+        cfg.scheduled_sampling.start,
+        cfg.scheduled_sampling.per_epoch,
+        cfg.scheduled_sampling.cap
+    );
+    let trained = crate::train::run_training(&cfg, false, false)?;
+    let train_s = t.elapsed().as_secs_f64();
+    timings.insert("train".into(), train_s.into());
+    println!(
+        "    {} steps in {:.1} s ({:.1} samples/s); loss curve {}",
+        trained.steps,
+        train_s,
+        (trained.steps * cfg.batch_size) as f64 / train_s,
+        cfg.out.join("loss_curve.png").display()
+    );
+    let text_cfg = a.with_text_baseline.then(|| demo_config(&a, &world, Mode::Text, "text-baseline"));
+    if let Some(tc) = &text_cfg {
+        next_stage("the text baseline: the same model and data, waypoints as text, cross-entropy");
+        let t = Instant::now();
+        let s = crate::train::run_training(tc, false, false)?;
+        timings.insert("train_text_baseline".into(), t.elapsed().as_secs_f64().into());
+        println!("    {} steps in {:.1} s", s.steps, t.elapsed().as_secs_f64());
+    }
+
+    next_stage("held-out scenes: the model next to the blind baselines and the oracle (maxv1 eval)");
     let t = Instant::now();
     let train_gts: Vec<Trajectory> = train.iter().map(IndexRecord::trajectory).collect();
-    let write = |name: &str, p: &Prediction| -> Result<PathBuf> {
+    let write = |name: &str, recs: &[PredictionRecord]| -> Result<PathBuf> {
         let path = a.out.join(name);
-        let recs: Vec<PredictionRecord> = val.iter().map(|r| PredictionRecord::new(&r.sample_token, p)).collect();
-        write_predictions(&path, &recs)?;
+        write_predictions(&path, recs)?;
         Ok(path)
     };
-    let zero_path = write("pred_zero.jsonl", &baselines::zero())?;
-    let mean_path = write("pred_mean.jsonl", &baselines::mean_trajectory(&train_gts))?;
+    let blind = |p: &Prediction| -> Vec<PredictionRecord> {
+        val.iter().map(|r| PredictionRecord::new(&r.sample_token, p)).collect()
+    };
+    let zero_path = write("pred_zero.jsonl", &blind(&baselines::zero()))?;
+    let mean_path = write("pred_mean.jsonl", &blind(&baselines::mean_trajectory(&train_gts)))?;
+    let loaded = crate::train::load(&cfg.out, None)?;
+    let predicted = crate::train::predict_all(&loaded, val.clone(), &world, 8, true)?;
+    let model_path = write("pred_model.jsonl", &predicted.records)?;
+    let text_path = match &text_cfg {
+        None => None,
+        Some(tc) => {
+            let l = crate::train::load(&tc.out, None)?;
+            let p = crate::train::predict_all(&l, val.clone(), &world, 8, true)?;
+            println!("    text baseline: {:.1} tokens per trajectory (Max-V1: 10)", p.tokens_per_trajectory);
+            Some(write("pred_text_baseline.jsonl", &p.records)?)
+        }
+    };
     let agents = load_agents(&world, Some("v1.0-synth"))?;
     let opts = ReportOptions { allow_missing: true, ..ReportOptions::default() };
     let report = |path: &PathBuf| -> Result<Report> {
@@ -129,19 +219,40 @@ pub fn run(a: DemoArgs) -> Result<()> {
         Ok(build_report(&val, &preds, Some(&agents), &opts)?)
     };
     let (zero, mean, oracle) = (report(&zero_path)?, report(&mean_path)?, report(&summary.oracle)?);
+    let model = report(&model_path)?;
+    let text = text_path.as_ref().map(report).transpose()?;
     timings.insert("evaluate".into(), t.elapsed().as_secs_f64().into());
     println!("{}", table_header());
-    for (name, r) in [("zero trajectory", &zero), ("mean trajectory", &mean), ("oracle (world params)", &oracle)] {
+    let mut rows = vec![("zero trajectory", &zero), ("mean trajectory", &mean)];
+    if let Some(t) = &text {
+        rows.push(("text baseline (tiny)", t));
+    }
+    rows.push(("Max-V1 (tiny, maxv1)", &model));
+    rows.push(("oracle (world params)", &oracle));
+    for (name, r) in &rows {
         println!("{}", table_row(name, &r.l2_avg, &r.l2_max));
     }
     println!(
         "    L2 (m), ego frame, protocol valid; L2_avg = ST-P3 convention, L2_max = UniAD convention; {} held-out samples",
-        oracle.n_samples
+        model.n_samples
     );
-    for (name, r) in [("zero", &zero), ("mean", &mean), ("oracle", &oracle)] {
+    println!(
+        "    Max-V1 vs mean trajectory: L2_avg {:.2} vs {:.2} m ({:+.0} %)",
+        model.l2_avg.avg,
+        mean.l2_avg.avg,
+        100.0 * (model.l2_avg.avg / mean.l2_avg.avg - 1.0)
+    );
+    if let Some(t) = &text {
+        println!("    text baseline: {} of {} answers unparsable ({:?})", t.n_failed, t.n_gt, t.failed_by_type);
+    }
+    if let (Some(l), Some(d)) = (model.lambda_star, model.lambda_deviation) {
+        println!("    lambda* of the model = {l:.3} (|lambda* - 1| = {d:.3}); L2_avg avg after rescaling {:.2} m",
+            model.rescaled.as_ref().map_or(f64::NAN, |r| r.l2_avg.avg));
+    }
+    for (name, r) in &rows {
         if let Some(c) = &r.collision {
             println!(
-                "    collision rate {name:<6} 1s {:.2} %  2s {:.2} %  3s {:.2} %",
+                "    collision rate {name:<22} 1s {:.2} %  2s {:.2} %  3s {:.2} %",
                 100.0 * c.at_1s,
                 100.0 * c.at_2s,
                 100.0 * c.at_3s
@@ -149,30 +260,40 @@ pub fn run(a: DemoArgs) -> Result<()> {
         }
     }
 
-    stage(5, "pictures: oracle (green) and ground truth (orange), and L2 per step");
+    next_stage("pictures: prediction (green) and ground truth (orange), L2 per step, loss curve");
     let t = Instant::now();
-    let oracle_preds = read_predictions(&summary.oracle)?;
     let pictures = a.out.join("pictures");
-    let files = crate::viz::draw(&world, "v1.0-synth", &val, Some(&oracle_preds), &pictures, 6)?;
+    let files = crate::viz::draw(&world, "v1.0-synth", &val, Some(&predicted.records), &pictures, 6)?;
     let plot = a.out.join("l2_per_step.png");
-    let series = vec![
+    let mut series = vec![
         ("zero".to_string(), zero.per_step),
         ("mean".to_string(), mean.per_step),
+        ("Max-V1 (tiny)".to_string(), model.per_step),
         ("oracle".to_string(), oracle.per_step),
     ];
+    if let Some(t) = &text {
+        series.push(("text baseline".to_string(), t.per_step));
+    }
     plot_per_step(&series, "L2 (m) per step, held-out scenes")
         .save(&plot)
         .with_context(|| format!("writing {}", plot.display()))?;
     timings.insert("pictures".into(), t.elapsed().as_secs_f64().into());
     println!("    {} pictures in {}", files.len(), pictures.display());
     println!("    plot: {}", plot.display());
+    println!("    loss curve: {}", cfg.out.join("loss_curve.png").display());
 
     timings.insert("total".into(), total.elapsed().as_secs_f64().into());
-    let report = serde_json::json!({
+    let mut report = serde_json::json!({
+        "model": model,
         "baselines": {"zero": zero, "mean": mean, "oracle_world": oracle},
+        "training": {"steps": trained.steps, "last_loss": trained.last_loss, "checkpoint": trained.last_checkpoint,
+                     "tokens_per_trajectory": predicted.tokens_per_trajectory},
         "categories_train": HeadingCategory::ALL.iter().map(|c| (c.name(), counts[*c as usize])).collect::<HashMap<_, _>>(),
         "timings_s": timings,
     });
+    if let Some(t) = text {
+        report["text_baseline"] = serde_json::to_value(t)?;
+    }
     let path = a.out.join("report.json");
     write_report(&path, &report)?;
     println!("\nreport: {}", path.display());

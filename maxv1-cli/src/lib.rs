@@ -17,6 +17,7 @@ mod prepare;
 mod progress;
 mod project_lidar;
 mod synth;
+mod train;
 mod viz;
 
 /// Max-V1: end-to-end driving as next-waypoint prediction with a vision-language model.
@@ -35,6 +36,12 @@ enum Command {
     /// Run the main job on the embedded synthetic world: generate it, index it, evaluate the
     /// baselines on held-out scenes.
     Demo(demo::DemoArgs),
+    /// Fine-tune a model (Max-V1 regression or the text baseline) on an index; resumable.
+    Train(train::TrainArgs),
+    /// Predict trajectories of an index with a trained model (JSON Lines for `maxv1 metrics`).
+    Predict(train::PredictArgs),
+    /// Predict and score in one go: the paper-style table, report.json, optional pictures.
+    Eval(train::EvalArgs),
     /// Generate the synthetic driving world in the nuScenes on-disk format.
     Synth(synth::SynthArgs),
     /// Build the sample index (one JSON line per keyframe sample with ground-truth waypoints).
@@ -73,6 +80,9 @@ where
     match cli.command {
         Command::Demo(a) => demo::run(a),
         Command::Synth(a) => synth::run(a),
+        Command::Train(a) => train::run(a),
+        Command::Predict(a) => train::predict_cmd(a),
+        Command::Eval(a) => train::eval_cmd(a),
         Command::Prepare(a) => prepare::run(a),
         Command::Metrics(a) => metrics::run(a),
         Command::Viz(a) => viz::run(a),

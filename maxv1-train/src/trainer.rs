@@ -274,10 +274,18 @@ impl MetricsFile {
     }
 }
 
-fn loss_curve(path: &Path, steps: &[StepLog], vals: &[ValLog]) -> Result<()> {
-    let loss: Vec<[f64; 2]> = steps.iter().map(|s| [s.step as f64, s.loss]).collect();
+/// The loss curve. In regression mode the loss is drawn as `sqrt(loss / 10)`, the RMS error of
+/// a waypoint in metres, on the same axis as the validation L2; the first steps' spikes are
+/// clipped (at 1.5x the 95th percentile) so the rest of the curve stays readable.
+fn loss_curve(path: &Path, mode: Mode, steps: &[StepLog], vals: &[ValLog]) -> Result<()> {
+    let y = |l: f64| if mode == Mode::Regression { (l / NUM_WAYPOINTS as f64).sqrt() } else { l };
+    let mut sorted: Vec<f64> = steps.iter().map(|s| y(s.loss)).filter(|v| v.is_finite()).collect();
+    sorted.sort_by(f64::total_cmp);
+    let clip = sorted.get(sorted.len() * 95 / 100).copied().unwrap_or(f64::INFINITY) * 1.5;
+    let loss: Vec<[f64; 2]> = steps.iter().map(|s| [s.step as f64, y(s.loss).min(clip)]).collect();
     let val: Vec<[f64; 2]> = vals.iter().map(|v| [v.step as f64, v.val.l2_avg.avg]).collect();
-    let img = plot_curves(&[("train loss".into(), loss), ("val L2_avg (m)".into(), val)], "Max-V1 training");
+    let name = if mode == Mode::Regression { "train sqrt(loss / 10) (m)" } else { "train cross-entropy" };
+    let img = plot_curves(&[(name.into(), loss), ("val L2_avg avg (m)".into(), val)], "Max-V1 training");
     img.save(path).map_err(|e| TrainError::io(path, std::io::Error::other(e.to_string())))
 }
 
@@ -521,7 +529,7 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
                 last_checkpoint = Some(dir);
             }
             if epoch_end {
-                loss_curve(&out.join("loss_curve.png"), &step_logs, &val_logs)?;
+                loss_curve(&out.join("loss_curve.png"), cfg.mode, &step_logs, &val_logs)?;
             }
             if stop_now {
                 interrupted = true;

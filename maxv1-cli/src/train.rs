@@ -1,0 +1,441 @@
+//! `maxv1 train`, `maxv1 predict` and `maxv1 eval`.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use burn::tensor::Device;
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use maxv1_data::index::{IndexRecord, read_index};
+use maxv1_data::prompt::PromptBuilder;
+use maxv1_eval::predictions::write_predictions;
+use maxv1_eval::report::{ReportOptions, build_report};
+use maxv1_model::planner::{MaxV1, Mode, Processor};
+use maxv1_train::checkpoint::resolve;
+use maxv1_train::config::TrainConfig;
+use maxv1_train::examples::{DepthSource, ExampleSource};
+use maxv1_train::predict::{Predicted, predict};
+use maxv1_train::trainer::{Observer, RunInfo, StepLog, Summary, ValLog, run_config, train};
+
+use crate::metrics::{ProtocolArg, write_report};
+use crate::progress::bar;
+
+/// Arguments of `maxv1 train`. Flags override the configuration file; the file overrides the
+/// defaults (docs/training.md lists every key).
+#[derive(Debug, Args, Default)]
+pub struct TrainArgs {
+    /// Configuration file (TOML or JSON).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Checkpoint folder (Qwen2.5-VL-3B/7B, MiMo-VL-7B, or one written by maxv1), or `tiny`.
+    #[arg(long)]
+    pub model: Option<String>,
+    /// Training index (`maxv1 prepare`).
+    #[arg(long)]
+    pub index: Option<PathBuf>,
+    /// Dataroot of the index's images.
+    #[arg(long)]
+    pub dataroot: Option<PathBuf>,
+    /// Held-out index, validated every epoch.
+    #[arg(long)]
+    pub val_index: Option<PathBuf>,
+    /// Validate on at most this many held-out samples.
+    #[arg(long)]
+    pub val_limit: Option<usize>,
+    /// `regression` (Max-V1) or `text` (the token baseline).
+    #[arg(long)]
+    pub mode: Option<Mode>,
+    /// RGB-D input: LiDAR depth as a fourth image channel.
+    #[arg(long)]
+    pub fusion: bool,
+    /// Epochs.
+    #[arg(long)]
+    pub epochs: Option<usize>,
+    /// Stop after this many optimizer steps.
+    #[arg(long)]
+    pub max_steps: Option<usize>,
+    /// Samples per micro-batch.
+    #[arg(long)]
+    pub batch_size: Option<usize>,
+    /// Micro-batches per optimizer step.
+    #[arg(long)]
+    pub grad_accum: Option<usize>,
+    /// Peak learning rate.
+    #[arg(long)]
+    pub lr: Option<f64>,
+    /// Warmup steps.
+    #[arg(long)]
+    pub warmup_steps: Option<usize>,
+    /// Image budget in pixels (e.g. 200704 to train at a lower resolution).
+    #[arg(long)]
+    pub max_pixels: Option<u64>,
+    /// Seed.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Output folder.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Continue the run in this folder from its newest checkpoint (its own configuration,
+    /// overridden by --epochs / --max-steps).
+    #[arg(long, conflicts_with_all = ["config", "model", "index", "out"])]
+    pub resume: Option<PathBuf>,
+}
+
+impl TrainArgs {
+    /// The run's configuration: defaults, then the file, then the flags.
+    pub fn resolve(&self) -> Result<(TrainConfig, bool)> {
+        let (mut c, resume) = match (&self.resume, &self.config) {
+            (Some(run), _) => (run_config(run)?, true),
+            (None, Some(f)) => (TrainConfig::from_file(f)?, false),
+            (None, None) => (TrainConfig::default(), false),
+        };
+        macro_rules! set {
+            ($($f:ident),*) => { $( if let Some(v) = &self.$f { c.$f = v.clone(); } )* };
+        }
+        set!(model, index, dataroot, epochs, batch_size, grad_accum, lr, warmup_steps, seed, out, mode);
+        if self.val_index.is_some() {
+            c.val_index = self.val_index.clone();
+        }
+        if self.val_limit.is_some() {
+            c.val_limit = self.val_limit;
+        }
+        if self.max_steps.is_some() {
+            c.max_steps = self.max_steps;
+        }
+        if self.max_pixels.is_some() {
+            c.max_pixels = self.max_pixels;
+        }
+        if self.fusion {
+            c.fusion = true;
+        }
+        if let Some(run) = &self.resume {
+            c.out = run.clone();
+        }
+        Ok((c, resume))
+    }
+}
+
+/// The progress bar of a training run.
+pub struct Progress {
+    pb: ProgressBar,
+    quiet: bool,
+    started: Instant,
+}
+
+impl Progress {
+    /// A bar (hidden when `quiet`, e.g. under tests).
+    pub fn new(quiet: bool) -> Progress {
+        let pb = if quiet { ProgressBar::hidden() } else { ProgressBar::new(0) };
+        pb.set_style(
+            ProgressStyle::with_template("    step {pos}/{len} [{bar:28}] {msg} eta {eta}")
+                .expect("constant template")
+                .progress_chars("=> "),
+        );
+        Progress { pb, quiet, started: Instant::now() }
+    }
+
+    fn say(&self, s: String) {
+        if self.quiet {
+        } else if self.pb.is_hidden() {
+            // Not a terminal (a log file, CI): plain lines instead of the bar.
+            println!("{s}");
+        } else {
+            self.pb.println(s);
+        }
+    }
+}
+
+impl Observer for Progress {
+    fn start(&mut self, i: &RunInfo) {
+        self.pb.set_length(i.total_steps as u64);
+        self.pb.set_position(i.start_step as u64);
+        self.pb.reset_eta();
+        let c = i.category_counts;
+        self.say(format!(
+            "    model {} ({:.2} M parameters); {} training samples (straight {}, left {}, right {}, wait {}){}",
+            i.model_dir.display(),
+            i.parameters as f64 / 1e6,
+            i.train_samples,
+            c[0],
+            c[1],
+            c[2],
+            c[3],
+            if i.dropped_incomplete > 0 {
+                format!(", {} with an incomplete future left out (text mode)", i.dropped_incomplete)
+            } else {
+                String::new()
+            }
+        ));
+        self.say(format!(
+            "    {} steps ({} per epoch){}{}",
+            i.total_steps,
+            i.steps_per_epoch,
+            if i.start_step > 0 { format!(", resuming after step {}", i.start_step) } else { String::new() },
+            if i.val_samples > 0 { format!(", validating on {} samples", i.val_samples) } else { String::new() }
+        ));
+    }
+
+    fn step(&mut self, l: &StepLog) {
+        self.pb.set_position(l.step as u64);
+        self.pb.set_message(format!(
+            "loss {:.3} lr {:.1e} p_ss {:.1} {:.1} samples/s",
+            l.loss, l.lr, l.p_ss, l.samples_per_s
+        ));
+    }
+
+    fn validation(&mut self, v: &ValLog) {
+        let (a, m) = (&v.val.l2_avg, &v.val.l2_max);
+        self.say(format!(
+            "    val @ step {} (epoch {}): L2_avg {:.2} / {:.2} / {:.2} (avg {:.2})  L2_max avg {:.2}{}",
+            v.step,
+            v.epoch + 1,
+            a.at_1s,
+            a.at_2s,
+            a.at_3s,
+            a.avg,
+            m.avg,
+            if v.val.failed > 0 { format!("  {} unparsable", v.val.failed) } else { String::new() }
+        ));
+    }
+}
+
+impl Drop for Progress {
+    fn drop(&mut self) {
+        self.pb.finish_and_clear();
+        let _ = self.started;
+    }
+}
+
+/// Sets the returned flag on Ctrl-C (once per process: later calls share the first flag).
+fn interrupt_flag() -> Arc<AtomicBool> {
+    static FLAG: std::sync::OnceLock<Arc<AtomicBool>> = std::sync::OnceLock::new();
+    FLAG.get_or_init(|| {
+        let flag = Arc::new(AtomicBool::new(false));
+        let f = flag.clone();
+        // A second Ctrl-C while the checkpoint is written is ignored: the write must finish.
+        if ctrlc::set_handler(move || {
+            if !f.swap(true, Ordering::SeqCst) {
+                eprintln!("\ninterrupted: writing a checkpoint after this step ...");
+            }
+        })
+        .is_err()
+        {
+            tracing::warn!("Ctrl-C handler unavailable: an interrupted run keeps its last periodic checkpoint");
+        }
+        flag
+    })
+    .clone()
+}
+
+/// Runs a configured training with a progress bar; returns the summary.
+pub fn run_training(cfg: &TrainConfig, resume: bool, quiet: bool) -> Result<Summary> {
+    let flag = interrupt_flag();
+    flag.store(false, Ordering::SeqCst);
+    let mut progress = Progress::new(quiet);
+    let s = train(cfg, resume, &mut progress, &flag)?;
+    drop(progress);
+    Ok(s)
+}
+
+/// Runs `maxv1 train`.
+pub fn run(a: TrainArgs) -> Result<()> {
+    let (cfg, resume) = a.resolve()?;
+    println!("maxv1 train: {:?} mode{} -> {}", cfg.mode, if cfg.fusion { ", RGB-D" } else { "" }, cfg.out.display());
+    let t = Instant::now();
+    let s = run_training(&cfg, resume, false)?;
+    println!(
+        "{} after {} steps in {:.1} s; last loss {}",
+        if s.interrupted { "stopped" } else { "done" },
+        s.steps,
+        t.elapsed().as_secs_f64(),
+        s.last_loss.map_or("-".into(), |l| format!("{l:.4}"))
+    );
+    if let Some((l2, step)) = s.best {
+        println!("best val L2_avg {l2:.3} m at step {step}: {}", cfg.out.join("best").display());
+    }
+    if let Some(c) = &s.last_checkpoint {
+        println!("checkpoint: {}", c.display());
+    }
+    println!("metrics: {}  loss curve: {}", cfg.out.join("metrics.jsonl").display(), cfg.out.join("loss_curve.png").display());
+    if s.interrupted {
+        println!("resume with: maxv1 train --resume {}", cfg.out.display());
+    }
+    Ok(())
+}
+
+/// `i/n`: this process predicts every n-th sample starting at i.
+fn parse_shard(s: &str) -> Result<(usize, usize), String> {
+    let (i, n) = s.split_once('/').ok_or_else(|| format!("expected i/n, got '{s}'"))?;
+    let (i, n): (usize, usize) =
+        (i.parse().map_err(|_| format!("bad shard '{s}'"))?, n.parse().map_err(|_| format!("bad shard '{s}'"))?);
+    if n == 0 || i >= n {
+        return Err(format!("shard '{s}': need 0 <= i < n"));
+    }
+    Ok((i, n))
+}
+
+/// Arguments of `maxv1 predict`.
+#[derive(Debug, Args)]
+pub struct PredictArgs {
+    /// A run folder of `maxv1 train` (its newest checkpoint), a checkpoint, or `best/`.
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Index to predict.
+    #[arg(long)]
+    pub index: PathBuf,
+    /// Dataroot of its images.
+    #[arg(long)]
+    pub dataroot: PathBuf,
+    /// Output predictions (JSON Lines, maxv1-eval's format).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Samples in flight at once.
+    #[arg(long, default_value_t = 8)]
+    pub batch: usize,
+    /// Predict only contiguous part i of n (0-based) so n processes or GPUs split the set; the
+    /// outputs concatenate (`cat pred.*.jsonl`) in index order.
+    #[arg(long, value_parser = parse_shard)]
+    pub shard: Option<(usize, usize)>,
+    /// Leave the scene description out of the prompt (as in training with it off).
+    #[arg(long)]
+    pub no_description: bool,
+}
+
+/// A loaded model ready for inference.
+pub(crate) struct Loaded {
+    pub model: MaxV1,
+    pub processor: Processor,
+    pub dir: PathBuf,
+}
+
+pub(crate) fn load(model: &Path, max_pixels: Option<u64>) -> Result<Loaded> {
+    let dir = resolve(model)?;
+    let mut processor = Processor::from_dir(&dir, Mode::Regression, false)?;
+    if !dir.join(maxv1_model::planner::HEAD_FILE).is_file() && processor.settings.mode == Mode::Regression {
+        bail!(
+            "{} has no {}: it is not a Max-V1 checkpoint (train one with maxv1 train --model {0})",
+            dir.display(),
+            maxv1_model::planner::HEAD_FILE
+        );
+    }
+    if let Some(mp) = max_pixels {
+        processor.image_processor.max_pixels = mp;
+    }
+    let model = MaxV1::load(&dir, &processor, 0, &Device::flex())?;
+    Ok(Loaded { model, processor, dir })
+}
+
+/// Predicts `records` with a loaded model, with a progress bar.
+pub(crate) fn predict_all(l: &Loaded, records: Vec<IndexRecord>, dataroot: &Path, batch: usize, desc: bool) -> Result<Predicted> {
+    let depth = if l.processor.settings.fusion { Some(DepthSource::nuscenes(dataroot, None)?) } else { None };
+    let n = records.len();
+    let source =
+        ExampleSource { records, dataroot: dataroot.to_path_buf(), prompts: PromptBuilder { use_description: desc }, depth };
+    let pb = bar(n, "predict");
+    let idx: Vec<usize> = (0..n).collect();
+    let p = predict(&l.model, &l.processor, &source, &idx, batch, &|k| pb.set_position(k as u64))?;
+    pb.finish_and_clear();
+    Ok(p)
+}
+
+fn shard_of(records: Vec<IndexRecord>, shard: Option<(usize, usize)>) -> Vec<IndexRecord> {
+    match shard {
+        None => records,
+        Some((i, n)) => {
+            let len = records.len();
+            records.into_iter().skip(i * len / n).take((i + 1) * len / n - i * len / n).collect()
+        }
+    }
+}
+
+/// Runs `maxv1 predict`.
+pub fn predict_cmd(a: PredictArgs) -> Result<()> {
+    let l = load(&a.model, None)?;
+    let records = shard_of(read_index(&a.index)?, a.shard);
+    let t = Instant::now();
+    let p = predict_all(&l, records, &a.dataroot, a.batch, !a.no_description)?;
+    write_predictions(&a.out, &p.records)?;
+    let failed = p.records.iter().filter(|r| r.failed).count();
+    println!(
+        "{} predictions ({} unparsable) by {} in {:.1} s, {:.1} tokens per trajectory -> {}",
+        p.records.len(),
+        failed,
+        l.dir.display(),
+        t.elapsed().as_secs_f64(),
+        p.tokens_per_trajectory,
+        a.out.display()
+    );
+    Ok(())
+}
+
+/// Arguments of `maxv1 eval`.
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// A run folder of `maxv1 train`, a checkpoint, or `best/`.
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Ground-truth index.
+    #[arg(long)]
+    pub index: PathBuf,
+    /// Dataroot of its images (and tables: collision rate).
+    #[arg(long)]
+    pub dataroot: PathBuf,
+    /// Output folder: pred.jsonl, report.json, pictures.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Masking protocol.
+    #[arg(long, value_enum, default_value = "valid")]
+    pub protocol: ProtocolArg,
+    /// Also print the L2 of lambda* x prediction (zero-shot tables).
+    #[arg(long)]
+    pub rescale: bool,
+    /// Draw this many trajectory pictures (0: none).
+    #[arg(long, default_value_t = 0)]
+    pub viz: usize,
+    /// Samples in flight at once.
+    #[arg(long, default_value_t = 8)]
+    pub batch: usize,
+    /// Name of the row in the printed table.
+    #[arg(long, default_value = "Max-V1 (maxv1)")]
+    pub name: String,
+}
+
+/// Runs `maxv1 eval`: predict, then metrics (+ pictures).
+pub fn eval_cmd(a: EvalArgs) -> Result<()> {
+    crate::create_dir(&a.out)?;
+    let l = load(&a.model, None)?;
+    let gt = read_index(&a.index)?;
+    let t = Instant::now();
+    let p = predict_all(&l, gt.clone(), &a.dataroot, a.batch, true)?;
+    let pred_path = a.out.join("pred.jsonl");
+    write_predictions(&pred_path, &p.records)?;
+    let nuscenes = maxv1_data::nuscenes::resolve_version(&a.dataroot, None).ok();
+    let agents = match &nuscenes {
+        Some(v) => Some(crate::metrics::load_agents(&a.dataroot, Some(v)).context("collision rate")?),
+        None => None,
+    };
+    let opts = ReportOptions { protocol: a.protocol.into(), ..Default::default() };
+    let report = build_report(&gt, &p.records, agents.as_ref(), &opts)?;
+    println!("{}", report.markdown(&a.name, a.rescale));
+    if a.rescale {
+        println!("\n{}", report.zero_shot_markdown(&a.name));
+    }
+    println!(
+        "{} samples in {:.1} s, {:.1} tokens per trajectory; predictions {}",
+        p.records.len(),
+        t.elapsed().as_secs_f64(),
+        p.tokens_per_trajectory,
+        pred_path.display()
+    );
+    write_report(&a.out.join("report.json"), &report)?;
+    println!("report: {}", a.out.join("report.json").display());
+    if a.viz > 0 {
+        let version = nuscenes.context("pictures need a nuScenes-format dataroot")?;
+        let files = crate::viz::draw(&a.dataroot, &version, &gt, Some(&p.records), &a.out.join("viz"), a.viz)?;
+        println!("{} pictures in {}", files.len(), a.out.join("viz").display());
+    }
+    Ok(())
+}
