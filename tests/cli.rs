@@ -109,19 +109,33 @@ fn synth_then_prepare_writes_the_index_format() {
 }
 
 #[test]
-fn demo_quick_runs_and_reports() {
+fn demo_quick_trains_a_model_that_beats_the_mean_trajectory() {
     let d = tempfile::tempdir().unwrap();
     let out = d.path().join("demo");
     maxv1(&["demo", "--quick", "--out", out.to_str().unwrap()]).unwrap();
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
-    let l2 = |name: &str| report["baselines"][name]["l2_avg"]["avg"].as_f64().unwrap();
-    // The world is learnable: knowing it beats the blind baselines by far.
-    assert!(l2("oracle_world") < 0.5 * l2("mean"), "{report}");
-    assert!(l2("mean") < l2("zero"), "{report}");
-    let oracle = &report["baselines"]["oracle_world"];
-    assert!(oracle["n_samples"].as_u64().unwrap() > 0);
-    assert!(oracle["collision"]["3s"].is_number());
-    assert!(out.join("l2_per_step.png").is_file());
+    let l2 = |r: &serde_json::Value| r["l2_avg"]["avg"].as_f64().unwrap();
+    let (model, mean, zero) =
+        (l2(&report["model"]), l2(&report["baselines"]["mean"]), l2(&report["baselines"]["zero"]));
+    // The tiny model learned to look: a clear margin over the blind baselines on held-out scenes.
+    assert!(model < 0.9 * mean, "model {model} vs mean trajectory {mean}");
+    assert!(mean < zero && l2(&report["baselines"]["oracle_world"]) < 0.5 * mean, "{report}");
+    assert_eq!(report["model"]["n_samples"], report["baselines"]["mean"]["n_samples"]);
+    assert!(report["model"]["collision"]["3s"].is_number());
+    assert!(report["model"]["lambda_star"].as_f64().is_some_and(f64::is_finite));
+    for k in ["synth", "prepare", "train", "evaluate", "pictures", "total"] {
+        assert!(report["timings_s"][k].as_f64().is_some_and(|t| t > 0.0), "timing {k}: {report}");
+    }
+    assert!(report.get("text_baseline").is_none());
+    // Plots hold their curves (the first two series colours: green, orange), not only axes.
+    for (p, min) in [(out.join("l2_per_step.png"), 200), (out.join("model/loss_curve.png"), 200)] {
+        let img = image::open(&p).unwrap().to_rgb8();
+        let count = |c: [u8; 3]| img.pixels().filter(|p| p.0 == c).count();
+        assert!(count([40, 200, 70]) > min && count([255, 150, 20]) > 20, "{} misses a curve", p.display());
+    }
     assert_eq!(std::fs::read_dir(out.join("pictures")).unwrap().count(), 6);
+    // The trained model is a checkpoint `maxv1 predict` takes.
+    assert!(out.join("model/best/model.safetensors").is_file());
+    assert!(out.join("model/latest").is_file());
 }

@@ -29,7 +29,7 @@ pub struct DemoArgs {
     /// Output folder (world, indexes, report.json).
     #[arg(long, default_value = "maxv1-demo")]
     pub out: PathBuf,
-    /// A smaller world (12 scenes) for a fast look.
+    /// Half the world (40 scenes instead of 80): half the training steps, for a fast look.
     #[arg(long)]
     pub quick: bool,
     /// World and training seed.
@@ -38,7 +38,7 @@ pub struct DemoArgs {
     /// Also train and evaluate the text baseline (waypoints as text, cross-entropy).
     #[arg(long)]
     pub with_text_baseline: bool,
-    /// Training epochs (default: 3, or 1 with --quick).
+    /// Training epochs (default 1).
     #[arg(long)]
     pub epochs: Option<usize>,
 }
@@ -54,7 +54,9 @@ fn demo_config(a: &DemoArgs, world: &Path, mode: Mode, name: &str) -> TrainConfi
         dataroot: world.to_path_buf(),
         out: a.out.join(name),
         mode,
-        epochs: a.epochs.unwrap_or(if a.quick { 1 } else { 3 }),
+        // One epoch: the tiny model overfits the 32 training scenes after that (measured: 2.66 m
+        // after 1 epoch, 3.16 m after 3; docs/benchmarks.md).
+        epochs: a.epochs.unwrap_or(1),
         batch_size: 8,
         lr: if mode == Mode::Text { 2e-3 } else { 1e-3 },
         warmup_steps: 20,
@@ -73,7 +75,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
     let total = Instant::now();
     let mut timings = serde_json::Map::new();
     let world = a.out.join("world");
-    let scenes = 40;
+    let scenes = if a.quick { 40 } else { 80 };
     println!("maxv1 demo: Max-V1 on the embedded synthetic world -> {}", a.out.display());
     if a.out.join("model").exists() || a.out.join("text-baseline").exists() {
         // The demo owns its folder: a rerun starts its training from scratch.
@@ -246,8 +248,10 @@ pub fn run(a: DemoArgs) -> Result<()> {
         println!("    text baseline: {} of {} answers unparsable ({:?})", t.n_failed, t.n_gt, t.failed_by_type);
     }
     if let (Some(l), Some(d)) = (model.lambda_star, model.lambda_deviation) {
-        println!("    lambda* of the model = {l:.3} (|lambda* - 1| = {d:.3}); L2_avg avg after rescaling {:.2} m",
-            model.rescaled.as_ref().map_or(f64::NAN, |r| r.l2_avg.avg));
+        println!(
+            "    lambda* of the model = {l:.3} (|lambda* - 1| = {d:.3}); L2_avg avg after rescaling {:.2} m",
+            model.rescaled.as_ref().map_or(f64::NAN, |r| r.l2_avg.avg)
+        );
     }
     for (name, r) in &rows {
         if let Some(c) = &r.collision {

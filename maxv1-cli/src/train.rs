@@ -259,7 +259,11 @@ pub fn run(a: TrainArgs) -> Result<()> {
     if let Some(c) = &s.last_checkpoint {
         println!("checkpoint: {}", c.display());
     }
-    println!("metrics: {}  loss curve: {}", cfg.out.join("metrics.jsonl").display(), cfg.out.join("loss_curve.png").display());
+    println!(
+        "metrics: {}  loss curve: {}",
+        cfg.out.join("metrics.jsonl").display(),
+        cfg.out.join("loss_curve.png").display()
+    );
     if s.interrupted {
         println!("resume with: maxv1 train --resume {}", cfg.out.display());
     }
@@ -329,11 +333,21 @@ pub(crate) fn load(model: &Path, max_pixels: Option<u64>) -> Result<Loaded> {
 }
 
 /// Predicts `records` with a loaded model, with a progress bar.
-pub(crate) fn predict_all(l: &Loaded, records: Vec<IndexRecord>, dataroot: &Path, batch: usize, desc: bool) -> Result<Predicted> {
+pub(crate) fn predict_all(
+    l: &Loaded,
+    records: Vec<IndexRecord>,
+    dataroot: &Path,
+    batch: usize,
+    desc: bool,
+) -> Result<Predicted> {
     let depth = if l.processor.settings.fusion { Some(DepthSource::nuscenes(dataroot, None)?) } else { None };
     let n = records.len();
-    let source =
-        ExampleSource { records, dataroot: dataroot.to_path_buf(), prompts: PromptBuilder { use_description: desc }, depth };
+    let source = ExampleSource {
+        records,
+        dataroot: dataroot.to_path_buf(),
+        prompts: PromptBuilder { use_description: desc },
+        depth,
+    };
     let pb = bar(n, "predict");
     let idx: Vec<usize> = (0..n).collect();
     let p = predict(&l.model, &l.processor, &source, &idx, batch, &|k| pb.set_position(k as u64))?;

@@ -449,7 +449,6 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
         let mut stream_of_batches =
             prefetch(source.clone(), processor.clone(), batches, true, cfg.prefetch * cfg.grad_accum);
         let p_ss = if cfg.mode == Mode::Regression { cfg.scheduled_sampling.p(epoch) } else { 0.0 };
-        let mut validated_this_epoch = false;
         for _ in first_step..last_step {
             let t0 = Instant::now();
             let lr = cfg.lr_at(state.step, total_steps);
@@ -506,20 +505,22 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
             }
             let epoch_end = state.step % steps_per_epoch == 0 || state.step == total_steps;
             let stop_now = stop.load(Ordering::SeqCst);
-            let val_now = if cfg.val_every > 0 { state.step % cfg.val_every == 0 } else { epoch_end };
-            if val_now || (epoch_end && !validated_this_epoch && state.step == total_steps) {
-                if let Some(v) = validate(&model, state.step, epoch)? {
-                    validated_this_epoch = true;
-                    metrics.write(&v)?;
-                    obs.validation(&v);
-                    if state.best_val.is_none_or(|b| v.val.l2_avg.avg < b) {
-                        state.best_val = Some(v.val.l2_avg.avg);
-                        state.best_step = Some(state.step);
-                        save_to(&out.join("best"), &model, &processor, None, &state)?;
-                    }
-                    last_val = Some(v.val.clone());
-                    val_logs.push(v);
+            // Every val_every steps and at the end of the run, or at each epoch's end.
+            let val_now = if cfg.val_every > 0 {
+                state.step % cfg.val_every == 0 || state.step == total_steps
+            } else {
+                epoch_end
+            };
+            if val_now && let Some(v) = validate(&model, state.step, epoch)? {
+                metrics.write(&v)?;
+                obs.validation(&v);
+                if state.best_val.is_none_or(|b| v.val.l2_avg.avg < b) {
+                    state.best_val = Some(v.val.l2_avg.avg);
+                    state.best_step = Some(state.step);
+                    save_to(&out.join("best"), &model, &processor, None, &state)?;
                 }
+                last_val = Some(v.val.clone());
+                val_logs.push(v);
             }
             let ckpt_now =
                 (cfg.checkpoint_every > 0 && state.step % cfg.checkpoint_every == 0) || epoch_end || stop_now;

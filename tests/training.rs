@@ -1,0 +1,109 @@
+//! End-to-end: synth -> prepare -> train -> resume -> predict (whole and sharded) -> metrics ->
+//! viz -> eval, through the command line.
+
+use std::path::Path;
+
+use maxv1_e2e::{maxv1, synth_and_index};
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[test]
+fn synth_prepare_train_predict_metrics_viz() {
+    let d = tempfile::tempdir().unwrap();
+    let (root, index) = synth_and_index(d.path(), 2, 12, "128x72", 16).unwrap();
+    let run = d.path().join("run");
+    let cfg = d.path().join("run.toml");
+    std::fs::write(&cfg, "batch_size = 2\nlr = 1e-3\nlog_every = 1\n[scheduled_sampling]\nstart = 0.5\n").unwrap();
+    let (i, r) = (s(&index), s(&root));
+    maxv1(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--model",
+        "tiny",
+        "--index",
+        i,
+        "--dataroot",
+        r,
+        "--val-index",
+        i,
+        "--val-limit",
+        "4",
+        "--max-steps",
+        "4",
+        "--out",
+        s(&run),
+    ])
+    .unwrap();
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let steps: Vec<&serde_json::Value> = lines.iter().filter(|l| l.get("loss").is_some()).collect();
+    assert_eq!(steps.len(), 4);
+    for (k, l) in steps.iter().enumerate() {
+        assert_eq!(l["step"], k + 1);
+        assert!(l["loss"].as_f64().unwrap().is_finite() && l["samples_per_s"].as_f64().unwrap() > 0.0);
+        assert_eq!(l["p_ss"], 0.5, "the file's scheduled-sampling start");
+        assert_eq!(l["lr"], 1e-3);
+    }
+    let val: Vec<&serde_json::Value> = lines.iter().filter(|l| l.get("val").is_some()).collect();
+    assert_eq!(val.len(), 1);
+    assert_eq!(val[0]["val"]["n"], 4);
+    assert!(run.join("loss_curve.png").is_file() && run.join("train_config.json").is_file());
+
+    // Resume to 6 steps: two more lines.
+    maxv1(&["train", "--resume", s(&run), "--max-steps", "6"]).unwrap();
+    let text = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    assert_eq!(text.lines().filter(|l| l.contains("\"loss\"")).count(), 6);
+
+    // Predict the whole index, then in two shards: the shards concatenate to the whole.
+    let pred = d.path().join("pred.jsonl");
+    maxv1(&["predict", "--model", s(&run), "--index", i, "--dataroot", r, "--out", s(&pred)]).unwrap();
+    let whole = std::fs::read_to_string(&pred).unwrap();
+    let n_index = std::fs::read_to_string(&index).unwrap().lines().count();
+    assert_eq!(whole.lines().count(), n_index);
+    let mut parts = String::new();
+    for k in 0..2 {
+        let p = d.path().join(format!("pred.{k}.jsonl"));
+        let shard = format!("{k}/2");
+        maxv1(&["predict", "--model", s(&run), "--index", i, "--dataroot", r, "--out", s(&p), "--shard", &shard])
+            .unwrap();
+        parts.push_str(&std::fs::read_to_string(&p).unwrap());
+    }
+    assert_eq!(parts, whole);
+    for l in whole.lines() {
+        let rec: serde_json::Value = serde_json::from_str(l).unwrap();
+        let w = rec["waypoints"].as_array().unwrap();
+        assert_eq!(w.len(), 10);
+        assert!(w.iter().flat_map(|p| p.as_array().unwrap()).all(|v| v.as_f64().unwrap().is_finite()));
+    }
+
+    // metrics and viz read what predict wrote; eval does both in one go.
+    let report = d.path().join("report.json");
+    maxv1(&["metrics", "--pred", s(&pred), "--gt", i, "--dataroot", r, "--out", s(&report)]).unwrap();
+    let rep: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    assert_eq!(rep["n_samples"].as_u64().unwrap() as usize, n_index);
+    let viz = d.path().join("viz");
+    maxv1(&["viz", "--index", i, "--pred", s(&pred), "--dataroot", r, "--out", s(&viz), "--samples", "2"]).unwrap();
+    assert_eq!(std::fs::read_dir(&viz).unwrap().count(), 2);
+    let ev = d.path().join("eval");
+    maxv1(&["eval", "--model", s(&run.join("best")), "--index", i, "--dataroot", r, "--out", s(&ev), "--viz", "1"])
+        .unwrap();
+    let rep2: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ev.join("report.json")).unwrap()).unwrap();
+    assert_eq!(rep2["n_samples"], rep["n_samples"]);
+    assert_eq!(std::fs::read_dir(ev.join("viz")).unwrap().count(), 1);
+
+    // A folder that holds no model is named in the error.
+    let e = maxv1(&["predict", "--model", s(d.path()), "--index", i, "--dataroot", r, "--out", s(&pred)]).unwrap_err();
+    assert!(format!("{e:#}").contains("neither a run folder"), "{e:#}");
+    // An unknown configuration key is named.
+    std::fs::write(&cfg, "learning_rate = 1\n").unwrap();
+    let e = maxv1(&["train", "--config", s(&cfg), "--index", i, "--dataroot", r, "--out", s(&d.path().join("x"))])
+        .unwrap_err();
+    assert!(format!("{e:#}").contains("learning_rate"), "{e:#}");
+}
