@@ -161,7 +161,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
     let t = Instant::now();
     let cfg = demo_config(&a, &world, Mode::Regression, "model");
     println!(
-        "    {} epochs, batch {}, AdamW lr {:.0e} (warmup {}, cosine), scheduled sampling p_ss {:.1} +{:.1}/epoch (cap {:.1}), balanced sampling",
+        "    {} epoch(s), batch {}, AdamW lr {:.0e} (warmup {}, cosine), scheduled sampling p_ss {:.1} +{:.1}/epoch (cap {:.1}), balanced sampling",
         cfg.epochs,
         cfg.batch_size,
         cfg.lr,

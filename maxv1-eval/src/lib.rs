@@ -1,7 +1,7 @@
 //! # maxv1-eval
 //!
 //! Open-loop planning metrics computed the way the peers compute them, each labelled with its
-//! convention (metrics.md):
+//! convention (evaluation.md):
 //!
 //! - [`l2`]: per-step L2 errors and the two published conventions, `l2_avg` (ST-P3: mean over
 //!   the steps up to the horizon) and `l2_max` (UniAD: the error at the horizon step), under the

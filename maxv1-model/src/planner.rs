@@ -34,7 +34,7 @@ use crate::positions::rope_index;
 use crate::preprocess::{ImageProcessorConfig, PixelValues, preprocess};
 use crate::text::{KvCache, TextModel};
 use crate::vision::VisionTower;
-use crate::weights::{Weights, param};
+use crate::weights::{Weights, contiguous_transpose, param};
 
 /// Waypoints per trajectory (5 s at 2 Hz).
 pub const NUM_WAYPOINTS: usize = 10;
@@ -94,10 +94,13 @@ pub struct WaypointHead {
 
 fn linear(key: &str, d_in: usize, d_out: usize, rng: &mut impl rand::Rng, device: &Device) -> Linear {
     // Xavier-normal weights, zero bias: unit-variance activations through both layers. Drawn in
-    // PyTorch's [out, in] layout and transposed, as a loaded head is: the same memory layout
-    // takes the same matmul path, so a saved and reloaded head computes bit for bit the same.
+    // PyTorch's [out, in] layout and transposed as a loaded head is, so a saved and reloaded
+    // head holds the same values in the same layout and computes bit for bit the same.
     let std = (2.0 / (d_in + d_out) as f32).sqrt();
-    let w = Tensor::<2>::from_data(TensorData::new(normal(rng, d_in * d_out, std), [d_out, d_in]), device).transpose();
+    let w = contiguous_transpose(Tensor::<2>::from_data(
+        TensorData::new(normal(rng, d_in * d_out, std), [d_out, d_in]),
+        device,
+    ));
     let b = Tensor::<1>::zeros([d_out], device);
     Linear { weight: param(&format!("{key}.weight"), w), bias: Some(param(&format!("{key}.bias"), b)) }
 }

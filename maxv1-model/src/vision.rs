@@ -13,7 +13,7 @@ use crate::config::VisionConfig;
 use crate::error::Result;
 use crate::export::{NamedTensor, push, push_linear};
 use crate::positions::{vision_rotary_ids, window_layout};
-use crate::weights::{Weights, param};
+use crate::weights::{Weights, contiguous_transpose, param};
 
 const PATCH_EMBED: &str = "visual.patch_embed.proj.weight";
 
@@ -111,7 +111,7 @@ impl VisionTower {
         }
         let m = h * cfg.spatial_merge_size * cfg.spatial_merge_size;
         Ok(VisionTower {
-            patch_embed: param(PATCH_EMBED, conv.reshape([h, k]).transpose()),
+            patch_embed: param(PATCH_EMBED, contiguous_transpose(conv.reshape([h, k]))),
             blocks,
             ln_q: RmsNorm::load(w, "visual.merger.ln_q", h, 1e-6, device)?,
             mlp0: w.linear("visual.merger.mlp.0", m, m, true, device)?,
@@ -148,11 +148,11 @@ impl VisionTower {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let depth: Vec<f32> =
             (0..block * self.hidden).map(|_| rand::RngExt::random_range(&mut rng, -bound..bound)).collect();
-        // Built as the Conv3d's [hidden, 4 * block] and transposed, the layout a loaded 4-channel
-        // checkpoint has, so a saved and reloaded RGB-D tower computes bit for bit the same.
+        // Built as the Conv3d's [hidden, 4 * block] and transposed, as a loaded 4-channel
+        // checkpoint is, so a saved and reloaded RGB-D tower computes bit for bit the same.
         let w = self.patch_embed.val().transpose();
         let depth = Tensor::<2>::from_data(TensorData::new(depth, [self.hidden, block]), &w.device());
-        self.patch_embed = param(PATCH_EMBED, Tensor::cat(vec![w, depth], 1).transpose());
+        self.patch_embed = param(PATCH_EMBED, contiguous_transpose(Tensor::cat(vec![w, depth], 1)));
         self.in_channels = 4;
         self
     }

@@ -61,6 +61,20 @@ pub fn param<const D: usize>(key: &str, tensor: Tensor<D>) -> Param<Tensor<D>> {
     p
 }
 
+/// `t^T` as a fresh row-major tensor (not a view).
+pub fn contiguous_transpose(t: Tensor<2>) -> Tensor<2> {
+    let [r, c] = t.dims();
+    let device = t.device();
+    let v = t.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 data");
+    let mut out = vec![0.0f32; r * c];
+    for i in 0..r {
+        for j in 0..c {
+            out[j * r + i] = v[i * c + j];
+        }
+    }
+    Tensor::from_data(TensorData::new(out, [c, r]), &device)
+}
+
 /// FNV-1a: stable across runs, platforms and Rust versions (unlike `DefaultHasher`).
 fn stable_hash(s: &str) -> u64 {
     s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3))
@@ -151,10 +165,12 @@ impl Weights {
         Ok(param(key, self.take(key, shape, device)?))
     }
 
-    /// A PyTorch `nn.Linear` (weight `[out, in]`) as a Burn `Linear` (weight `[in, out]`).
+    /// A PyTorch `nn.Linear` (weight `[out, in]`) as a Burn `Linear` (weight `[in, out]`), the
+    /// transpose materialised in memory: a strided view would send every matmul down the
+    /// backend's slower transposed-operand path.
     pub fn linear(&mut self, prefix: &str, d_in: usize, d_out: usize, bias: bool, device: &Device) -> Result<Linear> {
         let key = format!("{prefix}.weight");
-        let weight = param(&key, self.take(&key, [d_out, d_in], device)?.transpose());
+        let weight = param(&key, contiguous_transpose(self.take(&key, [d_out, d_in], device)?));
         let bias = if bias { Some(self.param(&format!("{prefix}.bias"), [d_out], device)?) } else { None };
         Ok(Linear { weight, bias })
     }

@@ -98,6 +98,9 @@ pub struct TrainConfig {
     pub balanced_sampling: bool,
     /// Train only the language model and head (vision tower frozen).
     pub freeze_vision: bool,
+    /// Recompute memory-bound activations in the backward pass instead of keeping them (Burn's
+    /// balanced gradient checkpointing): less memory, more compute, the same gradients.
+    pub gradient_checkpointing: bool,
     /// Seed of the head initialisation, data order and scheduled sampling.
     pub seed: u64,
     /// Backend (`flex`; see the README for the others).
@@ -142,6 +145,7 @@ impl Default for TrainConfig {
             scheduled_sampling: ScheduledSamplingConfig::default(),
             balanced_sampling: true,
             freeze_vision: false,
+            gradient_checkpointing: false,
             seed: 0,
             backend: "flex".into(),
             out: PathBuf::from("maxv1-run"),

@@ -296,7 +296,11 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
     cfg.validate()?;
     let out = &cfg.out;
     std::fs::create_dir_all(out).map_err(|e| TrainError::io(out, e))?;
-    let device = Device::flex().autodiff();
+    let device = if cfg.gradient_checkpointing {
+        Device::flex().autodiff().gradient_checkpointing()
+    } else {
+        Device::flex().autodiff()
+    };
 
     // Where the weights come from, and the loop state.
     let (model_dir, state) = if resume {

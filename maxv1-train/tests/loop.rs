@@ -136,3 +136,17 @@ fn stop_flag_checkpoints_and_an_existing_run_is_not_overwritten() {
     let e = train(&cfg, false, &mut Quiet, &AtomicBool::new(false)).unwrap_err().to_string();
     assert!(e.contains("already holds a training run") && e.contains("--resume"), "{e}");
 }
+
+#[test]
+fn gradient_checkpointing_gives_the_same_losses() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (root, index, _) = common::world(tmp.path(), 1, 12, 6);
+    let base = TrainConfig { max_steps: Some(3), epochs: 3, ..common::tiny_run(&root, &index, &tmp.path().join("a")) };
+    let ckpt = TrainConfig { gradient_checkpointing: true, out: tmp.path().join("b"), ..base.clone() };
+    let no = AtomicBool::new(false);
+    train(&base, false, &mut Quiet, &no).unwrap();
+    train(&ckpt, false, &mut Quiet, &no).unwrap();
+    for (a, b) in steps(&base.out).iter().zip(steps(&ckpt.out).iter()) {
+        assert!((a.loss - b.loss).abs() <= 1e-5 * a.loss.abs().max(1.0), "step {}: {} vs {}", a.step, a.loss, b.loss);
+    }
+}

@@ -1,0 +1,87 @@
+//! One training step on CPU (flex, f32): batch 4, teacher forcing, the L2 distance loss,
+//! backward, global-norm clipping and AdamW, on the `tiny` preset and on the mid-size config of
+//! `tools/torch_speed.py` (the PyTorch side of docs/benchmarks.md). Samples/s = 4 / time.
+//!
+//! `cargo bench -p maxv1-train --bench train_step`
+
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::tensor::{Device, Tensor, TensorData};
+use criterion::{Criterion, criterion_group, criterion_main};
+use maxv1_loss::distance_loss;
+use maxv1_model::export::{SaveDtype, random_weights, save_safetensors};
+use maxv1_model::planner::{Answer, MaxV1, Mode, NUM_WAYPOINTS, Processor};
+use maxv1_train::scheduled_sampling::teacher_forcing;
+
+const PROMPT: &str = "You are given a description of the current scene: Synthetic cruise. You want . You are a \
+responsible driver, you need to follow the rules of the road and stay safe as efficiently as possible.";
+
+fn mid_size(dir: &std::path::Path) {
+    maxv1_model::presets::write_tiny(dir, 0).unwrap();
+    let mut cfg = maxv1_model::presets::tiny_config_json();
+    let t = &mut cfg["text_config"];
+    t["hidden_size"] = 1024.into();
+    t["intermediate_size"] = 2816.into();
+    t["num_hidden_layers"] = 8.into();
+    t["num_attention_heads"] = 16.into();
+    t["num_key_value_heads"] = 2.into();
+    t["rope_parameters"]["mrope_section"] = serde_json::json!([8, 12, 12]);
+    let v = &mut cfg["vision_config"];
+    v["depth"] = 8.into();
+    v["hidden_size"] = 512.into();
+    v["num_heads"] = 8.into();
+    v["intermediate_size"] = 1368.into();
+    v["out_hidden_size"] = 1024.into();
+    v["fullatt_block_indexes"] = serde_json::json!([3, 7]);
+    let text = serde_json::to_string_pretty(&cfg).unwrap();
+    std::fs::write(dir.join("config.json"), &text).unwrap();
+    let parsed = maxv1_model::config::QwenVlConfig::from_json(&text, &dir.join("config.json")).unwrap();
+    save_safetensors(&dir.join("model.safetensors"), &random_weights(&parsed, 0), SaveDtype::F32).unwrap();
+    std::fs::write(dir.join("preprocessor_config.json"), r#"{"min_pixels": 3136, "max_pixels": 112896}"#).unwrap();
+}
+
+fn bench(c: &mut Criterion) {
+    let device = Device::flex().autodiff();
+    let img =
+        image::RgbImage::from_fn(448, 252, |x, y| image::Rgb([(x % 251) as u8, (y % 241) as u8, ((x + y) % 7) as u8]));
+    for name in ["tiny", "mid"] {
+        let tmp = tempfile::tempdir().unwrap();
+        if name == "tiny" {
+            maxv1_model::presets::write_tiny(tmp.path(), 0).unwrap();
+        } else {
+            mid_size(tmp.path());
+        }
+        let proc = Processor::from_dir(tmp.path(), Mode::Regression, false).unwrap();
+        let mut model = Some(MaxV1::load(tmp.path(), &proc, 0, &device).unwrap());
+        let s = proc.encode(&img, PROMPT, Answer::Waypoints).unwrap();
+        eprintln!("{name}: {} tokens, image grid {:?}", s.ids.len(), s.pixels.grid_thw);
+        let target: [[f32; 2]; NUM_WAYPOINTS] = std::array::from_fn(|t| [3.0 * (t + 1) as f32, 0.1 * t as f32]);
+        let mut optim = AdamWConfig::new().with_weight_decay(0.0).init();
+        let mut g = c.benchmark_group(format!("train_step_{name}"));
+        g.sample_size(10);
+        g.bench_function("batch4_teacher_forcing_l2_adamw", |b| {
+            b.iter(|| {
+                let m = model.take().unwrap();
+                let mut losses = Vec::new();
+                for _ in 0..4 {
+                    let prev = teacher_forcing(&target);
+                    let t = |v: &[[f32; 2]; NUM_WAYPOINTS]| {
+                        Tensor::<2>::from_data(
+                            TensorData::new(v.iter().flatten().copied().collect::<Vec<_>>(), [10, 2]),
+                            &device,
+                        )
+                    };
+                    let pred = m.forward_waypoints(&s, t(&prev)).unwrap();
+                    let valid = Tensor::<2>::ones([1, NUM_WAYPOINTS], &device);
+                    losses.push(distance_loss(pred.unsqueeze_dim(0), t(&target).unsqueeze_dim(0), valid, None));
+                }
+                let loss = Tensor::cat(losses, 0).sum().div_scalar(4.0);
+                let grads = GradientsParams::from_grads(loss.backward(), &m);
+                model = Some(optim.step(1e-5, m, grads));
+            })
+        });
+        g.finish();
+    }
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
