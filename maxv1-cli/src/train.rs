@@ -281,24 +281,31 @@ fn parse_shard(s: &str) -> Result<(usize, usize), String> {
     Ok((i, n))
 }
 
-/// Arguments of `maxv1 predict`.
+/// The model and the samples of `maxv1 predict` and `maxv1 eval`.
 #[derive(Debug, Args)]
-pub struct PredictArgs {
+pub struct ModelOnIndex {
     /// A run folder of `maxv1 train` (its newest checkpoint), a checkpoint, or `best/`.
     #[arg(long)]
     pub model: PathBuf,
-    /// Index to predict.
+    /// The index to predict (the ground truth for eval).
     #[arg(long)]
     pub index: PathBuf,
-    /// Dataroot of its images.
+    /// Dataroot of its images (and, for eval, of the tables: collision rate, pictures).
     #[arg(long)]
     pub dataroot: PathBuf,
-    /// Output predictions (JSON Lines, maxv1-eval's format).
-    #[arg(long)]
-    pub out: PathBuf,
     /// Samples in flight at once.
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
+}
+
+/// Arguments of `maxv1 predict`.
+#[derive(Debug, Args)]
+pub struct PredictArgs {
+    #[command(flatten)]
+    pub input: ModelOnIndex,
+    /// Output predictions (JSON Lines, maxv1-eval's format).
+    #[arg(long)]
+    pub out: PathBuf,
     /// Predict only contiguous part i of n (0-based) so n processes or GPUs split the set; the
     /// outputs concatenate (`cat pred.*.jsonl`) in index order.
     #[arg(long, value_parser = parse_shard)]
@@ -367,10 +374,11 @@ fn shard_of(records: Vec<IndexRecord>, shard: Option<(usize, usize)>) -> Vec<Ind
 
 /// Runs `maxv1 predict`.
 pub fn predict_cmd(a: PredictArgs) -> Result<()> {
-    let l = load(&a.model, None)?;
-    let records = shard_of(read_index(&a.index)?, a.shard);
+    let i = &a.input;
+    let l = load(&i.model, None)?;
+    let records = shard_of(read_index(&i.index)?, a.shard);
     let t = Instant::now();
-    let p = predict_all(&l, records, &a.dataroot, a.batch, !a.no_description)?;
+    let p = predict_all(&l, records, &i.dataroot, i.batch, !a.no_description)?;
     write_predictions(&a.out, &p.records)?;
     let failed = p.records.iter().filter(|r| r.failed).count();
     println!(
@@ -388,15 +396,8 @@ pub fn predict_cmd(a: PredictArgs) -> Result<()> {
 /// Arguments of `maxv1 eval`.
 #[derive(Debug, Args)]
 pub struct EvalArgs {
-    /// A run folder of `maxv1 train`, a checkpoint, or `best/`.
-    #[arg(long)]
-    pub model: PathBuf,
-    /// Ground-truth index.
-    #[arg(long)]
-    pub index: PathBuf,
-    /// Dataroot of its images (and tables: collision rate).
-    #[arg(long)]
-    pub dataroot: PathBuf,
+    #[command(flatten)]
+    pub input: ModelOnIndex,
     /// Output folder: pred.jsonl, report.json, pictures.
     #[arg(long)]
     pub out: PathBuf,
@@ -409,9 +410,6 @@ pub struct EvalArgs {
     /// Draw this many trajectory pictures (0: none).
     #[arg(long, default_value_t = 0)]
     pub viz: usize,
-    /// Samples in flight at once.
-    #[arg(long, default_value_t = 8)]
-    pub batch: usize,
     /// Name of the row in the printed table.
     #[arg(long, default_value = "Max-V1 (maxv1)")]
     pub name: String,
@@ -420,15 +418,16 @@ pub struct EvalArgs {
 /// Runs `maxv1 eval`: predict, then metrics (+ pictures).
 pub fn eval_cmd(a: EvalArgs) -> Result<()> {
     crate::create_dir(&a.out)?;
-    let l = load(&a.model, None)?;
-    let gt = read_index(&a.index)?;
+    let i = &a.input;
+    let l = load(&i.model, None)?;
+    let gt = read_index(&i.index)?;
     let t = Instant::now();
-    let p = predict_all(&l, gt.clone(), &a.dataroot, a.batch, true)?;
+    let p = predict_all(&l, gt.clone(), &i.dataroot, i.batch, true)?;
     let pred_path = a.out.join("pred.jsonl");
     write_predictions(&pred_path, &p.records)?;
-    let nuscenes = maxv1_data::nuscenes::resolve_version(&a.dataroot, None).ok();
+    let nuscenes = maxv1_data::nuscenes::resolve_version(&i.dataroot, None).ok();
     let agents = match &nuscenes {
-        Some(v) => Some(crate::metrics::load_agents(&a.dataroot, Some(v)).context("collision rate")?),
+        Some(v) => Some(crate::metrics::load_agents(&i.dataroot, Some(v)).context("collision rate")?),
         None => None,
     };
     let opts = ReportOptions { protocol: a.protocol.into(), ..Default::default() };
@@ -448,7 +447,7 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
     println!("report: {}", a.out.join("report.json").display());
     if a.viz > 0 {
         let version = nuscenes.context("pictures need a nuScenes-format dataroot")?;
-        let files = crate::viz::draw(&a.dataroot, &version, &gt, Some(&p.records), &a.out.join("viz"), a.viz)?;
+        let files = crate::viz::draw(&i.dataroot, &version, &gt, Some(&p.records), &a.out.join("viz"), a.viz)?;
         println!("{} pictures in {}", files.len(), a.out.join("viz").display());
     }
     Ok(())

@@ -85,3 +85,41 @@ pub fn write_tiny(dir: &Path, seed: u64) -> Result<()> {
     )?;
     save_safetensors(&dir.join("model.safetensors"), &random_weights(&cfg, seed), SaveDtype::F32)
 }
+
+/// `config.json` of the mid-size random model of the speed benches (vision 8 blocks x 512,
+/// LLM 8 layers x 1024 with 16 heads, 2 KV heads and MLP 2816, the tiny vocabulary):
+/// `tools/torch_speed.py --size mid` builds the same model in PyTorch.
+pub fn mid_config_json() -> serde_json::Value {
+    let mut cfg = tiny_config_json();
+    let t = &mut cfg["text_config"];
+    t["hidden_size"] = 1024.into();
+    t["intermediate_size"] = 2816.into();
+    t["num_hidden_layers"] = 8.into();
+    t["num_attention_heads"] = 16.into();
+    t["num_key_value_heads"] = 2.into();
+    t["rope_parameters"]["mrope_section"] = serde_json::json!([8, 12, 12]);
+    let v = &mut cfg["vision_config"];
+    v["depth"] = 8.into();
+    v["hidden_size"] = 512.into();
+    v["num_heads"] = 8.into();
+    v["intermediate_size"] = 1368.into();
+    v["out_hidden_size"] = 1024.into();
+    v["fullatt_block_indexes"] = serde_json::json!([3, 7]);
+    cfg
+}
+
+/// The image budget of the mid-size model: a 448x252 image stays 448x252 (18 x 32 patches).
+pub const MID_MAX_PIXELS: u64 = 112_896;
+
+/// Writes the mid-size random model (bench only: it trains nothing useful) into `dir`.
+pub fn write_mid(dir: &Path, seed: u64) -> Result<()> {
+    write_tiny(dir, seed)?;
+    let io = |p: &Path, e: std::io::Error| ModelError::BadConfig { path: p.to_path_buf(), reason: e.to_string() };
+    let text = serde_json::to_string_pretty(&mid_config_json()).expect("json");
+    let cfg = QwenVlConfig::from_json(&text, &dir.join("config.json"))?;
+    std::fs::write(dir.join("config.json"), &text).map_err(|e| io(&dir.join("config.json"), e))?;
+    let pp = dir.join("preprocessor_config.json");
+    std::fs::write(&pp, serde_json::json!({"min_pixels": 3136, "max_pixels": MID_MAX_PIXELS}).to_string())
+        .map_err(|e| io(&pp, e))?;
+    save_safetensors(&dir.join("model.safetensors"), &random_weights(&cfg, seed), SaveDtype::F32)
+}
