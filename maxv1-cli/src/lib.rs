@@ -22,7 +22,12 @@ mod viz;
 
 /// Max-V1: end-to-end driving as next-waypoint prediction with a vision-language model.
 #[derive(Debug, Parser)]
-#[command(name = "maxv1", version, about, long_about = None)]
+#[command(
+    name = "maxv1",
+    version,
+    about = "Max-V1: end-to-end driving as next waypoint prediction with a vision-language model",
+    long_about = None
+)]
 pub struct Cli {
     /// Log level filter (error, warn, info, debug, trace), or RUST_LOG syntax.
     #[arg(long, global = true, default_value = "warn")]
@@ -33,8 +38,8 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Run the main job on the embedded synthetic world: generate it, index it, evaluate the
-    /// baselines on held-out scenes.
+    /// Run the main job on the embedded synthetic world: generate it, index it, train a tiny
+    /// model, evaluate it against the baselines on held-out scenes.
     Demo(demo::DemoArgs),
     /// Fine-tune a model (Max-V1 regression or the text baseline) on an index; resumable.
     Train(train::TrainArgs),

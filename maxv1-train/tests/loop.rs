@@ -150,3 +150,65 @@ fn gradient_checkpointing_gives_the_same_losses() {
         assert!((a.loss - b.loss).abs() <= 1e-5 * a.loss.abs().max(1.0), "step {}: {} vs {}", a.step, a.loss, b.loss);
     }
 }
+
+#[test]
+fn fusion_trains_and_predicts_on_rgbd() {
+    use maxv1_data::prompt::PromptBuilder;
+    use maxv1_model::planner::{MaxV1, Mode, Processor};
+    use maxv1_model::preprocess::resized_size;
+    use maxv1_train::examples::{DepthSource, ExampleSource};
+
+    let tmp = tempfile::tempdir().unwrap();
+    let (root, index, records) = common::world(tmp.path(), 1, 12, 8);
+    // The synthetic sweeps project into the camera at the model's image size.
+    let depth = DepthSource::nuscenes(&root, None).unwrap();
+    let proc = Processor::from_dir(
+        &{
+            let d = tmp.path().join("tiny");
+            maxv1_model::presets::write_tiny(&d, 0).unwrap();
+            d
+        },
+        Mode::Regression,
+        true,
+    )
+    .unwrap();
+    let (w, h) = resized_size(128, 72, &proc.image_processor).unwrap();
+    let map = depth.depth(&records[0], &root, w, h).unwrap();
+    assert_eq!(map.len(), (w * h) as usize);
+    assert!(map.iter().filter(|d| **d > 0.0).count() > 20, "the sweep lands in the image");
+
+    let cfg = TrainConfig {
+        fusion: true,
+        max_steps: Some(2),
+        epochs: 2,
+        ..common::tiny_run(&root, &index, &tmp.path().join("f"))
+    };
+    train(&cfg, false, &mut Quiet, &AtomicBool::new(false)).unwrap();
+    let ckpt = resolve(&cfg.out).unwrap();
+    let back = Processor::from_dir(&ckpt, Mode::Regression, false).unwrap();
+    assert!(back.settings.fusion && back.config.vision.in_channels == 4);
+    let model = MaxV1::load(&ckpt, &back, 0, &burn::tensor::Device::flex()).unwrap();
+    let src = ExampleSource {
+        records: records.clone(),
+        dataroot: root.clone(),
+        prompts: PromptBuilder { use_description: false },
+        depth: Some(depth),
+    };
+    let ex = src.load(&back, 0, false).unwrap();
+    assert_eq!(ex.sample.pixels.row_len, 4 * 2 * 14 * 14);
+    assert!(model.decode_waypoints(&ex.sample).unwrap().iter().flatten().all(|v| v.is_finite()));
+    // A run that asks for RGB from an RGB-D checkpoint is refused by name.
+    let e = train(
+        &TrainConfig {
+            model: ckpt.display().to_string(),
+            out: tmp.path().join("g"),
+            ..common::tiny_run(&root, &index, &tmp.path().join("g"))
+        },
+        false,
+        &mut Quiet,
+        &AtomicBool::new(false),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("fusion true") && e.contains("fusion false"), "{e}");
+}
