@@ -77,13 +77,11 @@ pub fn run(a: DemoArgs) -> Result<()> {
     let world = a.out.join("world");
     let scenes = if a.quick { 40 } else { 80 };
     println!("maxv1 demo: Max-V1 on the embedded synthetic world -> {}", a.out.display());
-    if a.out.join("model").exists() || a.out.join("text-baseline").exists() {
-        // The demo owns its folder: a rerun starts its training from scratch.
-        for d in ["model", "text-baseline"] {
-            let p = a.out.join(d);
-            if p.exists() {
-                std::fs::remove_dir_all(&p).with_context(|| format!("removing {}", p.display()))?;
-            }
+    // The demo owns its folder: a rerun starts its training from scratch.
+    for d in ["model", "text-baseline"] {
+        let p = a.out.join(d);
+        if p.exists() {
+            std::fs::remove_dir_all(&p).with_context(|| format!("removing {}", p.display()))?;
         }
     }
 

@@ -122,7 +122,6 @@ impl TrainArgs {
 pub struct Progress {
     pb: ProgressBar,
     quiet: bool,
-    started: Instant,
 }
 
 impl Progress {
@@ -134,12 +133,14 @@ impl Progress {
                 .expect("constant template")
                 .progress_chars("=> "),
         );
-        Progress { pb, quiet, started: Instant::now() }
+        Progress { pb, quiet }
     }
 
     fn say(&self, s: String) {
         if self.quiet {
-        } else if self.pb.is_hidden() {
+            return;
+        }
+        if self.pb.is_hidden() {
             // Not a terminal (a log file, CI): plain lines instead of the bar.
             println!("{s}");
         } else {
@@ -205,7 +206,6 @@ impl Observer for Progress {
 impl Drop for Progress {
     fn drop(&mut self) {
         self.pb.finish_and_clear();
-        let _ = self.started;
     }
 }
 

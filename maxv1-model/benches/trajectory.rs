@@ -13,15 +13,9 @@ responsible driver, you need to follow the rules of the road and stay safe as ef
 
 fn bench(c: &mut Criterion) {
     let device = Device::flex();
-    let img =
-        image::RgbImage::from_fn(448, 252, |x, y| image::Rgb([(x % 251) as u8, (y % 241) as u8, ((x + y) % 7) as u8]));
     for name in ["tiny", "mid"] {
         let tmp = tempfile::tempdir().unwrap();
-        if name == "tiny" {
-            maxv1_model::presets::write_tiny(tmp.path(), 0).unwrap();
-        } else {
-            maxv1_model::presets::write_mid(tmp.path(), 0).unwrap();
-        }
+        let img = maxv1_model::presets::bench_model(name, tmp.path()).unwrap();
         let proc = Processor::from_dir(tmp.path(), Mode::Regression, false).unwrap();
         let model = MaxV1::load(tmp.path(), &proc, 0, &device).unwrap();
         let s = proc.encode(&img, PROMPT, Answer::None).unwrap();

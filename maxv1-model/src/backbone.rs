@@ -11,7 +11,7 @@ use crate::config::QwenVlConfig;
 use crate::error::{ModelError, Result};
 use crate::positions::rope_index;
 use crate::preprocess::{ImageProcessorConfig, PixelValues, preprocess};
-use crate::text::{KvCache, TextModel, TextOutput};
+use crate::text::{KvCache, TextModel, TextOutput, argmax};
 use crate::vision::VisionTower;
 use crate::weights::Weights;
 
@@ -45,6 +45,27 @@ pub struct Prepared {
     pub rope_delta: i64,
 }
 
+/// Token ids of one user turn (the image, then `prompt`) rendered by the chat template with the
+/// generation prompt, the image pad expanded to the image's merged tokens.
+pub fn prompt_ids(
+    tokenizer: &ChatTokenizer,
+    config: &QwenVlConfig,
+    pixels: &PixelValues,
+    prompt: &str,
+) -> Result<Vec<u32>> {
+    let text = tokenizer.render(&[Message::user_with_image(prompt)], true)?;
+    let merge = config.vision.spatial_merge_size as u32;
+    let expanded = ChatTokenizer::expand_image_pads(&text, &[pixels.merged_tokens(merge)])?;
+    tokenizer.encode(&expanded)
+}
+
+/// The 3-D M-RoPE position of every token of `ids` and the rope delta of decoding.
+pub fn positions_of(ids: &[u32], config: &QwenVlConfig, pixels: &PixelValues) -> Result<(Vec<[i64; 3]>, i64)> {
+    let merge = config.vision.spatial_merge_size as u32;
+    let rope = rope_index(ids, config.image_token_id, &[pixels.grid_thw], merge)?;
+    Ok(((0..ids.len()).map(|i| [0, 1, 2].map(|a| rope.positions[a][i])).collect(), rope.rope_delta))
+}
+
 impl Backbone {
     /// Loads `config.json`, the tokenizer, `preprocessor_config.json` (defaults if absent) and
     /// the weights; every tensor of the checkpoint must be used.
@@ -72,13 +93,9 @@ impl Backbone {
     /// prompt, as `processor.apply_chat_template(..., add_generation_prompt=True)`.
     pub fn prepare(&self, image: &RgbImage, prompt: &str) -> Result<Prepared> {
         let pixels = preprocess(image, &self.image_processor)?;
-        let text = self.tokenizer.render(&[Message::user_with_image(prompt)], true)?;
-        let merge = self.config.vision.spatial_merge_size as u32;
-        let expanded = ChatTokenizer::expand_image_pads(&text, &[pixels.merged_tokens(merge)])?;
-        let ids = self.tokenizer.encode(&expanded)?;
-        let rope = rope_index(&ids, self.config.image_token_id, &[pixels.grid_thw], merge)?;
-        let positions = (0..ids.len()).map(|i| [0, 1, 2].map(|a| rope.positions[a][i])).collect();
-        Ok(Prepared { ids, pixels, positions, rope_delta: rope.rope_delta })
+        let ids = prompt_ids(&self.tokenizer, &self.config, &pixels, prompt)?;
+        let (positions, rope_delta) = positions_of(&ids, &self.config, &pixels)?;
+        Ok(Prepared { ids, pixels, positions, rope_delta })
     }
 
     /// Prefill: vision tower, embedding merge and the decoder over the whole prompt.
@@ -94,9 +111,6 @@ impl Backbone {
 
     /// Greedy decoding of `n` text tokens after a prefill whose last logits are `last`.
     pub fn greedy(&self, p: &Prepared, last: &[f32], n: usize, cache: &mut KvCache) -> Result<Vec<u32>> {
-        let argmax = |row: &[f32]| {
-            row.iter().enumerate().fold((0, f32::MIN), |b, (i, &v)| if v > b.1 { (i, v) } else { b }).0 as u32
-        };
         let mut out = Vec::with_capacity(n);
         let mut next = argmax(last);
         for step in 0..n {

@@ -26,13 +26,13 @@ use image::RgbImage;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 
-use crate::chat::{ChatTokenizer, Message};
+use crate::backbone::{positions_of, prompt_ids};
+use crate::chat::ChatTokenizer;
 use crate::config::QwenVlConfig;
 use crate::error::{ModelError, Result};
 use crate::export::{NamedTensor, SaveDtype, normal, push_linear, save_safetensors};
-use crate::positions::rope_index;
 use crate::preprocess::{ImageProcessorConfig, PixelValues, preprocess};
-use crate::text::{KvCache, TextModel};
+use crate::text::{KvCache, TextModel, argmax};
 use crate::vision::VisionTower;
 use crate::weights::{Weights, contiguous_transpose, param};
 
@@ -262,10 +262,7 @@ impl Processor {
 
     /// As [`Processor::encode`] with the image already preprocessed (e.g. RGB-D).
     pub fn encode_pixels(&self, pixels: PixelValues, prompt: &str, answer: Answer) -> Result<Sample> {
-        let text = self.tokenizer.render(&[Message::user_with_image(prompt)], true)?;
-        let merge = self.config.vision.spatial_merge_size as u32;
-        let expanded = ChatTokenizer::expand_image_pads(&text, &[pixels.merged_tokens(merge)])?;
-        let mut ids = self.tokenizer.encode(&expanded)?;
+        let mut ids = prompt_ids(&self.tokenizer, &self.config, &pixels, prompt)?;
         let prompt_len = ids.len();
         match answer {
             Answer::None => {}
@@ -275,9 +272,8 @@ impl Processor {
                 ids.push(self.im_end_id);
             }
         }
-        let rope = rope_index(&ids, self.config.image_token_id, &[pixels.grid_thw], merge)?;
-        let positions = (0..ids.len()).map(|i| [0, 1, 2].map(|a| rope.positions[a][i])).collect();
-        Ok(Sample { ids, pixels, positions, rope_delta: rope.rope_delta, prompt_len })
+        let (positions, rope_delta) = positions_of(&ids, &self.config, &pixels)?;
+        Ok(Sample { ids, pixels, positions, rope_delta, prompt_len })
     }
 
     /// Writes config, tokenizer (with the waypoint token), image processor and `maxv1.json`.
@@ -456,16 +452,14 @@ impl MaxV1 {
     pub fn generate_text(&self, s: &Sample, max_new: usize, stop: &[u32]) -> Result<Vec<u32>> {
         let mut cache = KvCache::default();
         let h = self.prefill(s, &mut cache)?;
-        let argmax =
-            |v: Vec<f32>| v.iter().enumerate().fold((0, f32::MIN), |b, (i, &x)| if x > b.1 { (i, x) } else { b }).0;
-        let mut next = argmax(to_vec(self.text.logits(h))?) as u32;
+        let mut next = argmax(&to_vec(self.text.logits(h))?);
         let mut out = Vec::new();
         while !stop.contains(&next) && out.len() < max_new {
             out.push(next);
             let pos = (s.prompt_len + out.len() - 1) as i64 + s.rope_delta;
             let emb = self.text.embed(&[next], self.image_token_id as u32, None)?;
             let h = self.text.hidden(emb, &[[pos; 3]], &mut cache);
-            next = argmax(to_vec(self.text.logits(h))?) as u32;
+            next = argmax(&to_vec(self.text.logits(h))?);
         }
         Ok(out)
     }

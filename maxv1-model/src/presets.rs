@@ -123,3 +123,14 @@ pub fn write_mid(dir: &Path, seed: u64) -> Result<()> {
         .map_err(|e| io(&pp, e))?;
     save_safetensors(&dir.join("model.safetensors"), &random_weights(&cfg, seed), SaveDtype::F32)
 }
+
+/// The speed benches' pair: `tiny` or `mid` written into `dir`, and the 448x252 test image both
+/// are fed (a deterministic pattern; the content does not matter for timing).
+pub fn bench_model(name: &str, dir: &Path) -> Result<image::RgbImage> {
+    match name {
+        "tiny" => write_tiny(dir, 0)?,
+        "mid" => write_mid(dir, 0)?,
+        other => return Err(ModelError::BadConfig { path: dir.to_path_buf(), reason: format!("no preset '{other}'") }),
+    }
+    Ok(image::RgbImage::from_fn(448, 252, |x, y| image::Rgb([(x % 251) as u8, (y % 241) as u8, ((x + y) % 7) as u8])))
+}

@@ -14,6 +14,11 @@ use crate::export::{NamedTensor, push, push_linear};
 use crate::vision::{RmsNorm, rotate_half};
 use crate::weights::Weights;
 
+/// Index of the largest logit (the first on ties): greedy decoding.
+pub fn argmax(row: &[f32]) -> u32 {
+    row.iter().enumerate().fold((0, f32::MIN), |b, (i, &v)| if v > b.1 { (i, v) } else { b }).0 as u32
+}
+
 /// One decoder layer.
 #[derive(Module, Debug)]
 pub struct DecoderLayer {
