@@ -71,8 +71,10 @@ impl Message {
 pub struct ChatTokenizer {
     /// The tokenizer.
     pub tokenizer: Tokenizer,
-    /// The chat template source.
+    /// The chat template source, as read (compiled once into the private environment).
     pub template: String,
+    /// The template compiled once (rendering runs for every training sample).
+    env: minijinja::Environment<'static>,
 }
 
 impl std::fmt::Debug for ChatTokenizer {
@@ -106,22 +108,24 @@ impl ChatTokenizer {
         } else {
             QWEN2_5_VL_TEMPLATE.to_string()
         };
-        Ok(ChatTokenizer { tokenizer, template })
+        let mut env = minijinja::Environment::new();
+        // Templates are written for Python's jinja2: keep trailing newlines, no auto-escaping.
+        env.set_keep_trailing_newline(true);
+        env.add_template_owned("chat", template.clone())
+            .map_err(|e| ModelError::Mismatch(format!("chat template of {}: {e}", dir.display())))?;
+        Ok(ChatTokenizer { tokenizer, template, env })
     }
 
     /// The conversation rendered by the chat template (as `apply_chat_template(...,
     /// tokenize=False)`), with the assistant prompt appended when `add_generation_prompt`.
     pub fn render(&self, messages: &[Message], add_generation_prompt: bool) -> Result<String> {
-        let mut env = minijinja::Environment::new();
-        // Templates are written for Python's jinja2: keep trailing newlines, no auto-escaping.
-        env.set_keep_trailing_newline(true);
-        env.add_template("chat", &self.template).map_err(|e| ModelError::Mismatch(format!("chat template: {e}")))?;
         let ctx = minijinja::context! {
             messages => minijinja::Value::from_serialize(messages),
             add_generation_prompt => add_generation_prompt,
             add_vision_id => false,
         };
-        env.get_template("chat")
+        self.env
+            .get_template("chat")
             .and_then(|t| t.render(ctx))
             .map_err(|e| ModelError::Mismatch(format!("chat template: {e}")))
     }
