@@ -82,6 +82,35 @@ fn synth_prepare_train_predict_metrics_viz() {
         assert!(w.iter().flat_map(|p| p.as_array().unwrap()).all(|v| v.as_f64().unwrap().is_finite()));
     }
 
+    // The same predictions on the ndarray backend (to f32 rounding), chosen at run time.
+    let p_nd = d.path().join("pred.ndarray.jsonl");
+    maxv1(&["predict", "--model", s(&run), "--index", i, "--dataroot", r, "--out", s(&p_nd), "--backend", "ndarray"])
+        .unwrap();
+    let waypoints = |text: &str| -> Vec<f64> {
+        text.lines()
+            .flat_map(|l| {
+                let rec: serde_json::Value = serde_json::from_str(l).unwrap();
+                let w: Vec<f64> = rec["waypoints"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .flat_map(|p| p.as_array().unwrap().clone())
+                    .map(|v| v.as_f64().unwrap())
+                    .collect();
+                w
+            })
+            .collect()
+    };
+    let (a, b) = (waypoints(&whole), waypoints(&std::fs::read_to_string(&p_nd).unwrap()));
+    assert_eq!(a.len(), b.len());
+    let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+    assert!(worst < 1e-3, "ndarray and flex predictions differ by {worst} m");
+    // A backend this build lacks is refused with the feature that brings it.
+    let e =
+        maxv1(&["predict", "--model", s(&run), "--index", i, "--dataroot", r, "--out", s(&p_nd), "--backend", "cuda"])
+            .unwrap_err();
+    assert!(format!("{e:#}").contains("--features cuda"), "{e:#}");
+
     // metrics and viz read what predict wrote; eval does both in one go.
     let report = d.path().join("report.json");
     maxv1(&["metrics", "--pred", s(&pred), "--gt", i, "--dataroot", r, "--out", s(&report)]).unwrap();
@@ -97,6 +126,30 @@ fn synth_prepare_train_predict_metrics_viz() {
         serde_json::from_str(&std::fs::read_to_string(ev.join("report.json")).unwrap()).unwrap();
     assert_eq!(rep2["n_samples"], rep["n_samples"]);
     assert_eq!(std::fs::read_dir(ev.join("viz")).unwrap().count(), 1);
+
+    // LoRA from the command line: the checkpoint keeps its factors and predicts like any other.
+    let lora = d.path().join("lora");
+    let (lr, lp) = (s(&lora), d.path().join("pred.lora.jsonl"));
+    maxv1(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--index",
+        i,
+        "--dataroot",
+        r,
+        "--max-steps",
+        "2",
+        "--lora-rank",
+        "2",
+        "--out",
+        lr,
+    ])
+    .unwrap();
+    let ckpt = maxv1_train::checkpoint::resolve(&lora).unwrap();
+    assert!(ckpt.join(maxv1_train::lora::ADAPTER_FILE).is_file());
+    maxv1(&["predict", "--model", lr, "--index", i, "--dataroot", r, "--out", s(&lp)]).unwrap();
+    assert_eq!(std::fs::read_to_string(&lp).unwrap().lines().count(), n_index);
 
     // A folder that holds no model is named in the error.
     let e = maxv1(&["predict", "--model", s(d.path()), "--index", i, "--dataroot", r, "--out", s(&pred)]).unwrap_err();

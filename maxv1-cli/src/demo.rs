@@ -20,6 +20,7 @@ use maxv1_model::planner::Mode;
 use maxv1_train::config::{LrSchedule, TrainConfig};
 
 use crate::metrics::{load_agents, write_report};
+use crate::placement::DeviceArgs;
 use crate::prepare::{Dataset, FrameArg, PrepareArgs, counts_line, prepare};
 use crate::synth::{SynthArgs, synthesize};
 
@@ -41,11 +42,14 @@ pub struct DemoArgs {
     /// Training epochs (default 1).
     #[arg(long)]
     pub epochs: Option<usize>,
+    #[command(flatten)]
+    pub placement: DeviceArgs,
 }
 
 /// The demo's training run: the tiny preset from scratch, so a higher learning rate than the
 /// paper's 1e-5 for fine-tuning a pre-trained 3B model, with warmup and cosine decay.
 fn demo_config(a: &DemoArgs, world: &Path, mode: Mode, name: &str) -> TrainConfig {
+    let p = a.placement.placement();
     TrainConfig {
         model: "tiny".into(),
         index: a.out.join("train.jsonl"),
@@ -62,6 +66,9 @@ fn demo_config(a: &DemoArgs, world: &Path, mode: Mode, name: &str) -> TrainConfi
         warmup_steps: 20,
         schedule: LrSchedule::Cosine,
         seed: a.seed,
+        backend: p.backend,
+        device: p.index,
+        precision: p.precision,
         ..TrainConfig::default()
     }
 }
@@ -200,13 +207,13 @@ pub fn run(a: DemoArgs) -> Result<()> {
     };
     let zero_path = write("pred_zero.jsonl", &blind(&baselines::zero()))?;
     let mean_path = write("pred_mean.jsonl", &blind(&baselines::mean_trajectory(&train_gts)))?;
-    let loaded = crate::train::load(&cfg.out, None)?;
+    let loaded = crate::train::load(&cfg.out, None, a.placement.placement())?;
     let predicted = crate::train::predict_all(&loaded, val.clone(), &world, 8, true)?;
     let model_path = write("pred_model.jsonl", &predicted.records)?;
     let text_path = match &text_cfg {
         None => None,
         Some(tc) => {
-            let l = crate::train::load(&tc.out, None)?;
+            let l = crate::train::load(&tc.out, None, a.placement.placement())?;
             let p = crate::train::predict_all(&l, val.clone(), &world, 8, true)?;
             println!("    text baseline: {:.1} tokens per trajectory (Max-V1: 10)", p.tokens_per_trajectory);
             Some(write("pred_text_baseline.jsonl", &p.records)?)

@@ -5,11 +5,12 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use burn::tensor::Device;
 use clap::Args;
 use maxv1_model::backbone::Backbone;
 use maxv1_model::text::KvCache;
 use safetensors::tensor::{Dtype, TensorView};
+
+use crate::placement::DeviceArgs;
 
 /// Arguments of `maxv1 inspect`.
 #[derive(Debug, Args)]
@@ -29,11 +30,13 @@ pub struct InspectArgs {
     /// Greedy-decode this many text tokens.
     #[arg(long, default_value_t = 0)]
     pub generate: usize,
+    #[command(flatten)]
+    pub placement: DeviceArgs,
 }
 
 /// Runs `maxv1 inspect`.
 pub fn run(a: InspectArgs) -> Result<()> {
-    let device = Device::flex();
+    let device = a.placement.placement().device()?;
     let t = Instant::now();
     let bb = Backbone::load(&a.model, &device).with_context(|| format!("loading {}", a.model.display()))?;
     let (c, v) = (&bb.config.text, &bb.config.vision);

@@ -13,6 +13,7 @@ use clap::{Parser, Subcommand};
 mod demo;
 mod inspect;
 mod metrics;
+mod placement;
 mod prepare;
 mod progress;
 mod project_lidar;

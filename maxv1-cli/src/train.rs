@@ -6,13 +6,13 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
-use burn::tensor::Device;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use maxv1_data::index::{IndexRecord, read_index};
 use maxv1_data::prompt::PromptBuilder;
 use maxv1_eval::predictions::write_predictions;
 use maxv1_eval::report::{ReportOptions, build_report};
+use maxv1_model::device::Placement;
 use maxv1_model::planner::{MaxV1, Mode, Processor};
 use maxv1_train::checkpoint::resolve;
 use maxv1_train::config::TrainConfig;
@@ -21,6 +21,7 @@ use maxv1_train::predict::{Predicted, predict};
 use maxv1_train::trainer::{Observer, RunInfo, StepLog, Summary, ValLog, run_config, train};
 
 use crate::metrics::{ProtocolArg, write_report};
+use crate::placement::DeviceArgs;
 use crate::progress::bar;
 
 /// Arguments of `maxv1 train`. Flags override the configuration file; the file overrides the
@@ -75,6 +76,10 @@ pub struct TrainArgs {
     /// Seed.
     #[arg(long)]
     pub seed: Option<u64>,
+    /// LoRA of this rank on the LLM's projections instead of full fine-tuning (alpha = 2 x rank;
+    /// the `[lora]` table of the configuration file sets the rest).
+    #[arg(long)]
+    pub lora_rank: Option<usize>,
     /// Output folder.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -82,6 +87,8 @@ pub struct TrainArgs {
     /// overridden by --epochs / --max-steps).
     #[arg(long, conflicts_with_all = ["config", "model", "index", "out"])]
     pub resume: Option<PathBuf>,
+    #[command(flatten)]
+    pub placement: DeviceArgs,
 }
 
 impl TrainArgs {
@@ -111,9 +118,16 @@ impl TrainArgs {
         if self.fusion {
             c.fusion = true;
         }
+        if let Some(r) = self.lora_rank {
+            let l = c.lora.get_or_insert_with(Default::default);
+            l.rank = r;
+            l.alpha = 2.0 * r as f64;
+        }
         if let Some(run) = &self.resume {
             c.out = run.clone();
         }
+        let p = self.placement.over(Placement { backend: c.backend, index: c.device, precision: c.precision });
+        (c.backend, c.device, c.precision) = (p.backend, p.index, p.precision);
         Ok((c, resume))
     }
 }
@@ -156,9 +170,10 @@ impl Observer for Progress {
         self.pb.reset_eta();
         let c = i.category_counts;
         self.say(format!(
-            "    model {} ({:.2} M parameters); {} training samples (straight {}, left {}, right {}, wait {}){}",
+            "    model {} ({:.2} M parameters, {:.2} M trained); {} training samples (straight {}, left {}, right {}, wait {}){}",
             i.model_dir.display(),
             i.parameters as f64 / 1e6,
+            i.trainable_parameters as f64 / 1e6,
             i.train_samples,
             c[0],
             c[1],
@@ -296,6 +311,8 @@ pub struct ModelOnIndex {
     /// Samples in flight at once.
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
+    #[command(flatten)]
+    pub placement: DeviceArgs,
 }
 
 /// Arguments of `maxv1 predict`.
@@ -322,7 +339,7 @@ pub(crate) struct Loaded {
     pub dir: PathBuf,
 }
 
-pub(crate) fn load(model: &Path, max_pixels: Option<u64>) -> Result<Loaded> {
+pub(crate) fn load(model: &Path, max_pixels: Option<u64>, placement: Placement) -> Result<Loaded> {
     let dir = resolve(model)?;
     let mut processor = Processor::from_dir(&dir, Mode::Regression, false)?;
     if !dir.join(maxv1_model::planner::HEAD_FILE).is_file() && processor.settings.mode == Mode::Regression {
@@ -335,7 +352,7 @@ pub(crate) fn load(model: &Path, max_pixels: Option<u64>) -> Result<Loaded> {
     if let Some(mp) = max_pixels {
         processor.image_processor.max_pixels = mp;
     }
-    let model = MaxV1::load(&dir, &processor, 0, &Device::flex())?;
+    let model = MaxV1::load(&dir, &processor, 0, &placement.device()?)?;
     Ok(Loaded { model, processor, dir })
 }
 
@@ -375,7 +392,7 @@ fn shard_of(records: Vec<IndexRecord>, shard: Option<(usize, usize)>) -> Vec<Ind
 /// Runs `maxv1 predict`.
 pub fn predict_cmd(a: PredictArgs) -> Result<()> {
     let i = &a.input;
-    let l = load(&i.model, None)?;
+    let l = load(&i.model, None, i.placement.placement())?;
     let records = shard_of(read_index(&i.index)?, a.shard);
     let t = Instant::now();
     let p = predict_all(&l, records, &i.dataroot, i.batch, !a.no_description)?;
@@ -419,7 +436,7 @@ pub struct EvalArgs {
 pub fn eval_cmd(a: EvalArgs) -> Result<()> {
     crate::create_dir(&a.out)?;
     let i = &a.input;
-    let l = load(&i.model, None)?;
+    let l = load(&i.model, None, i.placement.placement())?;
     let gt = read_index(&i.index)?;
     let t = Instant::now();
     let p = predict_all(&l, gt.clone(), &i.dataroot, i.batch, true)?;

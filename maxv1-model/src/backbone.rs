@@ -120,8 +120,13 @@ impl Backbone {
             }
             let pos = (p.ids.len() + step) as i64 + p.rope_delta;
             let o = self.text.forward(self.text.embed(&[next], self.config.image_token_id, None)?, &[[pos; 3]], cache);
-            next =
-                argmax(&o.logits.into_data().try_to_vec::<f32>().map_err(|e| ModelError::Mismatch(format!("{e:?}")))?);
+            next = argmax(
+                &o.logits
+                    .into_data()
+                    .convert::<f32>()
+                    .try_to_vec::<f32>()
+                    .map_err(|e| ModelError::Mismatch(format!("{e:?}")))?,
+            );
         }
         Ok(out)
     }

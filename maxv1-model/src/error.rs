@@ -23,6 +23,9 @@ pub enum ModelError {
         /// What is wrong.
         reason: String,
     },
+    /// A backend, device or precision this build or machine cannot give.
+    #[error("{0}")]
+    Backend(String),
     /// Token ids and image grids that do not fit together.
     #[error("prompt and images do not match: {0}")]
     Mismatch(String),

@@ -90,6 +90,53 @@ pub fn save_safetensors(path: &Path, tensors: &[NamedTensor], dtype: SaveDtype) 
     std::fs::rename(&tmp, path).map_err(io)
 }
 
+/// Writes `tensors` as HuggingFace shards of at most about `shard_bytes` each:
+/// `model-0000i-of-0000n.safetensors` and `model.safetensors.index.json` (the `weight_map` that
+/// transformers and [`crate::weights::Weights::open`] read). One tensor larger than
+/// `shard_bytes` gets a shard of its own. Returns the shard paths.
+pub fn save_sharded(
+    dir: &Path,
+    tensors: &[NamedTensor],
+    dtype: SaveDtype,
+    shard_bytes: u64,
+) -> Result<Vec<std::path::PathBuf>> {
+    let width = match dtype {
+        SaveDtype::F32 => 4,
+        SaveDtype::Bf16 => 2,
+    };
+    let mut groups: Vec<Vec<NamedTensor>> = vec![Vec::new()];
+    let mut size = 0u64;
+    for t in tensors {
+        let b = (t.data.len() * width) as u64;
+        if size > 0 && size + b > shard_bytes {
+            groups.push(Vec::new());
+            size = 0;
+        }
+        size += b;
+        groups.last_mut().expect("one group").push(t.clone());
+    }
+    let n = groups.len();
+    let mut weight_map = serde_json::Map::new();
+    let mut paths = Vec::with_capacity(n);
+    for (i, g) in groups.iter().enumerate() {
+        let name = format!("model-{:05}-of-{n:05}.safetensors", i + 1);
+        let path = dir.join(&name);
+        save_safetensors(&path, g, dtype)?;
+        for t in g {
+            weight_map.insert(t.key.clone(), name.clone().into());
+        }
+        paths.push(path);
+    }
+    let total: u64 = tensors.iter().map(|t| (t.data.len() * width) as u64).sum();
+    let index = serde_json::json!({ "metadata": { "total_size": total }, "weight_map": weight_map });
+    let path = dir.join("model.safetensors.index.json");
+    let tmp = path.with_extension("json.tmp");
+    let io = |e: std::io::Error| ModelError::BadConfig { path: path.clone(), reason: e.to_string() };
+    std::fs::write(&tmp, serde_json::to_string_pretty(&index).expect("json")).map_err(io)?;
+    std::fs::rename(&tmp, &path).map_err(io)?;
+    Ok(paths)
+}
+
 /// Every tensor key and shape of a Qwen2.5-VL checkpoint with this config, in load order.
 pub fn hf_layout(cfg: &QwenVlConfig) -> Vec<(String, Vec<usize>)> {
     let (v, t) = (&cfg.vision, &cfg.text);
@@ -142,7 +189,7 @@ pub fn hf_layout(cfg: &QwenVlConfig) -> Vec<(String, Vec<usize>)> {
 }
 
 /// Standard normal samples (Box-Muller; `rand` 0.10 has no normal distribution of its own).
-pub(crate) fn normal(rng: &mut impl rand::Rng, n: usize, std: f32) -> Vec<f32> {
+pub fn normal(rng: &mut impl rand::Rng, n: usize, std: f32) -> Vec<f32> {
     use rand::RngExt;
     let mut out = Vec::with_capacity(n + 1);
     while out.len() < n {

@@ -14,6 +14,7 @@
 //!   position ids, and the language model's 3-D M-RoPE position ids with the rope delta
 //!   (`get_rope_index`).
 //!
+//! - [`device`]: the backend (flex, ndarray, wgpu, cuda), device and precision chosen at run time;
 //! - [`weights`]: checkpoint tensors (single file or shards, both key spellings, bf16 / f32);
 //! - [`vision`]: the Qwen2.5-ViT vision tower in Burn;
 //! - [`text`]: the Qwen2 decoder with M-RoPE, GQA and a KV cache;
@@ -32,6 +33,7 @@
 pub mod backbone;
 pub mod chat;
 pub mod config;
+pub mod device;
 pub mod error;
 pub mod export;
 pub mod planner;

@@ -30,7 +30,7 @@ use crate::backbone::{positions_of, prompt_ids};
 use crate::chat::ChatTokenizer;
 use crate::config::QwenVlConfig;
 use crate::error::{ModelError, Result};
-use crate::export::{NamedTensor, SaveDtype, normal, push_linear, save_safetensors};
+use crate::export::{NamedTensor, SaveDtype, normal, push_linear, save_safetensors, save_sharded};
 use crate::preprocess::{ImageProcessorConfig, PixelValues, preprocess};
 use crate::text::{KvCache, TextModel, argmax};
 use crate::vision::VisionTower;
@@ -82,6 +82,9 @@ pub struct Settings {
     pub waypoint_token: String,
 }
 
+/// Largest shard of a saved checkpoint (transformers' default `max_shard_size`, 5 GB).
+const SHARD_BYTES: u64 = 5_000_000_000;
+
 /// Maps the previous waypoint into the embedding (input side) and a hidden state to a waypoint
 /// (output side); both two-layer GELU MLPs of the LLM's width.
 #[derive(Module, Debug)]
@@ -129,6 +132,16 @@ impl WaypointHead {
             dec1: w.linear(d1, d, d, true, device)?,
             dec2: w.linear(d2, d, 2, true, device)?,
         })
+    }
+
+    /// Loads the head file of a Max-V1 checkpoint ([`HEAD_FILE`]); every tensor must be used.
+    pub fn from_file(path: &Path, d: usize, device: &Device) -> Result<Self> {
+        let mut hw = Weights::open_file(path)?;
+        let head = WaypointHead::load(&mut hw, d, device)?;
+        if let Some(k) = hw.unused("").first() {
+            return Err(io_err(path, format!("unexpected tensor '{k}'")));
+        }
+        Ok(head)
     }
 
     /// The head's tensors (PyTorch layout).
@@ -332,12 +345,7 @@ impl MaxV1 {
         let d = processor.config.text.hidden_size;
         let head_path = dir.join(HEAD_FILE);
         let head = if head_path.is_file() {
-            let mut hw = Weights::open_file(&head_path)?;
-            let head = WaypointHead::load(&mut hw, d, device)?;
-            if let Some(k) = hw.unused("").first() {
-                return Err(io_err(&head_path, format!("unexpected tensor '{k}'")));
-            }
-            head
+            WaypointHead::from_file(&head_path, d, device)?
         } else {
             WaypointHead::init(d, seed, device)
         };
@@ -351,14 +359,20 @@ impl MaxV1 {
     }
 
     /// Saves the model into `dir` (created): the backbone in the HF layout (`model.safetensors`,
-    /// loadable by transformers), the head in `waypoint_head.safetensors`, and the processor's
-    /// files.
+    /// or above 5 GB shards with `model.safetensors.index.json`, as transformers writes them),
+    /// the head in `waypoint_head.safetensors`, and the processor's files.
     pub fn save(&self, processor: &Processor, dir: &Path, dtype: SaveDtype) -> Result<()> {
         std::fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
         let mut backbone = Vec::new();
         self.vision.export(&mut backbone);
         self.text.export(&mut backbone);
-        save_safetensors(&dir.join("model.safetensors"), &backbone, dtype)?;
+        let width = if dtype == SaveDtype::F32 { 4 } else { 2 };
+        let bytes: u64 = backbone.iter().map(|t| (t.data.len() * width) as u64).sum();
+        if bytes > SHARD_BYTES {
+            save_sharded(dir, &backbone, dtype, SHARD_BYTES)?;
+        } else {
+            save_safetensors(&dir.join("model.safetensors"), &backbone, dtype)?;
+        }
         let mut head = Vec::new();
         self.head.export(&mut head);
         save_safetensors(&dir.join(HEAD_FILE), &head, SaveDtype::F32)?;

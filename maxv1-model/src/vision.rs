@@ -6,7 +6,7 @@
 use burn::module::{Module, Param};
 use burn::nn::Linear;
 use burn::tensor::activation::{gelu, silu, softmax};
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::{DType, Device, FloatDType, Int, Tensor, TensorData};
 use rand::SeedableRng;
 
 use crate::config::VisionConfig;
@@ -35,8 +35,14 @@ impl RmsNorm {
     /// # Shapes
     /// `[.., dim] -> [.., dim]`
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        // As transformers: normalise in f32 whatever the model's precision (a bf16 mean of
+        // squares over thousands of channels loses the small ones), then scale in that precision.
+        let dtype = x.dtype();
+        let x = if dtype == DType::F32 { x } else { x.cast(FloatDType::F32) };
         let rms = (x.clone().powi_scalar(2).mean_dim(D - 1).add_scalar(self.eps)).sqrt();
-        x.div(rms).mul(self.weight.val().unsqueeze())
+        let x = x.div(rms);
+        let x = if dtype == DType::F32 { x } else { x.cast(FloatDType::from(dtype)) };
+        x.mul(self.weight.val().unsqueeze())
     }
 }
 

@@ -66,17 +66,33 @@ pub fn contiguous_transpose(t: Tensor<2>) -> Tensor<2> {
     let [r, c] = t.dims();
     let device = t.device();
     let v = t.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 data");
-    let mut out = vec![0.0f32; r * c];
-    for i in 0..r {
-        for j in 0..c {
-            out[j * r + i] = v[i * c + j];
+    Tensor::from_data(TensorData::new(transpose(&v, r, c), [c, r]), &device)
+}
+
+/// The transpose of a row-major `r x c` matrix.
+fn transpose(v: &[f32], r: usize, c: usize) -> Vec<f32> {
+    convert(r * c, Some((r, c)), |i| v[i])
+}
+
+/// Elements `0..n` read by `at`, as they are or (with `rows_cols`) transposed; monomorphised per
+/// reader so each loop compiles to straight-line code.
+fn convert(n: usize, rows_cols: Option<(usize, usize)>, at: impl Fn(usize) -> f32) -> Vec<f32> {
+    match rows_cols {
+        None => (0..n).map(at).collect(),
+        Some((r, c)) => {
+            let mut out = vec![0.0f32; n];
+            for i in 0..r {
+                for j in 0..c {
+                    out[j * r + i] = at(i * c + j);
+                }
+            }
+            out
         }
     }
-    Tensor::from_data(TensorData::new(out, [c, r]), &device)
 }
 
 /// FNV-1a: stable across runs, platforms and Rust versions (unlike `DefaultHasher`).
-fn stable_hash(s: &str) -> u64 {
+pub fn stable_hash(s: &str) -> u64 {
     s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3))
 }
 
@@ -135,29 +151,82 @@ impl Weights {
 
     /// Takes tensor `key` (hub spelling) as f32, checking its shape.
     pub fn take<const D: usize>(&mut self, key: &str, shape: [usize; D], device: &Device) -> Result<Tensor<D>> {
-        let e = self.keys.get(key).ok_or_else(|| {
-            ModelError::Mismatch(format!("checkpoint has no tensor '{key}' (expected shape {shape:?})"))
-        })?;
-        if e.shape != shape {
-            return Err(ModelError::Mismatch(format!("tensor '{key}' has shape {:?}, expected {shape:?}", e.shape)));
-        }
-        let data = &self.files[e.file].1[e.bytes.clone()];
-        let values: Vec<f32> = match e.dtype {
-            Dtype::F32 => data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
-            // bf16 is the top half of an f32.
-            Dtype::BF16 => {
-                data.chunks_exact(2).map(|c| f32::from_bits((u16::from_le_bytes([c[0], c[1]]) as u32) << 16)).collect()
+        let values = self.take_shaped(key, &shape)?;
+        Ok(Tensor::from_data(TensorData::new(values, shape), device))
+    }
+
+    /// The values of tensor `key`, which must have `shape`.
+    fn take_shaped(&mut self, key: &str, shape: &[usize]) -> Result<Vec<f32>> {
+        self.check_shape(key, shape)?;
+        Ok(self.take_values(key)?.1)
+    }
+
+    fn check_shape(&self, key: &str, shape: &[usize]) -> Result<()> {
+        match self.keys.get(key) {
+            None => Err(ModelError::Mismatch(format!("checkpoint has no tensor '{key}' (expected shape {shape:?})"))),
+            Some(e) if e.shape != shape => {
+                Err(ModelError::Mismatch(format!("tensor '{key}' has shape {:?}, expected {shape:?}", e.shape)))
             }
+            Some(_) => Ok(()),
+        }
+    }
+
+    /// Takes tensor `key` (hub spelling) of any shape: its shape and its values as f32.
+    pub fn take_values(&mut self, key: &str) -> Result<(Vec<usize>, Vec<f32>)> {
+        self.decode(key, false)
+    }
+
+    /// Decodes `key` to f32, transposing a 2-D tensor on the way when asked: straight from the
+    /// mapped bytes into the one buffer that is kept, so loading holds at most the mapped pages
+    /// of one tensor besides the weights.
+    fn decode(&mut self, key: &str, transposed: bool) -> Result<(Vec<usize>, Vec<f32>)> {
+        let e = self.keys.get(key).ok_or_else(|| ModelError::Mismatch(format!("checkpoint has no tensor '{key}'")))?;
+        let data = &self.files[e.file].1[e.bytes.clone()];
+        let n: usize = e.shape.iter().product();
+        let width = match e.dtype {
+            Dtype::F32 => 4,
+            Dtype::BF16 => 2,
             other => {
                 return Err(ModelError::Mismatch(format!(
                     "tensor '{key}' has dtype {other:?}; bf16 and f32 are supported"
                 )));
             }
         };
+        if data.len() != n * width {
+            return Err(ModelError::Mismatch(format!("tensor '{key}': {} bytes for shape {:?}", data.len(), e.shape)));
+        }
+        let rows_cols = match (transposed, e.shape.as_slice()) {
+            (true, &[r, c]) => Some((r, c)),
+            (true, other) => return Err(ModelError::Mismatch(format!("tensor '{key}' of shape {other:?} is not 2-D"))),
+            (false, _) => None,
+        };
+        let values = match e.dtype {
+            Dtype::F32 => convert(n, rows_cols, |i| {
+                f32::from_le_bytes([data[4 * i], data[4 * i + 1], data[4 * i + 2], data[4 * i + 3]])
+            }),
+            // bf16 is the top half of an f32.
+            _ => convert(n, rows_cols, |i| {
+                f32::from_bits((u16::from_le_bytes([data[2 * i], data[2 * i + 1]]) as u32) << 16)
+            }),
+        };
+        // The bytes are copied out: let the kernel drop their pages, so the mapped checkpoint
+        // never becomes resident in full next to the weights built from it.
+        #[cfg(unix)]
+        // SAFETY: a read-only, file-backed mapping, and no reference into these pages outlives
+        // this function; a later read (e.g. a tensor sharing the edge page) faults them back in
+        // from the file.
+        let _ = unsafe {
+            self.files[e.file].1.unchecked_advise_range(
+                memmap2::UncheckedAdvice::DontNeed,
+                e.bytes.start,
+                e.bytes.len(),
+            )
+        };
+        let shape = e.shape.clone();
         if !self.taken.insert(key.to_string()) {
             return Err(ModelError::Mismatch(format!("tensor '{key}' taken twice")));
         }
-        Ok(Tensor::from_data(TensorData::new(values, shape), device))
+        Ok((shape, values))
     }
 
     /// Tensor `key` as a trainable parameter whose id is derived from the key (see [`param`]).
@@ -170,7 +239,9 @@ impl Weights {
     /// backend's slower transposed-operand path.
     pub fn linear(&mut self, prefix: &str, d_in: usize, d_out: usize, bias: bool, device: &Device) -> Result<Linear> {
         let key = format!("{prefix}.weight");
-        let weight = param(&key, contiguous_transpose(self.take(&key, [d_out, d_in], device)?));
+        self.check_shape(&key, &[d_out, d_in])?;
+        let (_, t) = self.decode(&key, true)?;
+        let weight = param(&key, Tensor::from_data(TensorData::new(t, [d_in, d_out]), device));
         let bias = if bias { Some(self.param(&format!("{prefix}.bias"), [d_out], device)?) } else { None };
         Ok(Linear { weight, bias })
     }

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 
 use maxv1_model::chat::{ChatTokenizer, Message};
 use maxv1_model::config::QwenVlConfig;
+use maxv1_model::device::Backend;
 use maxv1_model::positions::{rope_index, window_layout};
 use maxv1_model::preprocess::{ImageProcessorConfig, preprocess};
 use safetensors::SafeTensors;
@@ -90,17 +91,26 @@ fn max_diff(a: &[f32], b: &[f32]) -> (f32, f32) {
     (a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max), scale)
 }
 
+/// The parity check on every backend of this build (flex always; ndarray, wgpu, cuda when their
+/// features are on: `cargo test --release -p maxv1-model --features wgpu --test tiny_reference`).
 #[test]
-fn vision_decoder_and_greedy_tokens_match_transformers() {
-    use burn::tensor::{Device, Tensor, TensorData};
+fn vision_decoder_and_greedy_tokens_match_transformers_on_every_backend() {
+    for backend in Backend::available() {
+        eprintln!("backend {backend}");
+        let device = backend.device(None).unwrap();
+        parity_on(&device, backend);
+    }
+}
+
+fn parity_on(device: &burn::tensor::Device, backend: Backend) {
+    use burn::tensor::{Tensor, TensorData};
     use maxv1_model::backbone::Backbone;
     use maxv1_model::text::KvCache;
-    let device = Device::flex();
     let image = image::open(fixtures().join("tiny/image.png")).unwrap().to_rgb8();
     for name in ["tied", "untied"] {
         let dir = fixtures().join("tiny").join(name);
         // Loading fails if any checkpoint tensor is left unused.
-        let bb = Backbone::load(&dir, &device).unwrap();
+        let bb = Backbone::load(&dir, device).unwrap();
         let bytes = std::fs::read(dir.join("reference.safetensors")).unwrap();
         let r = SafeTensors::deserialize(&bytes).unwrap();
         let p = bb.prepare(&image, "You want follow the road. Every 0.5s").unwrap();
@@ -108,31 +118,31 @@ fn vision_decoder_and_greedy_tokens_match_transformers() {
 
         let x = Tensor::<2>::from_data(
             TensorData::new(p.pixels.data.clone(), [p.pixels.patches(), p.pixels.row_len]),
-            &device,
+            device,
         );
         let vision: Vec<f32> = bb.vision.forward(x, &[p.pixels.grid_thw]).into_data().try_to_vec().unwrap();
         let (d, s) = max_diff(&vision, &floats(&r, "vision_output"));
-        eprintln!("{name}: vision output max |diff| {d:.2e} (scale {s:.2})");
-        assert!(d <= 1e-4 * s.max(1.0), "{name}: vision output");
+        eprintln!("{backend} {name}: vision output max |diff| {d:.2e} (scale {s:.2})");
+        assert!(d <= 1e-4 * s.max(1.0), "{backend} {name}: vision output");
 
         let mut cache = KvCache::default();
-        let out = bb.prefill(&p, &mut cache, &device).unwrap();
+        let out = bb.prefill(&p, &mut cache, device).unwrap();
         for (i, h) in out.hidden_states.iter().enumerate() {
             let got: Vec<f32> = h.clone().into_data().try_to_vec().unwrap();
             let (d, s) = max_diff(&got, &floats(&r, &format!("hidden_states.{i}")));
-            eprintln!("{name}: hidden state {i} max |diff| {d:.2e} (scale {s:.2})");
-            assert!(d <= 1e-4 * s.max(1.0), "{name}: hidden state {i}");
+            eprintln!("{backend} {name}: hidden state {i} max |diff| {d:.2e} (scale {s:.2})");
+            assert!(d <= 1e-4 * s.max(1.0), "{backend} {name}: hidden state {i}");
         }
         let logits: Vec<f32> = out.logits.into_data().try_to_vec().unwrap();
         let (d, s) = max_diff(&logits, &floats(&r, "logits"));
-        eprintln!("{name}: logits max |diff| {d:.2e} (max |logit| {s:.2})");
-        assert!(d <= 1e-4 * s, "{name}: logits");
+        eprintln!("{backend} {name}: logits max |diff| {d:.2e} (max |logit| {s:.2})");
+        assert!(d <= 1e-4 * s, "{backend} {name}: logits");
 
         // Greedy decoding with the KV cache, one token at a time at position i + rope_delta.
         let last = &logits[(p.ids.len() - 1) * bb.config.text.vocab_size..];
         let generated = bb.greedy(&p, last, 8, &mut cache).unwrap();
         let want: Vec<u32> = ints(&r, "generated").iter().map(|&v| v as u32).collect();
-        assert_eq!(generated, want, "{name}: greedy tokens");
+        assert_eq!(generated, want, "{backend} {name}: greedy tokens");
         assert_eq!(cache.len, p.ids.len() + 7);
     }
 }

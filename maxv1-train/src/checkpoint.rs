@@ -12,7 +12,7 @@
 use std::path::{Path, PathBuf};
 
 use burn::optim::ModuleOptimizer;
-use maxv1_model::export::SaveDtype;
+use maxv1_model::export::{SaveDtype, save_safetensors};
 use maxv1_model::planner::{MaxV1, Processor};
 use serde::{Deserialize, Serialize};
 
@@ -58,6 +58,11 @@ pub fn save_to(
         std::fs::remove_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
     }
     model.save(processor, &tmp, SaveDtype::F32)?;
+    // Under LoRA the folder also keeps the factors themselves, so a resumed run continues them.
+    let factors = crate::lora::adapters(model);
+    if !factors.is_empty() {
+        save_safetensors(&tmp.join(crate::lora::ADAPTER_FILE), &factors, SaveDtype::F32)?;
+    }
     if let Some(o) = optim {
         o.save(tmp.join(OPTIMIZER_FILE)).map_err(|e| ckpt_err(&tmp, format!("optimizer state: {e:?}")))?;
     }

@@ -4,10 +4,12 @@
 
 use std::path::{Path, PathBuf};
 
+use maxv1_model::device::{Backend, Precision};
 use maxv1_model::planner::Mode;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, TrainError};
+use crate::lora::LoraConfig;
 
 /// Learning-rate shape after warmup.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -98,13 +100,22 @@ pub struct TrainConfig {
     pub balanced_sampling: bool,
     /// Train only the language model and head (vision tower frozen).
     pub freeze_vision: bool,
+    /// LoRA instead of full fine-tuning (`[lora]` table: rank, alpha, targets, vision); none:
+    /// full fine-tuning, as the paper.
+    pub lora: Option<LoraConfig>,
     /// Recompute memory-bound activations in the backward pass instead of keeping them (Burn's
     /// balanced gradient checkpointing): less memory, more compute, the same gradients.
     pub gradient_checkpointing: bool,
     /// Seed of the head initialisation, data order and scheduled sampling.
     pub seed: u64,
-    /// Backend (`flex`; see the README for the others).
-    pub backend: String,
+    /// Backend: `flex` (CPU), `ndarray` (CPU), `wgpu` or `cuda` (each of the last three only in a
+    /// build with the Cargo feature of the same name).
+    pub backend: Backend,
+    /// Device index on the backend (none: its default device).
+    pub device: Option<usize>,
+    /// `f32`, or `bf16` (weights, activations, gradients and AdamW moments in bf16; no f32
+    /// master weights: Burn has no mixed precision).
+    pub precision: Precision,
     /// Output folder.
     pub out: PathBuf,
     /// Log a metrics line every N steps.
@@ -145,9 +156,12 @@ impl Default for TrainConfig {
             scheduled_sampling: ScheduledSamplingConfig::default(),
             balanced_sampling: true,
             freeze_vision: false,
+            lora: None,
             gradient_checkpointing: false,
             seed: 0,
-            backend: "flex".into(),
+            backend: Backend::Flex,
+            device: None,
+            precision: Precision::F32,
             out: PathBuf::from("maxv1-run"),
             log_every: 1,
             checkpoint_every: 0,
@@ -189,8 +203,19 @@ impl TrainConfig {
         if !(0.0..=1.0).contains(&ss.start) || !(0.0..=1.0).contains(&ss.cap) {
             return bad("scheduled_sampling.start and .cap are probabilities in [0, 1]");
         }
-        if self.backend != "flex" {
-            return bad("this build trains on the flex CPU backend only (see README: backends)");
+        if let Some(l) = &self.lora {
+            l.validate()?;
+            if self.fusion {
+                return bad(
+                    "LoRA with fusion: the depth channel of the patch embedding is new and must be trained in full; use full fine-tuning for RGB-D",
+                );
+            }
+        }
+        if !self.backend.compiled() {
+            return Err(self.backend.device(self.device).unwrap_err().into());
+        }
+        if self.precision == Precision::Bf16 && !self.backend.supports_bf16() {
+            return bad("bf16 needs a backend with bf16 (flex, wgpu, cuda), not ndarray");
         }
         Ok(())
     }

@@ -9,6 +9,7 @@
 //! - [`scheduled_sampling`]: the two-pass input mixing with probability p_ss;
 //! - [`trainer`]: the loop (balanced sampling, L2 distance loss or cross-entropy, AdamW,
 //!   global-norm clipping, validation, `metrics.jsonl`, loss curve);
+//! - [`lora`]: LoRA adapters (Burn's own) with ids and initialisation that resume exactly;
 //! - [`checkpoint`]: atomic checkpoints that resume exactly;
 //! - [`predict`]: batched inference into maxv1-eval's prediction records.
 #![deny(missing_docs)]
@@ -17,6 +18,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod error;
 pub mod examples;
+pub mod lora;
 pub mod predict;
 pub mod scheduled_sampling;
 pub mod trainer;

@@ -21,7 +21,8 @@ use maxv1_eval::l2::Horizons;
 use maxv1_eval::plot::plot_curves;
 use maxv1_eval::report::{ReportOptions, build_report};
 use maxv1_loss::{IGNORE_INDEX, distance_loss, next_token_cross_entropy};
-use maxv1_model::planner::{MaxV1, Mode, NUM_WAYPOINTS, Processor};
+use maxv1_model::device::Placement;
+use maxv1_model::planner::{HEAD_FILE, MaxV1, Mode, NUM_WAYPOINTS, Processor, WaypointHead};
 use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::{OPTIMIZER_FILE, TrainState, read_state, resolve, save_step, save_to};
@@ -97,6 +98,9 @@ pub struct RunInfo {
     pub val_samples: usize,
     /// Parameters of the model.
     pub parameters: usize,
+    /// Parameters that are trained (all but a frozen vision tower; under LoRA the factors and
+    /// the head).
+    pub trainable_parameters: usize,
     /// Training samples per heading category.
     pub category_counts: [usize; 4],
 }
@@ -289,6 +293,12 @@ fn loss_curve(path: &Path, mode: Mode, steps: &[StepLog], vals: &[ValLog]) -> Re
     img.save(path).map_err(|e| TrainError::io(path, std::io::Error::other(e.to_string())))
 }
 
+/// The model a run starts from: `cfg.model`, or for the `tiny` preset the folder it is written
+/// to in the run (kept: a LoRA run resumes from it).
+fn base_model_dir(cfg: &TrainConfig) -> PathBuf {
+    if cfg.model == "tiny" { cfg.out.join("tiny-init") } else { PathBuf::from(&cfg.model) }
+}
+
 /// Runs (or with `resume`, continues) the training described by `cfg`. Writes into `cfg.out`:
 /// `train_config.json`, `metrics.jsonl`, `loss_curve.png`, `checkpoints/step-N/`, `latest`,
 /// `best/`. Returns when the steps are done, or early, after a checkpoint, when `stop` is set.
@@ -296,11 +306,8 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
     cfg.validate()?;
     let out = &cfg.out;
     std::fs::create_dir_all(out).map_err(|e| TrainError::io(out, e))?;
-    let device = if cfg.gradient_checkpointing {
-        Device::flex().autodiff().gradient_checkpointing()
-    } else {
-        Device::flex().autodiff()
-    };
+    let base = Placement { backend: cfg.backend, index: cfg.device, precision: cfg.precision }.device()?;
+    let device = if cfg.gradient_checkpointing { base.autodiff().gradient_checkpointing() } else { base.autodiff() };
 
     // Where the weights come from, and the loop state.
     let (model_dir, state) = if resume {
@@ -317,13 +324,10 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
                 ),
             });
         }
-        let dir = if cfg.model == "tiny" {
-            let d = out.join("tiny-init");
-            maxv1_model::presets::write_tiny(&d, cfg.seed)?;
-            d
-        } else {
-            PathBuf::from(&cfg.model)
-        };
+        let dir = base_model_dir(cfg);
+        if cfg.model == "tiny" {
+            maxv1_model::presets::write_tiny(&dir, cfg.seed)?;
+        }
         (dir, TrainState::default())
     };
     let cfg_path = out.join("train_config.json");
@@ -344,11 +348,21 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
         processor.image_processor.max_pixels = mp;
         processor.image_processor.min_pixels = processor.image_processor.min_pixels.min(mp);
     }
-    let mut model = MaxV1::load(&model_dir, &processor, cfg.seed, &device)?;
+    let mut model = match (&cfg.lora, resume) {
+        // The checkpoint holds merged weights; LoRA continues from the base and the saved factors.
+        (Some(l), true) => {
+            let mut m = MaxV1::load(&base_model_dir(cfg), &processor, cfg.seed, &device)?;
+            m.head = WaypointHead::from_file(&model_dir.join(HEAD_FILE), processor.config.text.hidden_size, &device)?;
+            crate::lora::restore(crate::lora::attach(m, l, cfg.seed)?, &model_dir.join(crate::lora::ADAPTER_FILE))?
+        }
+        (Some(l), false) => crate::lora::attach(MaxV1::load(&model_dir, &processor, cfg.seed, &device)?, l, cfg.seed)?,
+        (None, _) => MaxV1::load(&model_dir, &processor, cfg.seed, &device)?,
+    };
     if cfg.freeze_vision {
         model.vision = model.vision.freeze();
     }
     let parameters = model.num_params();
+    let trainable_parameters = crate::lora::trainable_parameters(&model);
     let mut optim: ModuleOptimizer = AdamWConfig::new()
         .with_beta_1(cfg.betas[0])
         .with_beta_2(cfg.betas[1])
@@ -411,6 +425,7 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
         dropped_incomplete,
         val_samples: val.as_ref().map_or(0, |v| v.1.len()),
         parameters,
+        trainable_parameters,
         category_counts: sampler.category_counts(),
     });
 

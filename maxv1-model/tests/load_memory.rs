@@ -1,0 +1,83 @@
+//! Peak memory while loading a checkpoint: below the f32 model plus one shard (the issue's
+//! bound). The checkpoint is bf16 and sharded, as the hub's are; it is written by this process
+//! and loaded by a fresh copy of this test binary (re-executed), so the writer's freed buffers
+//! cannot hide in, or inflate, the loader's peak. Linux only (`/proc/self/status`).
+#![cfg(target_os = "linux")]
+
+use std::path::Path;
+use std::process::Command;
+
+use maxv1_model::backbone::Backbone;
+use maxv1_model::config::QwenVlConfig;
+use maxv1_model::export::{SaveDtype, random_weights, save_sharded};
+use maxv1_model::presets::{mid_config_json, write_tiny};
+
+const CHILD_DIR: &str = "MAXV1_LOAD_MEMORY_DIR";
+
+/// `VmRSS` or `VmHWM` of this process, bytes.
+fn status_bytes(field: &str) -> u64 {
+    let s = std::fs::read_to_string("/proc/self/status").unwrap();
+    let line = s.lines().find(|l| l.starts_with(field)).unwrap();
+    line.split_whitespace().nth(1).unwrap().parse::<u64>().unwrap() * 1024
+}
+
+/// The loading half, run in the child process: prints `base peak` (bytes).
+#[test]
+#[ignore = "the child half of loading_peaks_below_the_f32_model_plus_one_shard"]
+fn child_load() {
+    let Ok(dir) = std::env::var(CHILD_DIR) else { return };
+    let device = burn::tensor::Device::flex();
+    // Burn's runtime and the rayon pool start up outside the measured window.
+    drop(burn::tensor::Tensor::<1>::zeros([1], &device).into_data());
+    std::fs::write("/proc/self/clear_refs", "5").expect("reset VmHWM");
+    let base = status_bytes("VmRSS:");
+    let bb = Backbone::load(Path::new(&dir), &device).unwrap();
+    let peak = status_bytes("VmHWM:");
+    println!("MEMORY {base} {peak} {}", bb.config.parameter_count());
+}
+
+#[test]
+fn loading_peaks_below_the_f32_model_plus_one_shard() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    write_tiny(dir, 0).unwrap();
+    // The mid-size bench model with 2 LLM layers and 4 vision blocks: 80 MB in bf16, 4 shards.
+    let mut cfg = mid_config_json();
+    cfg["text_config"]["num_hidden_layers"] = 2.into();
+    cfg["vision_config"]["depth"] = 4.into();
+    cfg["vision_config"]["fullatt_block_indexes"] = serde_json::json!([1, 3]);
+    let text = cfg.to_string();
+    std::fs::write(dir.join("config.json"), &text).unwrap();
+    std::fs::remove_file(dir.join("model.safetensors")).unwrap();
+    let qcfg = QwenVlConfig::from_json(&text, &dir.join("config.json")).unwrap();
+    let shards = save_sharded(dir, &random_weights(&qcfg, 1), SaveDtype::Bf16, 24 << 20).unwrap();
+    assert!(shards.len() >= 3, "{} shards", shards.len());
+    let largest = shards.iter().map(|p| std::fs::metadata(p).unwrap().len()).max().unwrap();
+    let f32_model = qcfg.parameter_count() * 4;
+
+    let out = Command::new(std::env::current_exe().unwrap())
+        .args(["--exact", "child_load", "--include-ignored", "--nocapture", "--test-threads", "1"])
+        .env(CHILD_DIR, dir)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "child failed: {stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let figures = stdout.split("MEMORY ").nth(1).unwrap_or_else(|| panic!("no figures from the child: {stdout}"));
+    let v: Vec<u64> = figures.split_whitespace().take(3).map(|x| x.parse().unwrap()).collect();
+    let (base, peak, params) = (v[0], v[1], v[2]);
+    assert_eq!(params, qcfg.parameter_count());
+    let grew = peak.saturating_sub(base);
+    let mb = |b: u64| b as f64 / (1 << 20) as f64;
+    eprintln!(
+        "loading {} shards ({:.1} MB bf16 in all, largest {:.1} MB): peak RSS +{:.1} MB; f32 model {:.1} MB + one shard = {:.1} MB",
+        shards.len(),
+        mb(f32_model / 2),
+        mb(largest),
+        mb(grew),
+        mb(f32_model),
+        mb(f32_model + largest)
+    );
+    assert!(grew <= f32_model + largest, "peak RSS grew by {grew} B, above the f32 model ({f32_model} B) + one shard");
+    // The f32 weights themselves are resident: the measurement sees the load.
+    assert!(grew >= f32_model * 9 / 10, "peak RSS grew by only {grew} B for a {f32_model} B model");
+}
