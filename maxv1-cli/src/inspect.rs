@@ -36,15 +36,18 @@ pub struct InspectArgs {
 
 /// Runs `maxv1 inspect`.
 pub fn run(a: InspectArgs) -> Result<()> {
-    let device = a.placement.placement().device()?;
+    let placement = a.placement.placement();
+    let device = placement.device()?;
     let t = Instant::now();
     let bb = Backbone::load(&a.model, &device).with_context(|| format!("loading {}", a.model.display()))?;
     let (c, v) = (&bb.config.text, &bb.config.vision);
     println!(
-        "{} from {} in {:.2} s: {:.3} B parameters; LLM {} layers x {} (heads {}, kv {}, head_dim {}), vocab rows {}, {} head; ViT {} blocks x {} (full attention {:?})",
+        "{} from {} in {:.2} s on {} ({}): {:.3} B parameters; LLM {} layers x {} (heads {}, kv {}, head_dim {}), vocab rows {}, {} head; ViT {} blocks x {} (full attention {:?})",
         bb.config.model_type,
         a.model.display(),
         t.elapsed().as_secs_f64(),
+        placement.backend,
+        placement.precision,
         bb.config.parameter_count() as f64 / 1e9,
         c.num_hidden_layers,
         c.hidden_size,

@@ -258,7 +258,15 @@ pub fn run_training(cfg: &TrainConfig, resume: bool, quiet: bool) -> Result<Summ
 /// Runs `maxv1 train`.
 pub fn run(a: TrainArgs) -> Result<()> {
     let (cfg, resume) = a.resolve()?;
-    println!("maxv1 train: {:?} mode{} -> {}", cfg.mode, if cfg.fusion { ", RGB-D" } else { "" }, cfg.out.display());
+    println!(
+        "maxv1 train: {:?} mode{}{} on {} ({}) -> {}",
+        cfg.mode,
+        if cfg.fusion { ", RGB-D" } else { "" },
+        cfg.lora.as_ref().map_or(String::new(), |l| format!(", LoRA rank {}", l.rank)),
+        cfg.backend,
+        cfg.precision,
+        cfg.out.display()
+    );
     let t = Instant::now();
     let s = run_training(&cfg, resume, false)?;
     println!(
