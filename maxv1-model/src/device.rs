@@ -53,6 +53,19 @@ impl Backend {
         }
     }
 
+    /// An error saying how to get the backend unless this build contains it.
+    pub fn require(self) -> Result<()> {
+        if self.compiled() {
+            return Ok(());
+        }
+        Err(ModelError::Backend(format!(
+            "this build has no {} backend (built with: {}); rebuild with `cargo build --release --features {}`",
+            self.name(),
+            Backend::available().iter().map(|b| b.name()).collect::<Vec<_>>().join(", "),
+            self.name()
+        )))
+    }
+
     /// The backends of this build.
     pub fn available() -> Vec<Backend> {
         ALL_BACKENDS.into_iter().filter(|b| b.compiled()).collect()
@@ -67,14 +80,7 @@ impl Backend {
     /// counts discrete GPUs; the default is the adapter wgpu ranks best, which on a machine
     /// without a GPU is a software (CPU) adapter such as llvmpipe.
     pub fn device(self, index: Option<usize>) -> Result<Device> {
-        if !self.compiled() {
-            return Err(ModelError::Backend(format!(
-                "this build has no {} backend (built with: {}); rebuild with `cargo build --release --features {}`",
-                self.name(),
-                Backend::available().iter().map(|b| b.name()).collect::<Vec<_>>().join(", "),
-                self.name()
-            )));
-        }
+        self.require()?;
         let single = |what: &str| match index {
             None | Some(0) => Ok(()),
             Some(i) => Err(ModelError::Backend(format!("{what} has one device (0), not device {i}"))),

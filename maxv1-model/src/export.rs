@@ -50,6 +50,17 @@ pub enum SaveDtype {
     Bf16,
 }
 
+impl SaveDtype {
+    /// Bytes of `tensors` stored in this precision.
+    pub fn bytes_of(self, tensors: &[NamedTensor]) -> u64 {
+        let width = match self {
+            SaveDtype::F32 => 4,
+            SaveDtype::Bf16 => 2,
+        };
+        tensors.iter().map(|t| (t.data.len() * width) as u64).sum()
+    }
+}
+
 /// f32 -> bf16 with round-to-nearest-even (as PyTorch's `.to(torch.bfloat16)`); NaN stays NaN.
 pub fn f32_to_bf16(x: f32) -> u16 {
     let bits = x.to_bits();
@@ -100,14 +111,10 @@ pub fn save_sharded(
     dtype: SaveDtype,
     shard_bytes: u64,
 ) -> Result<Vec<std::path::PathBuf>> {
-    let width = match dtype {
-        SaveDtype::F32 => 4,
-        SaveDtype::Bf16 => 2,
-    };
     let mut groups: Vec<Vec<NamedTensor>> = vec![Vec::new()];
     let mut size = 0u64;
     for t in tensors {
-        let b = (t.data.len() * width) as u64;
+        let b = dtype.bytes_of(std::slice::from_ref(t));
         if size > 0 && size + b > shard_bytes {
             groups.push(Vec::new());
             size = 0;
@@ -127,7 +134,7 @@ pub fn save_sharded(
         }
         paths.push(path);
     }
-    let total: u64 = tensors.iter().map(|t| (t.data.len() * width) as u64).sum();
+    let total = dtype.bytes_of(tensors);
     let index = serde_json::json!({ "metadata": { "total_size": total }, "weight_map": weight_map });
     let path = dir.join("model.safetensors.index.json");
     let tmp = path.with_extension("json.tmp");

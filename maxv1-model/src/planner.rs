@@ -366,9 +366,7 @@ impl MaxV1 {
         let mut backbone = Vec::new();
         self.vision.export(&mut backbone);
         self.text.export(&mut backbone);
-        let width = if dtype == SaveDtype::F32 { 4 } else { 2 };
-        let bytes: u64 = backbone.iter().map(|t| (t.data.len() * width) as u64).sum();
-        if bytes > SHARD_BYTES {
+        if dtype.bytes_of(&backbone) > SHARD_BYTES {
             save_sharded(dir, &backbone, dtype, SHARD_BYTES)?;
         } else {
             save_safetensors(&dir.join("model.safetensors"), &backbone, dtype)?;

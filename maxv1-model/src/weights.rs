@@ -181,6 +181,9 @@ impl Weights {
     /// of one tensor besides the weights.
     fn decode(&mut self, key: &str, transposed: bool) -> Result<(Vec<usize>, Vec<f32>)> {
         let e = self.keys.get(key).ok_or_else(|| ModelError::Mismatch(format!("checkpoint has no tensor '{key}'")))?;
+        if self.taken.contains(key) {
+            return Err(ModelError::Mismatch(format!("tensor '{key}' taken twice")));
+        }
         let data = &self.files[e.file].1[e.bytes.clone()];
         let n: usize = e.shape.iter().product();
         let width = match e.dtype {
@@ -223,9 +226,7 @@ impl Weights {
             )
         };
         let shape = e.shape.clone();
-        if !self.taken.insert(key.to_string()) {
-            return Err(ModelError::Mismatch(format!("tensor '{key}' taken twice")));
-        }
+        self.taken.insert(key.to_string());
         Ok((shape, values))
     }
 

@@ -211,9 +211,7 @@ impl TrainConfig {
                 );
             }
         }
-        if !self.backend.compiled() {
-            return Err(self.backend.device(self.device).unwrap_err().into());
-        }
+        self.backend.require()?;
         if self.precision == Precision::Bf16 && !self.backend.supports_bf16() {
             return bad("bf16 needs a backend with bf16 (flex, wgpu, cuda), not ndarray");
         }
