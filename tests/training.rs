@@ -151,6 +151,43 @@ fn synth_prepare_train_predict_metrics_viz() {
     maxv1(&["predict", "--model", lr, "--index", i, "--dataroot", r, "--out", s(&lp)]).unwrap();
     assert_eq!(std::fs::read_to_string(&lp).unwrap().lines().count(), n_index);
 
+    // Two replicas (data parallelism) from the command line, the optimizer sharded: each step
+    // takes twice the batch, and the run's configuration records the devices for a resume.
+    let dp = d.path().join("dp");
+    maxv1(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--index",
+        i,
+        "--dataroot",
+        r,
+        "--max-steps",
+        "2",
+        "--batch-size",
+        "2",
+        "--devices",
+        "0,0",
+        "--multi-device-optim",
+        "sharded",
+        "--out",
+        s(&dp),
+    ])
+    .unwrap();
+    let dp_cfg = maxv1_train::trainer::run_config(&dp).unwrap();
+    assert_eq!(
+        (dp_cfg.devices, dp_cfg.multi_device_optim),
+        (vec![0, 0], maxv1_train::gradients::MultiDeviceOptim::Sharded)
+    );
+    for line in std::fs::read_to_string(dp.join("metrics.jsonl")).unwrap().lines().filter(|l| l.contains("\"loss\"")) {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        let drawn: u64 = v["categories"].as_object().unwrap().values().map(|c| c.as_u64().unwrap()).sum();
+        assert_eq!(drawn, 4, "2 replicas x batch 2");
+    }
+    let e = maxv1(&["train", "--index", i, "--dataroot", r, "--devices", "0,0", "--device", "0", "--out", s(&dp)])
+        .unwrap_err();
+    assert!(format!("{e:#}").contains("cannot be used with"), "{e:#}");
+
     // A folder that holds no model is named in the error.
     let e = maxv1(&["predict", "--model", s(d.path()), "--index", i, "--dataroot", r, "--out", s(&pred)]).unwrap_err();
     assert!(format!("{e:#}").contains("neither a run folder"), "{e:#}");

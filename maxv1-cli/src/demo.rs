@@ -16,6 +16,7 @@ use maxv1_eval::plot::plot_per_step;
 use maxv1_eval::predictions::{PredictionRecord, read_predictions, write_predictions};
 use maxv1_eval::report::{Report, ReportOptions, build_report, table_header, table_row};
 
+use maxv1_model::device::Backend;
 use maxv1_model::planner::Mode;
 use maxv1_train::config::{LrSchedule, TrainConfig};
 
@@ -50,6 +51,10 @@ pub struct DemoArgs {
 /// paper's 1e-5 for fine-tuning a pre-trained 3B model, with warmup and cosine decay.
 fn demo_config(a: &DemoArgs, world: &Path, mode: Mode, name: &str) -> TrainConfig {
     let p = a.placement.placement();
+    // On the CPU, two replicas side by side (data parallelism, 4 samples each) keep both cores
+    // of a laptop busy: the tiny model's small kernels leave one idle otherwise. A step is 8
+    // samples either way.
+    let replicas = if matches!(p.backend, Backend::Flex | Backend::Ndarray) { 2 } else { 1 };
     TrainConfig {
         model: "tiny".into(),
         index: a.out.join("train.jsonl"),
@@ -61,13 +66,14 @@ fn demo_config(a: &DemoArgs, world: &Path, mode: Mode, name: &str) -> TrainConfi
         // One epoch: the tiny model overfits the 32 training scenes after that (measured: 2.66 m
         // after 1 epoch, 3.16 m after 3; docs/benchmarks.md).
         epochs: a.epochs.unwrap_or(1),
-        batch_size: 8,
+        batch_size: 8 / replicas,
+        devices: if replicas > 1 { vec![p.index.unwrap_or(0); replicas] } else { Vec::new() },
         lr: if mode == Mode::Text { 2e-3 } else { 1e-3 },
         warmup_steps: 20,
         schedule: LrSchedule::Cosine,
         seed: a.seed,
         backend: p.backend,
-        device: p.index,
+        device: if replicas > 1 { None } else { p.index },
         precision: p.precision,
         ..TrainConfig::default()
     }
@@ -166,9 +172,13 @@ pub fn run(a: DemoArgs) -> Result<()> {
     let t = Instant::now();
     let cfg = demo_config(&a, &world, Mode::Regression, "model");
     println!(
-        "    {} epoch(s), batch {}, AdamW lr {:.0e} (warmup {}, cosine), scheduled sampling p_ss {:.1} +{:.1}/epoch (cap {:.1}), balanced sampling",
+        "    {} epoch(s), batch {}{}, AdamW lr {:.0e} (warmup {}, cosine), scheduled sampling p_ss {:.1} +{:.1}/epoch (cap {:.1}), balanced sampling",
         cfg.epochs,
-        cfg.batch_size,
+        cfg.samples_per_step(),
+        match cfg.devices.len() {
+            0 | 1 => String::new(),
+            n => format!(" ({n} replicas x {} on {})", cfg.batch_size, cfg.backend),
+        },
         cfg.lr,
         cfg.warmup_steps,
         cfg.scheduled_sampling.start,
@@ -182,7 +192,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
         "    {} steps in {:.1} s ({:.1} samples/s); loss curve {}",
         trained.steps,
         train_s,
-        (trained.steps * cfg.batch_size) as f64 / train_s,
+        (trained.steps * cfg.samples_per_step()) as f64 / train_s,
         cfg.out.join("loss_curve.png").display()
     );
     let text_cfg = a.with_text_baseline.then(|| demo_config(&a, &world, Mode::Text, "text-baseline"));

@@ -43,7 +43,7 @@ enum Command {
     /// model, evaluate it against the baselines on held-out scenes.
     Demo(demo::DemoArgs),
     /// Fine-tune a model (Max-V1 regression or the text baseline) on an index; resumable.
-    Train(train::TrainArgs),
+    Train(Box<train::TrainArgs>),
     /// Predict trajectories of an index with a trained model (JSON Lines for `maxv1 metrics`).
     Predict(train::PredictArgs),
     /// Predict and score in one go: the paper-style table, report.json, optional pictures.
@@ -86,7 +86,7 @@ where
     match cli.command {
         Command::Demo(a) => demo::run(a),
         Command::Synth(a) => synth::run(a),
-        Command::Train(a) => train::run(a),
+        Command::Train(a) => train::run(*a),
         Command::Predict(a) => train::predict_cmd(a),
         Command::Eval(a) => train::eval_cmd(a),
         Command::Prepare(a) => prepare::run(a),

@@ -17,6 +17,7 @@ use maxv1_model::planner::{MaxV1, Mode, Processor};
 use maxv1_train::checkpoint::resolve;
 use maxv1_train::config::TrainConfig;
 use maxv1_train::examples::{DepthSource, ExampleSource};
+use maxv1_train::gradients::MultiDeviceOptim;
 use maxv1_train::predict::{Predicted, predict};
 use maxv1_train::trainer::{Observer, RunInfo, StepLog, Summary, ValLog, run_config, train};
 
@@ -80,6 +81,16 @@ pub struct TrainArgs {
     /// the `[lora]` table of the configuration file sets the rest).
     #[arg(long)]
     pub lora_rank: Option<usize>,
+    /// Data parallelism: one model replica per listed device index (`0,1,2,3,4,5,6,7` for
+    /// eight GPUs; the first is the main device). Each replica takes its own micro-batches, so a
+    /// step is batch size x grad accum x replicas samples. On the CPU backends, `0,0` runs two
+    /// replicas side by side.
+    #[arg(long, value_delimiter = ',', conflicts_with = "device")]
+    pub devices: Option<Vec<usize>>,
+    /// With several devices, where gradients are summed and AdamW runs: `main` (the first
+    /// device) or `sharded` (spread over the devices by parameter).
+    #[arg(long)]
+    pub multi_device_optim: Option<MultiDeviceOptim>,
     /// Output folder.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -125,6 +136,12 @@ impl TrainArgs {
         }
         if let Some(run) = &self.resume {
             c.out = run.clone();
+        }
+        if let Some(o) = self.multi_device_optim {
+            c.multi_device_optim = o;
+        }
+        if let Some(d) = &self.devices {
+            (c.devices, c.device) = (d.clone(), None);
         }
         let p = self.placement.over(Placement { backend: c.backend, index: c.device, precision: c.precision });
         (c.backend, c.device, c.precision) = (p.backend, p.index, p.precision);
@@ -259,11 +276,18 @@ pub fn run_training(cfg: &TrainConfig, resume: bool, quiet: bool) -> Result<Summ
 pub fn run(a: TrainArgs) -> Result<()> {
     let (cfg, resume) = a.resolve()?;
     println!(
-        "maxv1 train: {:?} mode{}{} on {} ({}) -> {}",
+        "maxv1 train: {:?} mode{}{} on {}{} ({}) -> {}",
         cfg.mode,
         if cfg.fusion { ", RGB-D" } else { "" },
         cfg.lora.as_ref().map_or(String::new(), |l| format!(", LoRA rank {}", l.rank)),
         cfg.backend,
+        match cfg.devices.len() {
+            0 | 1 => String::new(),
+            n => format!(
+                " x {n} replicas (devices {})",
+                cfg.devices.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(",")
+            ),
+        },
         cfg.precision,
         cfg.out.display()
     );

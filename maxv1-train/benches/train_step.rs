@@ -1,14 +1,20 @@
 //! One training step on CPU (flex, f32): batch 4, teacher forcing, the L2 distance loss,
 //! backward, global-norm clipping and AdamW, on the `tiny` preset and on the mid-size config of
 //! `tools/torch_speed.py` (the PyTorch side of docs/benchmarks.md). Samples/s = 4 / time.
+//! Then the same 4 samples as two micro-batches of 2 through the trainer's executor: one after
+//! the other on one device, and side by side on two CPU replicas (data parallelism).
 //!
 //! `cargo bench -p maxv1-train --bench train_step`
 
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
 use criterion::{Criterion, criterion_group, criterion_main};
+use maxv1_data::waypoints::HeadingCategory;
 use maxv1_loss::distance_loss;
 use maxv1_model::planner::{Answer, MaxV1, Mode, NUM_WAYPOINTS, Processor};
+use maxv1_train::examples::Example;
+use maxv1_train::gradients::MultiDeviceOptim;
+use maxv1_train::parallel::{Executor, MicroBatch};
 use maxv1_train::scheduled_sampling::teacher_forcing;
 
 const PROMPT: &str = "You are given a description of the current scene: Synthetic cruise. You want . You are a \
@@ -48,6 +54,35 @@ fn bench(c: &mut Criterion) {
                 model = Some(optim.step(1e-5, m, grads));
             })
         });
+        let example = Example {
+            token: "bench".into(),
+            category: HeadingCategory::Straight,
+            sample: s.clone(),
+            target,
+            valid: [true; NUM_WAYPOINTS],
+        };
+        let micro = |index: usize| MicroBatch {
+            index,
+            examples: vec![example.clone(), example.clone()],
+            mode: Mode::Regression,
+            p_ss: 0.0,
+            seed: 0,
+            step: 0,
+            first: 2 * index,
+            divisor: 2.0,
+        };
+        for (what, executor) in [
+            ("batch4_as_2x2_one_device", Executor::new(std::slice::from_ref(&device), MultiDeviceOptim::Main)),
+            ("batch4_as_2x2_two_replicas", Executor::new(&[device.clone(), device.clone()], MultiDeviceOptim::Main)),
+        ] {
+            g.bench_function(what, |b| {
+                b.iter(|| {
+                    let m = model.take().unwrap();
+                    let grads = executor.run(&m, vec![micro(0), micro(1)], &mut |_| Ok(())).unwrap();
+                    model = Some(grads.apply(&mut optim, 1e-5, m));
+                })
+            });
+        }
         g.finish();
     }
 }

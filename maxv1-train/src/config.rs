@@ -9,6 +9,7 @@ use maxv1_model::planner::Mode;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, TrainError};
+use crate::gradients::MultiDeviceOptim;
 use crate::lora::LoraConfig;
 
 /// Learning-rate shape after warmup.
@@ -113,6 +114,16 @@ pub struct TrainConfig {
     pub backend: Backend,
     /// Device index on the backend (none: its default device).
     pub device: Option<usize>,
+    /// Data parallelism: one model replica per entry, on that device index of `backend` (Burn's
+    /// multi-device train step, the optimizer on the first). Each replica takes its own
+    /// micro-batches, so a step is `batch_size x grad_accum x replicas` samples. An index may
+    /// repeat: the CPU backends have one device (0), and `[0, 0]` runs two replicas side by
+    /// side. Empty: one device, `device`.
+    pub devices: Vec<usize>,
+    /// With several devices, where the gradients are summed and AdamW runs: `main` (the first
+    /// device holds every sum and moment) or `sharded` (each parameter's on one device, picked
+    /// from its id: the optimizer's memory spread over the devices).
+    pub multi_device_optim: MultiDeviceOptim,
     /// `f32`, or `bf16` (weights, activations, gradients and AdamW moments in bf16; no f32
     /// master weights: Burn has no mixed precision).
     pub precision: Precision,
@@ -161,6 +172,8 @@ impl Default for TrainConfig {
             seed: 0,
             backend: Backend::Flex,
             device: None,
+            devices: Vec::new(),
+            multi_device_optim: MultiDeviceOptim::Main,
             precision: Precision::F32,
             out: PathBuf::from("maxv1-run"),
             log_every: 1,
@@ -212,10 +225,25 @@ impl TrainConfig {
             }
         }
         self.backend.require()?;
+        if let (Some(d), Some(&first)) = (self.device, self.devices.first())
+            && d != first
+        {
+            return bad("device and devices disagree: give devices alone (its first entry is the main device)");
+        }
         if self.precision == Precision::Bf16 && !self.backend.supports_bf16() {
             return bad("bf16 needs a backend with bf16 (flex, wgpu, cuda), not ndarray");
         }
         Ok(())
+    }
+
+    /// The device index of each replica (one entry without data parallelism).
+    pub fn device_indices(&self) -> Vec<Option<usize>> {
+        if self.devices.is_empty() { vec![self.device] } else { self.devices.iter().map(|&i| Some(i)).collect() }
+    }
+
+    /// Samples of one optimizer step: `batch_size x grad_accum x replicas`.
+    pub fn samples_per_step(&self) -> usize {
+        self.batch_size * self.grad_accum * self.device_indices().len()
     }
 
     /// Learning rate at optimizer step `step` (0-based) of `total`.

@@ -52,6 +52,12 @@ pub enum TrainError {
         /// What to resume from.
         last_checkpoint: Option<PathBuf>,
     },
+    /// A step on one of several devices failed.
+    #[error("multi-device training: {reason}")]
+    Parallel {
+        /// What the worker reported.
+        reason: String,
+    },
     /// From the model crate.
     #[error(transparent)]
     Model(#[from] maxv1_model::ModelError),

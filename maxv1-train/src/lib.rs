@@ -9,6 +9,8 @@
 //! - [`scheduled_sampling`]: the two-pass input mixing with probability p_ss;
 //! - [`trainer`]: the loop (balanced sampling, L2 distance loss or cross-entropy, AdamW,
 //!   global-norm clipping, validation, `metrics.jsonl`, loss curve);
+//! - [`gradients`]: a step's gradients (on one device or sharded), global-norm clipping;
+//! - [`parallel`]: data parallelism over several devices (Burn's multi-device train step);
 //! - [`lora`]: LoRA adapters (Burn's own) with ids and initialisation that resume exactly;
 //! - [`checkpoint`]: atomic checkpoints that resume exactly;
 //! - [`predict`]: batched inference into maxv1-eval's prediction records.
@@ -18,7 +20,9 @@ pub mod checkpoint;
 pub mod config;
 pub mod error;
 pub mod examples;
+pub mod gradients;
 pub mod lora;
+pub mod parallel;
 pub mod predict;
 pub mod scheduled_sampling;
 pub mod trainer;

@@ -10,8 +10,8 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
-use burn::module::{Module, ModuleVisitor, Param};
-use burn::optim::{AdamWConfig, GradientsAccumulator, GradientsParams, ModuleOptimizer};
+use burn::module::Module;
+use burn::optim::{AdamWConfig, ModuleOptimizer};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use maxv1_data::index::{IndexRecord, read_index};
 use maxv1_data::prompt::PromptBuilder;
@@ -29,6 +29,7 @@ use crate::checkpoint::{OPTIMIZER_FILE, TrainState, read_state, resolve, save_st
 use crate::config::TrainConfig;
 use crate::error::{Result, TrainError};
 use crate::examples::{DepthSource, Example, ExampleSource, prefetch};
+use crate::parallel::{Executor, MicroBatch};
 use crate::predict::{predict, spread};
 use crate::scheduled_sampling::{mix, stream, teacher_forcing};
 
@@ -143,50 +144,13 @@ pub fn run_config(run: &Path) -> Result<TrainConfig> {
     TrainConfig::from_file(&run.join("train_config.json"))
 }
 
-/// Global gradient norm, then scaling: PyTorch's `clip_grad_norm_` (Burn's own clipping is
-/// per parameter tensor).
-struct GradNorm<'a> {
-    grads: &'a mut GradientsParams,
-    sum_sq: f64,
-    scale: Option<f32>,
-}
-
-impl ModuleVisitor for GradNorm<'_> {
-    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        match self.scale {
-            None => {
-                if let Some(g) = self.grads.get::<D>(param.id) {
-                    self.sum_sq += g.powi_scalar(2).sum().into_scalar::<f64>();
-                }
-            }
-            Some(s) => {
-                if let Some(g) = self.grads.remove::<D>(param.id) {
-                    self.grads.register(param.id, g.mul_scalar(s));
-                }
-            }
-        }
-    }
-}
-
-/// Clips `grads` to a global L2 norm of `max`; returns the norm before clipping.
-fn clip_global_norm(model: &MaxV1, grads: &mut GradientsParams, max: f32) -> f64 {
-    let mut v = GradNorm { grads, sum_sq: 0.0, scale: None };
-    model.visit(&mut v);
-    let norm = v.sum_sq.sqrt();
-    if norm > max as f64 {
-        v.scale = Some((max as f64 / (norm + 1e-6)) as f32);
-        model.visit(&mut v);
-    }
-    norm
-}
-
 fn tensor2(rows: &[[f32; 2]; NUM_WAYPOINTS], device: &Device) -> Tensor<2> {
     Tensor::from_data(TensorData::new(rows.iter().flatten().copied().collect::<Vec<_>>(), [NUM_WAYPOINTS, 2]), device)
 }
 
 /// Loss of one micro-batch (mean over its samples), and the placeholders fed predictions /
 /// the placeholders that could have been.
-fn batch_loss(
+pub(crate) fn batch_loss(
     model: &MaxV1,
     batch: &[Example],
     mode: Mode,
@@ -306,8 +270,18 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
     cfg.validate()?;
     let out = &cfg.out;
     std::fs::create_dir_all(out).map_err(|e| TrainError::io(out, e))?;
-    let base = Placement { backend: cfg.backend, index: cfg.device, precision: cfg.precision }.device()?;
-    let device = if cfg.gradient_checkpointing { base.autodiff().gradient_checkpointing() } else { base.autodiff() };
+    // The first device holds the model, the optimizer and validation; with several, each
+    // runs a replica (see `parallel`).
+    let devices = cfg
+        .device_indices()
+        .into_iter()
+        .map(|index| {
+            let base = Placement { backend: cfg.backend, index, precision: cfg.precision }.device()?;
+            Ok(if cfg.gradient_checkpointing { base.autodiff().gradient_checkpointing() } else { base.autodiff() })
+        })
+        .collect::<Result<Vec<Device>>>()?;
+    let device = devices[0].clone();
+    let executor = Executor::new(&devices, cfg.multi_device_optim);
 
     // Where the weights come from, and the loop state.
     let (model_dir, state) = if resume {
@@ -412,7 +386,9 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
         }
     };
 
-    let per_step = cfg.batch_size * cfg.grad_accum;
+    // Each replica takes its own micro-batches: a step is batch_size x grad_accum x replicas.
+    let micro_per_step = cfg.grad_accum * executor.replicas();
+    let per_step = cfg.samples_per_step();
     let n = source.records.len();
     let steps_per_epoch = (n / per_step).max(1);
     let total_steps = cfg.max_steps.unwrap_or(usize::MAX).min(cfg.epochs.max(1) * steps_per_epoch);
@@ -462,50 +438,57 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
         let first_step = state.step % steps_per_epoch;
         let last_step = steps_per_epoch.min(first_step + (total_steps - state.step));
         // Micro-batches of this epoch from the current step on; indices wrap so every batch is full.
-        let batches: Vec<Vec<usize>> = (first_step * cfg.grad_accum..last_step * cfg.grad_accum)
+        let batches: Vec<Vec<usize>> = (first_step * micro_per_step..last_step * micro_per_step)
             .map(|m| (0..cfg.batch_size).map(|j| order[(m * cfg.batch_size + j) % order.len()]).collect())
             .collect();
         let mut stream_of_batches =
-            prefetch(source.clone(), processor.clone(), batches, true, cfg.prefetch * cfg.grad_accum);
+            prefetch(source.clone(), processor.clone(), batches, true, cfg.prefetch * micro_per_step);
         let p_ss = if cfg.mode == Mode::Regression { cfg.scheduled_sampling.p(epoch) } else { 0.0 };
         for _ in first_step..last_step {
             let t0 = Instant::now();
             let lr = cfg.lr_at(state.step, total_steps);
-            let mut accumulator = GradientsAccumulator::new();
-            let (mut loss_sum, mut fed, mut eligible) = (0.0, 0, 0);
             let mut cats: BTreeMap<String, usize> = BTreeMap::new();
-            for micro in 0..cfg.grad_accum {
-                let batch = stream_of_batches.next().ok_or_else(|| TrainError::Config {
+            let mut batches = Vec::with_capacity(micro_per_step);
+            for index in 0..micro_per_step {
+                let examples = stream_of_batches.next().ok_or_else(|| TrainError::Config {
                     path: None,
                     reason: "the data loader stopped early".into(),
                 })??;
-                for ex in &batch {
+                for ex in &examples {
                     *cats.entry(ex.category.name().to_string()).or_default() += 1;
                 }
-                let (loss, f, e) =
-                    batch_loss(&model, &batch, cfg.mode, p_ss, cfg.seed, state.step, micro * cfg.batch_size)?;
-                let value = loss.clone().into_scalar::<f64>();
-                if !value.is_finite() {
+                batches.push(MicroBatch {
+                    index,
+                    examples,
+                    mode: cfg.mode,
+                    p_ss,
+                    seed: cfg.seed,
+                    step: state.step,
+                    first: index * cfg.batch_size,
+                    divisor: micro_per_step as f32,
+                });
+            }
+            let (mut loss_sum, mut fed, mut eligible) = (0.0, 0, 0);
+            let mut grads = executor.run(&model, batches, &mut |o| {
+                if !o.loss.is_finite() {
                     return Err(TrainError::Diverged {
                         step: state.step + 1,
-                        loss: value,
+                        loss: o.loss,
                         last_checkpoint: last_checkpoint.clone(),
                     });
                 }
-                loss_sum += value;
-                fed += f;
-                eligible += e;
-                let grads = loss.div_scalar(cfg.grad_accum as f32).backward();
-                accumulator.accumulate(&model, GradientsParams::from_grads(grads, &model));
-            }
-            let mut grads = accumulator.grads();
+                loss_sum += o.loss;
+                fed += o.fed;
+                eligible += o.eligible;
+                Ok(())
+            })?;
             if let Some(max) = cfg.grad_clip {
-                clip_global_norm(&model, &mut grads, max);
+                grads.clip(&model, max);
             }
-            model = optim.step(lr, model, grads);
+            model = grads.apply(&mut optim, lr, model);
             state.step += 1;
             state.samples_seen += per_step;
-            let loss = loss_sum / cfg.grad_accum as f64;
+            let loss = loss_sum / micro_per_step as f64;
             last_loss = Some(loss);
             let log = StepLog {
                 step: state.step,
