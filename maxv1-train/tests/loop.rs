@@ -6,20 +6,12 @@ mod common;
 use std::collections::BTreeMap;
 use std::sync::atomic::AtomicBool;
 
+use common::steps;
 use maxv1_data::sampler::{BalancedSampler, SamplingMode};
 use maxv1_train::TrainError;
 use maxv1_train::checkpoint::resolve;
 use maxv1_train::config::TrainConfig;
-use maxv1_train::trainer::{Quiet, StepLog, run_config, train};
-
-fn steps(run: &std::path::Path) -> Vec<StepLog> {
-    std::fs::read_to_string(run.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .filter(|l| !l.contains("\"val\""))
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
-}
+use maxv1_train::trainer::{Quiet, run_config, train};
 
 #[test]
 fn ten_plus_resume_plus_ten_equals_twenty() {

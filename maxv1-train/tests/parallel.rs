@@ -7,6 +7,7 @@ mod common;
 use std::sync::atomic::AtomicBool;
 
 use burn::tensor::Device;
+use common::steps;
 use maxv1_data::waypoints::HeadingCategory;
 use maxv1_model::planner::{Answer, MaxV1, Mode, NUM_WAYPOINTS, Processor};
 use maxv1_train::checkpoint::resolve;
@@ -14,16 +15,7 @@ use maxv1_train::config::TrainConfig;
 use maxv1_train::examples::Example;
 use maxv1_train::gradients::{MultiDeviceOptim, StepGradients};
 use maxv1_train::parallel::{Executor, MicroBatch};
-use maxv1_train::trainer::{Quiet, StepLog, run_config, train};
-
-fn steps(run: &std::path::Path) -> Vec<StepLog> {
-    std::fs::read_to_string(run.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .filter(|l| !l.contains("\"val\""))
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
-}
+use maxv1_train::trainer::{Quiet, run_config, train};
 
 fn files(run: &std::path::Path) -> (Vec<u8>, Vec<u8>) {
     let dir = resolve(run).unwrap();

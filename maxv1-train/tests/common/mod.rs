@@ -51,3 +51,14 @@ pub fn tiny_run(root: &Path, index: &Path, out: &Path) -> TrainConfig {
         ..Default::default()
     }
 }
+
+/// The step lines of a run's `metrics.jsonl`.
+#[allow(dead_code)] // not every test binary that shares this module reads the log
+pub fn steps(run: &Path) -> Vec<maxv1_train::trainer::StepLog> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .filter(|l| !l.contains("\"val\""))
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
