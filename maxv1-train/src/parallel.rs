@@ -80,7 +80,7 @@ pub struct Replica {
 
 /// A micro-batch's outcome, or why it has none (a worker cannot return an error).
 #[derive(Debug)]
-pub struct WorkerItem(std::result::Result<MicroOutcome, String>);
+pub struct WorkerItem(pub std::result::Result<MicroOutcome, String>);
 
 impl ItemLazy for WorkerItem {
     fn sync(self) -> std::result::Result<Self, ExecutionError> {
@@ -100,6 +100,8 @@ impl TrainStep for Replica {
     }
 }
 
+/// Required by burn-train's `LearnerModel` bound on the workers' model; this crate validates
+/// with maxv1-eval's metrics instead, so only the tests call it.
 impl InferenceStep for Replica {
     type Input = MicroBatch;
     type Output = WorkerItem;

@@ -7,6 +7,7 @@ mod common;
 use std::sync::atomic::AtomicBool;
 
 use burn::tensor::Device;
+use burn::train::InferenceStep;
 use common::steps;
 use maxv1_data::waypoints::HeadingCategory;
 use maxv1_model::planner::{Answer, MaxV1, Mode, NUM_WAYPOINTS, Processor};
@@ -14,7 +15,7 @@ use maxv1_train::checkpoint::resolve;
 use maxv1_train::config::TrainConfig;
 use maxv1_train::examples::Example;
 use maxv1_train::gradients::{MultiDeviceOptim, StepGradients};
-use maxv1_train::parallel::{Executor, MicroBatch};
+use maxv1_train::parallel::{Executor, MicroBatch, Replica};
 use maxv1_train::trainer::{Quiet, run_config, train};
 
 fn files(run: &std::path::Path) -> (Vec<u8>, Vec<u8>) {
@@ -109,7 +110,19 @@ fn the_sharded_optimizer_spreads_the_sums_and_updates_like_the_main_device() {
     };
     let executor = Executor::new(&[device.clone(), device.clone()], MultiDeviceOptim::Sharded);
     let tensors = burn::module::list_param_ids(&model).len();
-    match executor.run(&model, vec![micro(0), micro(1)], &mut |_| Ok(())).unwrap() {
+    let mut losses = Vec::new();
+    let grads = executor
+        .run(&model, vec![micro(0), micro(1)], &mut |o| {
+            losses.push(o.loss);
+            Ok(())
+        })
+        .unwrap();
+    // The same loss without gradients (burn-train's inference step of a replica).
+    let replica = Replica { model: model.clone() };
+    let eval = InferenceStep::step(&replica, micro(0)).0.unwrap();
+    assert!(losses.len() == 2 && losses[0] == losses[1] && losses[0] > 0.0, "{losses:?}");
+    assert_eq!(eval.loss, losses[0]);
+    match grads {
         StepGradients::Sharded { grads, .. } => {
             assert_eq!(grads.grads.len(), 2);
             for (g, _) in &grads.grads {
