@@ -13,6 +13,8 @@ fn help_on_every_subcommand() {
     assert!(e.contains("--version is required for nuScenes"), "{e}");
     let e = maxv1(&["synth", "--out", "x", "--image-size", "big"]).unwrap_err().to_string();
     assert!(e.contains("WxH"), "{e}");
+    // The binary prefixes "error: " itself: clap's own prefix is not repeated.
+    assert!(e.starts_with("invalid value 'big'"), "{e}");
     let e = maxv1(&["prepare", "--dataroot", "x", "--version", "v", "--out", "o", "--split", "validation"])
         .unwrap_err()
         .to_string();

@@ -80,7 +80,11 @@ where
             e.print().context("printing help")?;
             return Ok(());
         }
-        Err(e) => return Err(anyhow::anyhow!("{e}")),
+        // clap's message starts with its own "error: ", and `main` adds one.
+        Err(e) => {
+            let message = e.to_string();
+            return Err(anyhow::anyhow!("{}", message.trim_start_matches("error: ").trim_end()));
+        }
     };
     init_tracing(&cli.log);
     match cli.command {
