@@ -95,24 +95,28 @@ fn balanced_and_scheduled_sampling_are_applied() {
 fn divergence_stops_with_the_last_good_checkpoint() {
     let tmp = tempfile::tempdir().unwrap();
     let (root, index, _) = common::world(tmp.path(), 1, 12, 3);
-    let cfg = TrainConfig {
-        lr: 1e30,
-        grad_clip: None,
-        max_steps: Some(6),
-        epochs: 6,
-        checkpoint_every: 1,
-        ..common::tiny_run(&root, &index, &tmp.path().join("nan"))
-    };
-    match train(&cfg, false, &mut Quiet, &AtomicBool::new(false)) {
-        Err(TrainError::Diverged { step, loss, last_checkpoint }) => {
-            assert!(!loss.is_finite());
-            let ckpt = last_checkpoint.expect("step 1 was checkpointed");
-            assert!(ckpt.ends_with(format!("step-{:07}", step - 1)), "{} at step {step}", ckpt.display());
-            assert!(ckpt.join("model.safetensors").is_file());
-            let msg = TrainError::Diverged { step, loss, last_checkpoint: Some(ckpt) }.to_string();
-            assert!(msg.contains("last good checkpoint"), "{msg}");
+    // On one device, and on two replicas (the loss is checked as the workers report it).
+    for (name, devices) in [("nan", vec![]), ("nan-parallel", vec![0, 0])] {
+        let cfg = TrainConfig {
+            lr: 1e30,
+            grad_clip: None,
+            max_steps: Some(6),
+            epochs: 6,
+            checkpoint_every: 1,
+            devices,
+            ..common::tiny_run(&root, &index, &tmp.path().join(name))
+        };
+        match train(&cfg, false, &mut Quiet, &AtomicBool::new(false)) {
+            Err(TrainError::Diverged { step, loss, last_checkpoint }) => {
+                assert!(!loss.is_finite());
+                let ckpt = last_checkpoint.expect("step 1 was checkpointed");
+                assert!(ckpt.ends_with(format!("step-{:07}", step - 1)), "{} at step {step}", ckpt.display());
+                assert!(ckpt.join("model.safetensors").is_file());
+                let msg = TrainError::Diverged { step, loss, last_checkpoint: Some(ckpt) }.to_string();
+                assert!(msg.contains("last good checkpoint"), "{msg}");
+            }
+            other => panic!("{name}: expected divergence, got {other:?}"),
         }
-        other => panic!("expected divergence, got {other:?}"),
     }
 }
 
