@@ -122,6 +122,14 @@ fn the_sharded_optimizer_spreads_the_sums_and_updates_like_the_main_device() {
     let eval = InferenceStep::step(&replica, micro(0)).0.unwrap();
     assert!(losses.len() == 2 && losses[0] == losses[1] && losses[0] > 0.0, "{losses:?}");
     assert_eq!(eval.loss, losses[0]);
+    // A micro-batch a worker cannot run comes back as an error naming the cause (a sample
+    // without its waypoint placeholders), and the step stops.
+    let bad = MicroBatch {
+        examples: vec![Example { sample: processor.encode(&img, "Drive.", Answer::None).unwrap(), ..example.clone() }],
+        ..micro(1)
+    };
+    let e = executor.run(&model, vec![micro(0), bad], &mut |_| Ok(())).err().expect("a failed micro-batch").to_string();
+    assert!(e.starts_with("multi-device training:") && e.contains("waypoint placeholders"), "{e}");
     match grads {
         StepGradients::Sharded { grads, .. } => {
             assert_eq!(grads.grads.len(), 2);
