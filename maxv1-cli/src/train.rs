@@ -203,8 +203,10 @@ impl Observer for Progress {
             }
         ));
         self.say(format!(
-            "    {} steps ({} per epoch){}{}",
+            "    {} steps of {} samples{} ({} per epoch){}{}",
             i.total_steps,
+            i.samples_per_step,
+            if i.replicas > 1 { format!(" over {} replicas", i.replicas) } else { String::new() },
             i.steps_per_epoch,
             if i.start_step > 0 { format!(", resuming after step {}", i.start_step) } else { String::new() },
             if i.val_samples > 0 { format!(", validating on {} samples", i.val_samples) } else { String::new() }

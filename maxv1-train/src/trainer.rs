@@ -91,6 +91,10 @@ pub struct RunInfo {
     pub total_steps: usize,
     /// Optimizer steps per epoch.
     pub steps_per_epoch: usize,
+    /// Samples per optimizer step (batch size x gradient accumulation x replicas).
+    pub samples_per_step: usize,
+    /// Model replicas (devices) a step is spread over.
+    pub replicas: usize,
     /// Training samples.
     pub train_samples: usize,
     /// Text mode: samples left out for an incomplete ground truth.
@@ -397,6 +401,8 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
         start_step: state.step,
         total_steps,
         steps_per_epoch,
+        samples_per_step: per_step,
+        replicas: executor.replicas(),
         train_samples: n,
         dropped_incomplete,
         val_samples: val.as_ref().map_or(0, |v| v.1.len()),
