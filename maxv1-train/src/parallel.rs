@@ -60,11 +60,8 @@ pub struct MicroOutcome {
 
 /// The forward and backward pass of one micro-batch on `model`'s device.
 pub fn micro_step(model: &MaxV1, b: &MicroBatch) -> Result<(GradientsParams, MicroOutcome)> {
-    let (loss, fed, eligible) =
-        crate::trainer::batch_loss(model, &b.examples, b.mode, b.p_ss, b.seed, b.step, b.first)?;
-    let value = loss.clone().into_scalar::<f64>();
-    let outcome = MicroOutcome { index: b.index, loss: value, fed, eligible };
-    if !value.is_finite() {
+    let (loss, outcome) = crate::trainer::batch_loss(model, b)?;
+    if !outcome.loss.is_finite() {
         return Ok((GradientsParams::new(), outcome));
     }
     let grads = loss.div_scalar(b.divisor).backward();
@@ -108,15 +105,7 @@ impl InferenceStep for Replica {
 
     /// The micro-batch's loss without gradients.
     fn step(&self, item: MicroBatch) -> WorkerItem {
-        let model = self.model.valid();
-        let r =
-            crate::trainer::batch_loss(&model, &item.examples, item.mode, item.p_ss, item.seed, item.step, item.first)
-                .map(|(loss, fed, eligible)| MicroOutcome {
-                    index: item.index,
-                    loss: loss.into_scalar::<f64>(),
-                    fed,
-                    eligible,
-                });
+        let r = crate::trainer::batch_loss(&self.model.valid(), &item).map(|(_, outcome)| outcome);
         WorkerItem(r.map_err(|e| e.to_string()))
     }
 }

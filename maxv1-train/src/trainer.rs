@@ -28,8 +28,8 @@ use serde::{Deserialize, Serialize};
 use crate::checkpoint::{OPTIMIZER_FILE, TrainState, read_state, resolve, save_step, save_to};
 use crate::config::TrainConfig;
 use crate::error::{Result, TrainError};
-use crate::examples::{DepthSource, Example, ExampleSource, prefetch};
-use crate::parallel::{Executor, MicroBatch};
+use crate::examples::{DepthSource, ExampleSource, prefetch};
+use crate::parallel::{Executor, MicroBatch, MicroOutcome};
 use crate::predict::{predict, spread};
 use crate::scheduled_sampling::{mix, stream, teacher_forcing};
 
@@ -152,17 +152,10 @@ fn tensor2(rows: &[[f32; 2]; NUM_WAYPOINTS], device: &Device) -> Tensor<2> {
     Tensor::from_data(TensorData::new(rows.iter().flatten().copied().collect::<Vec<_>>(), [NUM_WAYPOINTS, 2]), device)
 }
 
-/// Loss of one micro-batch (mean over its samples), and the placeholders fed predictions /
-/// the placeholders that could have been.
-pub(crate) fn batch_loss(
-    model: &MaxV1,
-    batch: &[Example],
-    mode: Mode,
-    p_ss: f64,
-    seed: u64,
-    step: usize,
-    first: usize,
-) -> Result<(Tensor<1>, usize, usize)> {
+/// Loss of one micro-batch (mean over its samples), and its outcome: the loss's value and the
+/// placeholders fed predictions / the placeholders that could have been.
+pub(crate) fn batch_loss(model: &MaxV1, b: &MicroBatch) -> Result<(Tensor<1>, MicroOutcome)> {
+    let (batch, mode, p_ss, seed, step, first) = (&b.examples[..], b.mode, b.p_ss, b.seed, b.step, b.first);
     let device = model.device();
     // The first pass of scheduled sampling runs without autodiff: it only supplies inputs.
     let inference = (mode == Mode::Regression && p_ss > 0.0).then(|| model.valid());
@@ -205,7 +198,9 @@ pub(crate) fn batch_loss(
         losses.push(loss);
     }
     let n = losses.len();
-    Ok((Tensor::cat(losses, 0).sum().div_scalar(n as f32), fed, eligible))
+    let loss = Tensor::cat(losses, 0).sum().div_scalar(n as f32);
+    let value = loss.clone().into_scalar::<f64>();
+    Ok((loss, MicroOutcome { index: b.index, loss: value, fed, eligible }))
 }
 
 struct MetricsFile {
