@@ -206,3 +206,38 @@ fn zero_shot_vod_and_robotcar_through_the_cli() {
     assert!((recs[0].waypoints[1][0] - 10.0).abs() < 1e-6 && recs[0].waypoints[1][1].abs() < 1e-6);
     assert_eq!(recs[0].scene, "2014-12-10-18-10-50");
 }
+
+#[test]
+fn plot_l2_takes_a_report_with_an_empty_group() {
+    use maxv1_data::index::IndexRecord;
+    use maxv1_data::waypoints::{HeadingCategory, TrajectoryFrame};
+    use maxv1_eval::l2::Prediction;
+    use maxv1_eval::predictions::PredictionRecord;
+    use maxv1_eval::report::{ReportOptions, build_report};
+    let record = |i: usize, category, valid| IndexRecord {
+        dataset: "nuscenes".into(),
+        sample_token: format!("tok{i}"),
+        scene: "scene-0001".into(),
+        timestamp: i as i64,
+        image: String::new(),
+        lidar: String::new(),
+        waypoints: std::array::from_fn(|k| [(k + 1) as f64, 0.0]),
+        valid,
+        category,
+        description: String::new(),
+        instruction: String::new(),
+        frame: TrajectoryFrame::Ego,
+    };
+    // The wait sample has no valid step: its group's L2 is NaN, which the report writes as null.
+    let gt = vec![record(0, HeadingCategory::Straight, [true; 10]), record(1, HeadingCategory::Wait, [false; 10])];
+    let preds: Vec<PredictionRecord> =
+        (0..2).map(|i| PredictionRecord::new(format!("tok{i}"), &Prediction { points: [[1.0, 0.5]; 10] })).collect();
+    let report = build_report(&gt, &preds, None, &ReportOptions::default()).unwrap();
+    let d = tempfile::tempdir().unwrap();
+    let path = d.path().join("report.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&report).unwrap()).unwrap();
+    assert!(std::fs::read_to_string(&path).unwrap().contains("null"));
+    let plot = d.path().join("l2.png");
+    maxv1(&["plot-l2", "--report", path.to_str().unwrap(), "--out", plot.to_str().unwrap()]).unwrap();
+    assert!(image::open(&plot).unwrap().width() > 0);
+}

@@ -110,15 +110,16 @@ pub struct FutureAgents {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CollisionReport {
     /// Mean per-step rate over steps k < 2 (ST-P3 convention).
-    #[serde(rename = "1s")]
+    #[serde(rename = "1s", deserialize_with = "crate::l2::nan_if_null")]
     pub at_1s: f64,
     /// Over steps k < 4.
-    #[serde(rename = "2s")]
+    #[serde(rename = "2s", deserialize_with = "crate::l2::nan_if_null")]
     pub at_2s: f64,
     /// Over steps k < 6.
-    #[serde(rename = "3s")]
+    #[serde(rename = "3s", deserialize_with = "crate::l2::nan_if_null")]
     pub at_3s: f64,
     /// Mean of the three.
+    #[serde(deserialize_with = "crate::l2::nan_if_null")]
     pub avg: f64,
     /// Rate per step (`null` where nothing was counted).
     pub per_step: Vec<Option<f64>>,

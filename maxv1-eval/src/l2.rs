@@ -39,19 +39,26 @@ pub enum Protocol {
     Uniad,
 }
 
-/// The columns of a Table-1 style row.
+/// Reads a figure JSON wrote as `null`: serde_json writes a NaN (a group with no sample) as
+/// `null`, so a report must read it back as NaN.
+pub fn nan_if_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+}
+
+/// The columns of a Table-1 style row (NaN, written `null`, where no sample counts).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Horizons {
     /// At 1 s.
-    #[serde(rename = "1s")]
+    #[serde(rename = "1s", deserialize_with = "nan_if_null")]
     pub at_1s: f64,
     /// At 2 s.
-    #[serde(rename = "2s")]
+    #[serde(rename = "2s", deserialize_with = "nan_if_null")]
     pub at_2s: f64,
     /// At 3 s.
-    #[serde(rename = "3s")]
+    #[serde(rename = "3s", deserialize_with = "nan_if_null")]
     pub at_3s: f64,
     /// Mean of the 1, 2 and 3 s values.
+    #[serde(deserialize_with = "nan_if_null")]
     pub avg: f64,
     /// At 5 s (step 9); `null` where no sample has a valid step 9.
     #[serde(rename = "5s")]

@@ -73,6 +73,7 @@ pub struct Report {
     /// Failures by kind.
     pub failed_by_type: BTreeMap<String, usize>,
     /// `n_failed / (n_samples + n_failed)`.
+    #[serde(deserialize_with = "crate::l2::nan_if_null")]
     pub failure_rate: f64,
     /// ST-P3 convention.
     pub l2_avg: Horizons,

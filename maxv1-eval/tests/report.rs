@@ -102,3 +102,20 @@ fn lidar_frame_index_refuses_collision() {
     let e = build_report(&[r], &[offset(0, 0.0)], Some(&agents), &ReportOptions::default()).unwrap_err();
     assert!(e.to_string().contains("ego-frame"), "{e}");
 }
+
+#[test]
+fn a_report_with_an_empty_group_reads_back() {
+    // A sample with no valid step (a scene's last keyframe) makes its group's L2 NaN, written `null`.
+    let mut gt: Vec<IndexRecord> = (0..3).map(|i| record(i, HeadingCategory::Straight)).collect();
+    gt[2].category = HeadingCategory::Wait;
+    gt[2].valid = [false; 10];
+    let preds: Vec<PredictionRecord> = (0..3).map(|i| offset(i, 1.0)).collect();
+    let r = build_report(&gt, &preds, None, &ReportOptions::default()).unwrap();
+    assert!(r.by_category["wait"].l2_avg.avg.is_nan());
+    let text = serde_json::to_string_pretty(&r).unwrap();
+    assert!(text.contains("null"), "{text}");
+    let back: maxv1_eval::report::Report = serde_json::from_str(&text).unwrap();
+    assert!(back.by_category["wait"].l2_avg.avg.is_nan() && back.by_category["wait"].l2_max.at_1s.is_nan());
+    assert_eq!(back.l2_avg, r.l2_avg);
+    assert_eq!(back.per_step, r.per_step);
+}
