@@ -111,6 +111,17 @@ fn synth_then_prepare_writes_the_index_format() {
 }
 
 #[test]
+fn demo_refuses_a_folder_it_did_not_make() {
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("mine");
+    std::fs::create_dir_all(out.join("model")).unwrap();
+    std::fs::write(out.join("model/notes.txt"), "my own work").unwrap();
+    let e = maxv1(&["demo", "--quick", "--out", out.to_str().unwrap()]).unwrap_err().to_string();
+    assert!(e.contains("mine") && e.contains("not made by maxv1 demo") && e.contains(".maxv1-demo"), "{e}");
+    assert_eq!(std::fs::read_to_string(out.join("model/notes.txt")).unwrap(), "my own work");
+}
+
+#[test]
 fn demo_quick_trains_a_model_that_beats_the_mean_trajectory() {
     let d = tempfile::tempdir().unwrap();
     let out = d.path().join("demo");
@@ -140,4 +151,5 @@ fn demo_quick_trains_a_model_that_beats_the_mean_trajectory() {
     // The trained model is a checkpoint `maxv1 predict` takes.
     assert!(out.join("model/best/model.safetensors").is_file());
     assert!(out.join("model/latest").is_file());
+    assert!(out.join(".maxv1-demo").is_file(), "the folder is marked as the demo's own");
 }

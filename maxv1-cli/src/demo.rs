@@ -4,7 +4,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use clap::Args;
 use maxv1_data::index::IndexRecord;
 use maxv1_data::sampler::{BalancedSampler, SamplingMode};
@@ -79,6 +79,33 @@ fn demo_config(a: &DemoArgs, world: &Path, mode: Mode, name: &str) -> TrainConfi
     }
 }
 
+/// Marks a folder as the demo's own: only such a folder's contents are replaced by a rerun.
+pub const DEMO_MARKER: &str = ".maxv1-demo";
+
+/// Takes `out` for the demo: a new or empty folder (marked as the demo's), or one an earlier
+/// demo marked. Anything else is refused, since the demo replaces `model/`, `text-baseline/`
+/// and `world/` inside it.
+fn claim_folder(out: &Path) -> Result<()> {
+    let marker = out.join(DEMO_MARKER);
+    if marker.is_file() {
+        return Ok(());
+    }
+    let empty = match std::fs::read_dir(out) {
+        Ok(mut entries) => entries.next().is_none(),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => true,
+        Err(e) => return Err(e).with_context(|| format!("reading {}", out.display())),
+    };
+    if !empty {
+        bail!(
+            "{} is not empty and was not made by maxv1 demo (no {DEMO_MARKER} in it): the demo replaces its model/, text-baseline/ and world/ folders, so it runs only in a new folder or one it made; choose another --out",
+            out.display()
+        );
+    }
+    crate::create_dir(out)?;
+    std::fs::write(&marker, "made by maxv1 demo: a rerun replaces this folder's contents\n")
+        .with_context(|| format!("writing {}", marker.display()))
+}
+
 fn stage(n: usize, what: &str) {
     println!("\n[{n}] {what}");
 }
@@ -91,6 +118,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
     let scenes = if a.quick { 40 } else { 80 };
     println!("maxv1 demo: Max-V1 on the embedded synthetic world -> {}", a.out.display());
     // The demo owns its folder: a rerun starts its training from scratch.
+    claim_folder(&a.out)?;
     for d in ["model", "text-baseline"] {
         let p = a.out.join(d);
         if p.exists() {

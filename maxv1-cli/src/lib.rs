@@ -5,7 +5,6 @@
 //! there.
 
 use std::ffi::OsString;
-use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
@@ -117,6 +116,6 @@ fn parse_size(s: &str) -> Result<(u32, u32), String> {
 }
 
 /// Creates a folder and names it in the error.
-fn create_dir(p: &PathBuf) -> Result<()> {
+fn create_dir(p: &std::path::Path) -> Result<()> {
     std::fs::create_dir_all(p).with_context(|| format!("creating {}", p.display()))
 }

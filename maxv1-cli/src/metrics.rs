@@ -83,10 +83,8 @@ pub fn write_report(path: &Path, value: &impl serde::Serialize) -> Result<()> {
     if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
     }
-    let tmp = path.with_extension("json.tmp");
-    std::fs::write(&tmp, serde_json::to_string_pretty(value)? + "\n")
-        .with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
+    maxv1_data::durable::write(path, (serde_json::to_string_pretty(value)? + "\n").as_bytes())
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 /// Runs `maxv1 metrics`.

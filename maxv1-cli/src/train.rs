@@ -243,21 +243,28 @@ impl Drop for Progress {
     }
 }
 
-/// Sets the returned flag on Ctrl-C (once per process: later calls share the first flag).
+/// Exit status of a run stopped by a second signal (128 + SIGINT, as a shell reports Ctrl-C).
+pub const SECOND_SIGNAL_EXIT: i32 = 130;
+
+/// Sets the returned flag on Ctrl-C, SIGTERM or SIGHUP (once per process: later calls share the
+/// first flag); the run then checkpoints after the step in progress and exits. A second signal
+/// exits at once: the checkpoint being written is a temporary folder, so the one before it
+/// stays intact.
 fn interrupt_flag() -> Arc<AtomicBool> {
     static FLAG: std::sync::OnceLock<Arc<AtomicBool>> = std::sync::OnceLock::new();
     FLAG.get_or_init(|| {
         let flag = Arc::new(AtomicBool::new(false));
         let f = flag.clone();
-        // A second Ctrl-C while the checkpoint is written is ignored: the write must finish.
         if ctrlc::set_handler(move || {
-            if !f.swap(true, Ordering::SeqCst) {
-                eprintln!("\ninterrupted: writing a checkpoint after this step ...");
+            if f.swap(true, Ordering::SeqCst) {
+                eprintln!("\nsecond signal: exiting now; the last complete checkpoint is kept");
+                std::process::exit(SECOND_SIGNAL_EXIT);
             }
+            eprintln!("\ninterrupted: writing a checkpoint after this step (signal again to exit at once) ...");
         })
         .is_err()
         {
-            tracing::warn!("Ctrl-C handler unavailable: an interrupted run keeps its last periodic checkpoint");
+            tracing::warn!("signal handler unavailable: an interrupted run keeps its last periodic checkpoint");
         }
         flag
     })

@@ -1,7 +1,8 @@
 //! JSON Lines files: the index, prediction files. Written atomically (a temporary file, synced,
-//! then renamed) so an interrupted run never leaves half a file where a good one was.
+//! then renamed: [`crate::durable`]) so an interrupted run never leaves half a file where a good
+//! one was.
 
-use std::io::{BufRead, BufWriter, Write};
+use std::io::BufRead;
 use std::path::Path;
 
 use serde::Serialize;
@@ -9,17 +10,16 @@ use serde::de::DeserializeOwned;
 
 use crate::error::{DataError, Result};
 
-/// Writes one JSON object per line, atomically.
+/// Writes one JSON object per line, atomically and durably ([`crate::durable`]).
 pub fn write_atomic<T: Serialize>(path: &Path, records: &[T]) -> Result<()> {
-    let tmp = path.with_extension("jsonl.tmp");
-    let f = std::fs::File::create(&tmp).map_err(|e| DataError::io(&tmp, e))?;
-    let mut w = BufWriter::new(f);
-    for r in records {
-        serde_json::to_writer(&mut w, r).map_err(|e| DataError::io(&tmp, e.into()))?;
-        w.write_all(b"\n").map_err(|e| DataError::io(&tmp, e))?;
-    }
-    w.into_inner().map_err(|e| DataError::io(&tmp, e.into_error()))?.sync_all().map_err(|e| DataError::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| DataError::io(path, e))
+    crate::durable::write_with(path, |w| {
+        for r in records {
+            serde_json::to_writer(&mut *w, r)?;
+            w.write_all(b"\n")?;
+        }
+        Ok(())
+    })
+    .map_err(|e| DataError::io(path, e))
 }
 
 /// Reads every non-blank line as a `T`; a line that does not parse is a

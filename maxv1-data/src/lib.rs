@@ -26,6 +26,7 @@
 //! ```
 #![deny(missing_docs)]
 
+pub mod durable;
 pub mod error;
 pub mod geometry;
 pub mod index;

@@ -1,7 +1,6 @@
 //! Writing depth maps: `.npy` (float32 metres, `H x W`), 16-bit PNG in the KITTI convention
 //! (metres x 256, 0 = no point), and an overlay of the projected points on the camera image.
 
-use std::io::Write;
 use std::path::Path;
 
 use image::{ImageBuffer, Luma, RgbImage};
@@ -38,21 +37,21 @@ pub fn kitti_png(map: &DepthMap) -> ImageBuffer<Luma<u16>, Vec<u16>> {
     })
 }
 
-/// Writes `.npy` or `.png` by the file's extension, atomically.
+/// Writes `.npy` or `.png` by the file's extension, atomically and durably.
 pub fn write_depth(path: &Path, map: &DepthMap) -> Result<()> {
     let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
-    let tmp = path.with_extension(format!("{ext}.tmp"));
-    match ext.as_str() {
-        "npy" => {
-            let mut f = std::fs::File::create(&tmp).map_err(|e| io_err(&tmp, e))?;
-            f.write_all(&npy_bytes(map)).map_err(|e| io_err(&tmp, e))?;
+    let bytes = match ext.as_str() {
+        "npy" => npy_bytes(map),
+        "png" => {
+            let mut png = std::io::Cursor::new(Vec::new());
+            kitti_png(map).write_to(&mut png, image::ImageFormat::Png).map_err(|e| io_err(path, e))?;
+            png.into_inner()
         }
-        "png" => kitti_png(map).save_with_format(&tmp, image::ImageFormat::Png).map_err(|e| io_err(&tmp, e))?,
         _ => {
             return Err(io_err(path, "unknown depth format: use .npy (float32 metres) or .png (16-bit, metres x 256)"));
         }
-    }
-    std::fs::rename(&tmp, path).map_err(|e| io_err(path, e))
+    };
+    maxv1_data::durable::write(path, &bytes).map_err(|e| io_err(path, e))
 }
 
 /// A colour for a depth: red near, through yellow and green, to blue at `d_max`.

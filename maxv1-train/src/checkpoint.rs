@@ -5,13 +5,17 @@
 //! scheduled-sampling draws are pure functions of the seed and the step, so nothing else is
 //! needed to continue exactly.
 //!
-//! Every write goes to a temporary folder that is renamed into place, and `latest` (a one-line
-//! file naming the newest checkpoint) is replaced atomically after it: an interrupted write
-//! never damages the previous checkpoint.
+//! Every write goes to a temporary folder that is flushed to the disk (every file and folder
+//! `fsync`ed), then renamed into place; `latest` (a one-line file naming the newest checkpoint)
+//! is replaced durably after it, and only then are older checkpoints pruned. A crash or a power
+//! loss at any point leaves `latest` naming a complete checkpoint.
 
 use std::path::{Path, PathBuf};
 
+use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::ModuleOptimizer;
+use burn::tensor::Tensor;
+use maxv1_data::durable;
 use maxv1_model::export::{SaveDtype, save_safetensors};
 use maxv1_model::planner::{MaxV1, Processor};
 use serde::{Deserialize, Serialize};
@@ -68,6 +72,9 @@ pub fn save_to(
     }
     let st = tmp.join(STATE_FILE);
     std::fs::write(&st, serde_json::to_string_pretty(state).expect("json")).map_err(|e| TrainError::io(&st, e))?;
+    // On the disk before it takes the checkpoint's name: a rename can reach the disk before the
+    // data it names.
+    durable::sync_tree(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
     // Replace: move the old folder aside first, so a crash leaves one complete copy.
     let old = parent.join(format!(".{name}.old"));
     if dir.exists() {
@@ -77,10 +84,41 @@ pub fn save_to(
         std::fs::rename(dir, &old).map_err(|e| TrainError::io(dir, e))?;
     }
     std::fs::rename(&tmp, dir).map_err(|e| TrainError::io(dir, e))?;
+    durable::sync_dir(parent).map_err(|e| TrainError::io(parent, e))?;
     if old.exists() {
         std::fs::remove_dir_all(&old).map_err(|e| TrainError::io(&old, e))?;
     }
     Ok(())
+}
+
+/// Rewrites `state.json` of the checkpoint `dir` (after the validation of its step).
+pub fn update_state(dir: &Path, state: &TrainState) -> Result<()> {
+    let p = dir.join(STATE_FILE);
+    durable::write(&p, serde_json::to_string_pretty(state).expect("json").as_bytes()).map_err(|e| TrainError::io(&p, e))
+}
+
+/// The module path of the first parameter of `model` holding a NaN or an infinity.
+pub fn first_non_finite(model: &MaxV1) -> Option<String> {
+    struct Finite {
+        path: Vec<String>,
+        found: Option<String>,
+    }
+    impl ModuleVisitor for Finite {
+        fn enter_module(&mut self, name: &str, _: &str) {
+            self.path.push(name.to_string());
+        }
+        fn exit_module(&mut self, _: &str, _: &str) {
+            self.path.pop();
+        }
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if self.found.is_none() && !param.val().is_finite().all().into_scalar::<bool>() {
+                self.found = Some(self.path.join("."));
+            }
+        }
+    }
+    let mut v = Finite { path: Vec::new(), found: None };
+    model.visit(&mut v);
+    v.found
 }
 
 /// Writes the checkpoint of step `state.step` under `run/checkpoints/` and points `latest` at
@@ -97,9 +135,8 @@ pub fn save_step(
     let dir = run.join(&rel);
     save_to(&dir, model, processor, Some(optim), state)?;
     let latest = run.join(LATEST);
-    let tmp = run.join(".latest.tmp");
-    std::fs::write(&tmp, format!("{rel}\n")).map_err(|e| TrainError::io(&tmp, e))?;
-    std::fs::rename(&tmp, &latest).map_err(|e| TrainError::io(&latest, e))?;
+    durable::write(&latest, format!("{rel}\n").as_bytes()).map_err(|e| TrainError::io(&latest, e))?;
+    // Only now that `latest` names the new checkpoint on the disk may older ones go.
     prune(&run.join("checkpoints"), keep.max(1))?;
     Ok(dir)
 }
@@ -123,6 +160,9 @@ pub fn resolve(path: &Path) -> Result<PathBuf> {
     let latest = path.join(LATEST);
     if latest.is_file() {
         let rel = std::fs::read_to_string(&latest).map_err(|e| TrainError::io(&latest, e))?;
+        if !durable::stays_inside(Path::new(rel.trim())) {
+            return Err(ckpt_err(&latest, format!("names '{}', which is not a folder inside the run", rel.trim())));
+        }
         let dir = path.join(rel.trim());
         if !dir.join("model.safetensors").is_file() && !dir.join("model.safetensors.index.json").is_file() {
             return Err(ckpt_err(&dir, format!("named by {} but holds no model", latest.display())));

@@ -12,6 +12,31 @@ use crate::error::{Result, TrainError};
 use crate::gradients::MultiDeviceOptim;
 use crate::lora::LoraConfig;
 
+/// The most samples one optimizer step may take (`batch_size x grad_accum x replicas`): far above
+/// any real run (the paper's is 8), low enough that the step's bookkeeping cannot overflow.
+pub const MAX_SAMPLES_PER_STEP: usize = 1 << 20;
+
+/// Keys that `--resume` may change: they steer how long the run goes, what it writes and how it
+/// validates, not the numbers of a step. Any other key differing from the run's
+/// `train_config.json` would make the resumed run differ from an uninterrupted one.
+pub const RESUMABLE_KEYS: &[&str] = &[
+    "epochs",
+    "max_steps",
+    "log_every",
+    "checkpoint_every",
+    "checkpoint_minutes",
+    "keep_checkpoints",
+    "prefetch",
+    "val_index",
+    "val_limit",
+    "val_every",
+    "device",
+    "skip_bad_samples",
+    // The same run and data moved to another place.
+    "out",
+    "dataroot",
+];
+
 /// Learning-rate shape after warmup.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -133,12 +158,19 @@ pub struct TrainConfig {
     pub log_every: usize,
     /// Write a checkpoint every N steps (0: at the end of each epoch and of the run only).
     pub checkpoint_every: usize,
+    /// Also write one when this many minutes have passed since the last (0: off). Bounds the
+    /// work lost when a machine dies without a signal; SIGTERM and Ctrl-C checkpoint anyway.
+    pub checkpoint_minutes: f64,
     /// Validate every N steps (0: at the end of each epoch).
     pub val_every: usize,
     /// Keep this many step checkpoints (the best one is kept apart).
     pub keep_checkpoints: usize,
     /// Images decoded and tokenised ahead of the training thread (batches).
     pub prefetch: usize,
+    /// A training sample whose image or LiDAR sweep cannot be read is left out of its
+    /// micro-batch, logged and counted (`skipped` in metrics.jsonl), instead of stopping the
+    /// run. Off: the run stops, naming the sample, after checkpointing the steps done.
+    pub skip_bad_samples: bool,
 }
 
 impl Default for TrainConfig {
@@ -178,9 +210,11 @@ impl Default for TrainConfig {
             out: PathBuf::from("maxv1-run"),
             log_every: 1,
             checkpoint_every: 0,
+            checkpoint_minutes: 30.0,
             val_every: 0,
             keep_checkpoints: 2,
             prefetch: 2,
+            skip_bad_samples: false,
         }
     }
 }
@@ -202,6 +236,24 @@ impl TrainConfig {
         let bad = |reason: &str| Err(TrainError::Config { path: None, reason: reason.into() });
         if self.batch_size == 0 || self.grad_accum == 0 {
             return bad("batch_size and grad_accum must be at least 1");
+        }
+        let replicas = self.device_indices().len();
+        if self
+            .batch_size
+            .checked_mul(self.grad_accum)
+            .and_then(|n| n.checked_mul(replicas))
+            .is_none_or(|n| n > MAX_SAMPLES_PER_STEP)
+        {
+            return Err(TrainError::Config {
+                path: None,
+                reason: format!(
+                    "batch_size x grad_accum x replicas = {} x {} x {replicas} is over {MAX_SAMPLES_PER_STEP} samples per step",
+                    self.batch_size, self.grad_accum
+                ),
+            });
+        }
+        if !(self.checkpoint_minutes.is_finite() && self.checkpoint_minutes >= 0.0) {
+            return bad("checkpoint_minutes must be a number of minutes >= 0 (0: off)");
         }
         if !(self.lr.is_finite() && self.lr > 0.0) {
             return bad("lr must be a positive number");
@@ -234,6 +286,17 @@ impl TrainConfig {
             return bad("bf16 needs a backend with bf16 (flex, wgpu, cuda), not ndarray");
         }
         Ok(())
+    }
+
+    /// The keys, other than [`RESUMABLE_KEYS`], whose values differ from `saved`, each as
+    /// `key: saved -> now`.
+    pub fn changes_breaking_resume(&self, saved: &TrainConfig) -> Vec<String> {
+        let (now, was) = (serde_json::to_value(self).expect("json"), serde_json::to_value(saved).expect("json"));
+        let (Some(now), Some(was)) = (now.as_object(), was.as_object()) else { return Vec::new() };
+        now.iter()
+            .filter(|(k, v)| !RESUMABLE_KEYS.contains(&k.as_str()) && was.get(*k) != Some(*v))
+            .map(|(k, v)| format!("{k}: {} -> {v}", was.get(k).unwrap_or(&serde_json::Value::Null)))
+            .collect()
     }
 
     /// The device index of each replica (one entry without data parallelism).

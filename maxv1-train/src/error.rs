@@ -52,6 +52,67 @@ pub enum TrainError {
         /// What to resume from.
         last_checkpoint: Option<PathBuf>,
     },
+    /// The gradient norm became NaN or infinite while the loss was finite: the step is not
+    /// applied.
+    #[error(
+        "the gradient norm is {norm} at step {step} (the loss was finite): training stopped before applying it; the last good checkpoint is {}",
+        last_checkpoint.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| "none (no checkpoint was written yet)".into())
+    )]
+    NonFiniteGradient {
+        /// Optimizer step.
+        step: usize,
+        /// The global L2 norm of the step's gradients.
+        norm: f64,
+        /// What to resume from.
+        last_checkpoint: Option<PathBuf>,
+    },
+    /// The weights hold NaN or infinite values: they are not written as a checkpoint.
+    #[error(
+        "tensor '{key}' holds non-finite values after step {step}: not checkpointed; the last good checkpoint is {}",
+        last_checkpoint.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| "none (no checkpoint was written yet)".into())
+    )]
+    NonFiniteWeights {
+        /// The first parameter found with a NaN or infinity.
+        key: String,
+        /// Optimizer step.
+        step: usize,
+        /// What to resume from.
+        last_checkpoint: Option<PathBuf>,
+    },
+    /// Another trainer holds the run folder's lock.
+    #[error(
+        "{} is in use by another trainer{}: two runs in one folder would overwrite each other's checkpoints; wait for it, or choose another output folder",
+        dir.display(),
+        holder.map(|p| format!(" (pid {p})")).unwrap_or_default()
+    )]
+    Busy {
+        /// The run folder.
+        dir: PathBuf,
+        /// The holder's process id, as it wrote it into the lock file.
+        holder: Option<u32>,
+    },
+    /// A resumed run asks for settings that would make it differ from the uninterrupted run.
+    #[error(
+        "resuming {}: these settings differ from the run's train_config.json and would break an exact resume: {}; start a new run to change them",
+        dir.display(),
+        changes.join(", ")
+    )]
+    ResumeChanges {
+        /// The run folder.
+        dir: PathBuf,
+        /// `key: saved -> asked`.
+        changes: Vec<String>,
+    },
+    /// The run stopped on an error after writing a checkpoint of the steps done.
+    #[error("{source}; the {step} steps done are saved in {} (resume from it once the cause is fixed)", checkpoint.display())]
+    Stopped {
+        /// Optimizer steps done and saved.
+        step: usize,
+        /// The checkpoint written.
+        checkpoint: PathBuf,
+        /// What stopped the run.
+        source: Box<TrainError>,
+    },
     /// A step on one of several devices failed.
     #[error("multi-device training: {reason}")]
     Parallel {

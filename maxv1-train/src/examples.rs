@@ -133,32 +133,70 @@ impl ExampleSource {
     }
 }
 
+/// One batch as loaded: its examples, in order, and how many of its records could not be
+/// loaded and were left out (only when skipping bad samples).
+#[derive(Debug)]
+pub struct Loaded {
+    /// The examples.
+    pub examples: Vec<Example>,
+    /// Records left out.
+    pub skipped: usize,
+}
+
 /// Batches loaded ahead of the consumer, in order.
 pub struct Prefetch {
-    rx: Receiver<Result<Vec<Example>>>,
+    rx: Receiver<Result<Loaded>>,
 }
 
 impl Iterator for Prefetch {
-    type Item = Result<Vec<Example>>;
+    type Item = Result<Loaded>;
     fn next(&mut self) -> Option<Self::Item> {
         self.rx.recv().ok()
     }
 }
 
+/// Loads the records `batch`. With `skip`, a record that fails is logged and left out (the batch
+/// may end up empty).
+fn load_batch(
+    source: &ExampleSource,
+    processor: &Processor,
+    batch: &[usize],
+    answer: bool,
+    skip: bool,
+) -> Result<Loaded> {
+    let loaded: Vec<Result<Example>> = batch.par_iter().map(|&i| source.load(processor, i, answer)).collect();
+    if !skip {
+        return Ok(Loaded { examples: loaded.into_iter().collect::<Result<_>>()?, skipped: 0 });
+    }
+    let (mut examples, mut skipped) = (Vec::with_capacity(batch.len()), 0);
+    for r in loaded {
+        match r {
+            Ok(ex) => examples.push(ex),
+            Err(e) => {
+                tracing::warn!("skipping a training sample: {e}");
+                skipped += 1;
+            }
+        }
+    }
+    Ok(Loaded { examples, skipped })
+}
+
 /// Starts a thread that loads `batches` (record indices) with up to `ahead` batches waiting.
 /// Each batch's samples are loaded in parallel; the order of batches and samples is kept, so
-/// the stream is the same whatever the thread timing. Dropping the iterator stops the thread.
+/// the stream is the same whatever the thread timing. With `skip`, records that cannot be
+/// loaded are left out of their batch (see [`Loaded`]). Dropping the iterator stops the thread.
 pub fn prefetch(
     source: Arc<ExampleSource>,
     processor: Arc<Processor>,
     batches: Vec<Vec<usize>>,
     answer: bool,
     ahead: usize,
+    skip: bool,
 ) -> Prefetch {
     let (tx, rx) = sync_channel(ahead.max(1));
     std::thread::spawn(move || {
         for b in batches {
-            let loaded: Result<Vec<Example>> = b.par_iter().map(|&i| source.load(&processor, i, answer)).collect();
+            let loaded = load_batch(&source, &processor, &b, answer, skip);
             let failed = loaded.is_err();
             if tx.send(loaded).is_err() || failed {
                 return;

@@ -3,11 +3,15 @@
 //! `MultiGradientsParams` picks for it, so its AdamW moments live there); global-norm clipping
 //! over either (PyTorch's `clip_grad_norm_`: Burn's own clipping is per parameter tensor).
 
+use std::path::PathBuf;
+
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::{GradientsParams, ModuleOptimizer, MultiGradientsParams};
 use burn::tensor::{Device, Tensor};
 use maxv1_model::planner::MaxV1;
 use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, TrainError};
 
 /// Where several devices' gradients are summed and the optimizer runs (Burn's
 /// `MultiDeviceOptim`).
@@ -105,6 +109,40 @@ impl StepGradients {
             model.visit(&mut v);
         }
         norm
+    }
+
+    /// The step's gradient norm where it decides nothing but divergence (no clipping): on one
+    /// device the global L2 norm; sharded, the norm over the devices' partial sums, which is
+    /// finite exactly when every partial sum is (and leaves them as the optimizer expects).
+    pub fn norm_for_divergence(&mut self, model: &MaxV1) -> f64 {
+        let grads: Vec<&mut GradientsParams> = match self {
+            StepGradients::Main(g) => vec![g],
+            StepGradients::Sharded { grads, .. } => grads.grads.iter_mut().map(|(g, _)| g).collect(),
+        };
+        let mut v = GradNorm { grads, sum_sq: 0.0, scale: None };
+        model.visit(&mut v);
+        v.sum_sq.sqrt()
+    }
+
+    /// Clips the gradients to a global norm of `clip` (when given) and stops the run if their
+    /// norm is not finite, before the step is applied: a NaN gradient with a finite loss would
+    /// otherwise poison the weights. Returns the norm.
+    pub fn check(
+        &mut self,
+        model: &MaxV1,
+        clip: Option<f32>,
+        step: usize,
+        last_checkpoint: &Option<PathBuf>,
+    ) -> Result<f64> {
+        let norm = match clip {
+            Some(max) => self.clip(model, max),
+            None => self.norm_for_divergence(model),
+        };
+        if norm.is_finite() {
+            Ok(norm)
+        } else {
+            Err(TrainError::NonFiniteGradient { step, norm, last_checkpoint: last_checkpoint.clone() })
+        }
     }
 
     /// The optimizer step.

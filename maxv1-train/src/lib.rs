@@ -12,7 +12,8 @@
 //! - [`gradients`]: a step's gradients (on one device or sharded), global-norm clipping;
 //! - [`parallel`]: data parallelism over several devices (Burn's multi-device train step);
 //! - [`lora`]: LoRA adapters (Burn's own) with ids and initialisation that resume exactly;
-//! - [`checkpoint`]: atomic checkpoints that resume exactly;
+//! - [`checkpoint`]: durable checkpoints that resume exactly;
+//! - [`run_lock`]: one trainer per run folder;
 //! - [`predict`]: batched inference into maxv1-eval's prediction records.
 #![deny(missing_docs)]
 
@@ -24,6 +25,7 @@ pub mod gradients;
 pub mod lora;
 pub mod parallel;
 pub mod predict;
+pub mod run_lock;
 pub mod scheduled_sampling;
 pub mod trainer;
 

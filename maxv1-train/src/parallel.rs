@@ -60,6 +60,10 @@ pub struct MicroOutcome {
 
 /// The forward and backward pass of one micro-batch on `model`'s device.
 pub fn micro_step(model: &MaxV1, b: &MicroBatch) -> Result<(GradientsParams, MicroOutcome)> {
+    // Every sample of it was skipped as unreadable (`skip_bad_samples`): it adds nothing.
+    if b.examples.is_empty() {
+        return Ok((GradientsParams::new(), MicroOutcome { index: b.index, loss: 0.0, fed: 0, eligible: 0 }));
+    }
     let (loss, outcome) = crate::trainer::batch_loss(model, b)?;
     if !outcome.loss.is_finite() {
         return Ok((GradientsParams::new(), outcome));

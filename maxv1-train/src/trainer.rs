@@ -25,12 +25,15 @@ use maxv1_model::device::Placement;
 use maxv1_model::planner::{HEAD_FILE, MaxV1, Mode, NUM_WAYPOINTS, Processor, WaypointHead};
 use serde::{Deserialize, Serialize};
 
-use crate::checkpoint::{OPTIMIZER_FILE, TrainState, read_state, resolve, save_step, save_to};
+use crate::checkpoint::{
+    OPTIMIZER_FILE, TrainState, first_non_finite, read_state, resolve, save_step, save_to, update_state,
+};
 use crate::config::TrainConfig;
 use crate::error::{Result, TrainError};
 use crate::examples::{DepthSource, ExampleSource, prefetch};
 use crate::parallel::{Executor, MicroBatch, MicroOutcome};
 use crate::predict::{predict, spread};
+use crate::run_lock::RunLock;
 use crate::scheduled_sampling::{mix, stream, teacher_forcing};
 
 /// One line of `metrics.jsonl` per logged step.
@@ -52,6 +55,13 @@ pub struct StepLog {
     pub ss_fraction: f64,
     /// Heading categories of the step's samples.
     pub categories: BTreeMap<String, usize>,
+    /// Samples left out of the step because they could not be loaded (`skip_bad_samples`).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub skipped: usize,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 /// One validation, logged as `{"step", "epoch", "val": {...}}`.
@@ -139,8 +149,10 @@ pub struct Summary {
     pub best: Option<(f64, usize)>,
     /// The newest checkpoint.
     pub last_checkpoint: Option<PathBuf>,
-    /// Stopped by the stop flag (Ctrl-C).
+    /// Stopped by the stop flag (Ctrl-C, SIGTERM).
     pub interrupted: bool,
+    /// Training samples left out because they could not be loaded (`skip_bad_samples`).
+    pub skipped: usize,
 }
 
 /// Reads the configuration of an existing run folder (to resume it).
@@ -230,7 +242,7 @@ impl MetricsFile {
                 }
             }
         }
-        std::fs::write(path, kept).map_err(|e| TrainError::io(path, e))?;
+        maxv1_data::durable::write(path, kept.as_bytes()).map_err(|e| TrainError::io(path, e))?;
         let file = std::fs::OpenOptions::new().append(true).open(path).map_err(|e| TrainError::io(path, e))?;
         Ok((MetricsFile { path: path.to_path_buf(), file }, steps, vals))
     }
@@ -268,7 +280,7 @@ fn base_model_dir(cfg: &TrainConfig) -> PathBuf {
 pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &AtomicBool) -> Result<Summary> {
     cfg.validate()?;
     let out = &cfg.out;
-    std::fs::create_dir_all(out).map_err(|e| TrainError::io(out, e))?;
+    let _lock = RunLock::acquire(out)?;
     // The first device holds the model, the optimizer and validation; with several, each
     // runs a replica (see `parallel`).
     let devices = cfg
@@ -284,19 +296,15 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
 
     // Where the weights come from, and the loop state.
     let (model_dir, state) = if resume {
+        let changes = cfg.changes_breaking_resume(&run_config(out)?);
+        if !changes.is_empty() {
+            return Err(TrainError::ResumeChanges { dir: out.clone(), changes });
+        }
         let dir = resolve(out)?;
         let state = read_state(&dir)?;
         (dir, state)
     } else {
-        if out.join(crate::checkpoint::LATEST).exists() {
-            return Err(TrainError::Config {
-                path: None,
-                reason: format!(
-                    "{} already holds a training run: resume it with --resume {0}, or choose another --out",
-                    out.display()
-                ),
-            });
-        }
+        check_fresh(out)?;
         let dir = base_model_dir(cfg);
         if cfg.model == "tiny" {
             maxv1_model::presets::write_tiny(&dir, cfg.seed)?;
@@ -304,7 +312,7 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
         (dir, TrainState::default())
     };
     let cfg_path = out.join("train_config.json");
-    std::fs::write(&cfg_path, serde_json::to_string_pretty(cfg).expect("json"))
+    maxv1_data::durable::write(&cfg_path, serde_json::to_string_pretty(cfg).expect("json").as_bytes())
         .map_err(|e| TrainError::io(&cfg_path, e))?;
 
     let mut processor = Processor::from_dir(&model_dir, cfg.mode, cfg.fusion)?;
@@ -373,15 +381,27 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
     let sampler = BalancedSampler::new(&categories, mode, cfg.seed);
     let source =
         Arc::new(ExampleSource { records, dataroot: cfg.dataroot.clone(), prompts, depth: depth(&cfg.dataroot)? });
+    if !cfg.skip_bad_samples {
+        check_files(&source, &cfg.index)?;
+    }
     let val: Option<(ExampleSource, Vec<usize>)> = match &cfg.val_index {
         None => None,
         Some(p) => {
             let records: Vec<IndexRecord> = read_index(p)?;
             let idx = spread(records.len(), cfg.val_limit);
-            Some((
-                ExampleSource { records, dataroot: cfg.dataroot.clone(), prompts, depth: depth(&cfg.dataroot)? },
-                idx,
-            ))
+            if idx.is_empty() {
+                return Err(TrainError::Config {
+                    path: Some(p.clone()),
+                    reason: format!(
+                        "no validation samples ({} records, val_limit {:?}): leave val_index out to train without validation",
+                        records.len(),
+                        cfg.val_limit
+                    ),
+                });
+            }
+            let src = ExampleSource { records, dataroot: cfg.dataroot.clone(), prompts, depth: depth(&cfg.dataroot)? };
+            check_files(&src, p)?;
+            Some((src, idx))
         }
     };
 
@@ -408,7 +428,6 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
 
     let (mut metrics, mut step_logs, mut val_logs) = MetricsFile::open(&out.join("metrics.jsonl"), state.step)?;
     let mut state = state;
-    let mut last_checkpoint = if resume { Some(model_dir.clone()) } else { None };
     let mut last_loss = None;
     let mut last_val = val_logs.last().map(|v| v.val.clone());
     let mut interrupted = false;
@@ -434,6 +453,21 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
     };
 
     let mut epoch = state.step / steps_per_epoch;
+    let mut last_checkpoint = if resume { Some(model_dir.clone()) } else { None };
+    let mut saved_step = state.step;
+    let mut last_save = Instant::now();
+    let mut skipped_total = 0;
+    // Any error after a step was applied first saves the steps done (see `stopped`).
+    macro_rules! or_save {
+        ($e:expr) => {
+            match $e {
+                Ok(v) => v,
+                Err(e) => {
+                    return Err(stopped(e, out, &model, &processor, &optim, &state, cfg.keep_checkpoints, saved_step))
+                }
+            }
+        };
+    }
     while state.step < total_steps && !interrupted {
         let order = sampler.epoch(epoch as u64);
         let first_step = state.step % steps_per_epoch;
@@ -442,19 +476,28 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
         let batches: Vec<Vec<usize>> = (first_step * micro_per_step..last_step * micro_per_step)
             .map(|m| (0..cfg.batch_size).map(|j| order[(m * cfg.batch_size + j) % order.len()]).collect())
             .collect();
-        let mut stream_of_batches =
-            prefetch(source.clone(), processor.clone(), batches, true, cfg.prefetch * micro_per_step);
+        let mut stream_of_batches = prefetch(
+            source.clone(),
+            processor.clone(),
+            batches,
+            true,
+            cfg.prefetch * micro_per_step,
+            cfg.skip_bad_samples,
+        );
         let p_ss = if cfg.mode == Mode::Regression { cfg.scheduled_sampling.p(epoch) } else { 0.0 };
         for _ in first_step..last_step {
             let t0 = Instant::now();
             let lr = cfg.lr_at(state.step, total_steps);
             let mut cats: BTreeMap<String, usize> = BTreeMap::new();
             let mut batches = Vec::with_capacity(micro_per_step);
+            let mut skipped = 0;
             for index in 0..micro_per_step {
-                let examples = stream_of_batches.next().ok_or_else(|| TrainError::Config {
+                let loaded = or_save!(stream_of_batches.next().unwrap_or_else(|| Err(TrainError::Config {
                     path: None,
                     reason: "the data loader stopped early".into(),
-                })??;
+                })));
+                skipped += loaded.skipped;
+                let examples = loaded.examples;
                 for ex in &examples {
                     *cats.entry(ex.category.name().to_string()).or_default() += 1;
                 }
@@ -469,6 +512,10 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
                     divisor: micro_per_step as f32,
                 });
             }
+            skipped_total += skipped;
+            // The step's loss is the mean over the micro-batches that ran (all, unless every
+            // sample of one was skipped).
+            let ran = batches.iter().filter(|b| !b.examples.is_empty()).count().max(1);
             let (mut loss_sum, mut fed, mut eligible) = (0.0, 0, 0);
             let mut grads = executor.run(&model, batches, &mut |o| {
                 if !o.loss.is_finite() {
@@ -483,13 +530,11 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
                 eligible += o.eligible;
                 Ok(())
             })?;
-            if let Some(max) = cfg.grad_clip {
-                grads.clip(&model, max);
-            }
+            grads.check(&model, cfg.grad_clip, state.step + 1, &last_checkpoint)?;
             model = grads.apply(&mut optim, lr, model);
             state.step += 1;
             state.samples_seen += per_step;
-            let loss = loss_sum / micro_per_step as f64;
+            let loss = loss_sum / ran as f64;
             last_loss = Some(loss);
             let log = StepLog {
                 step: state.step,
@@ -500,10 +545,11 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
                 samples_per_s: per_step as f64 / t0.elapsed().as_secs_f64(),
                 ss_fraction: if eligible == 0 { 0.0 } else { fed as f64 / eligible as f64 },
                 categories: cats,
+                skipped,
             };
             obs.step(&log);
             if state.step % cfg.log_every == 0 || state.step == total_steps {
-                metrics.write(&log)?;
+                or_save!(metrics.write(&log));
                 step_logs.push(log);
             }
             let epoch_end = state.step % steps_per_epoch == 0 || state.step == total_steps;
@@ -514,23 +560,38 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
             } else {
                 epoch_end
             };
-            if val_now && let Some(v) = validate(&model, state.step, epoch)? {
-                metrics.write(&v)?;
+            let minutes =
+                cfg.checkpoint_minutes > 0.0 && last_save.elapsed().as_secs_f64() >= 60.0 * cfg.checkpoint_minutes;
+            let ckpt_now = (cfg.checkpoint_every > 0 && state.step % cfg.checkpoint_every == 0)
+                || epoch_end
+                || stop_now
+                || minutes;
+            // The checkpoint comes before validation, so a failing validation loses no steps.
+            let mut step_dir = None;
+            if ckpt_now {
+                if let Some(key) = first_non_finite(&model) {
+                    return Err(TrainError::NonFiniteWeights { key, step: state.step, last_checkpoint });
+                }
+                let dir = save_step(out, &model, &processor, &optim, &state, cfg.keep_checkpoints)?;
+                obs.checkpoint(&dir);
+                saved_step = state.step;
+                last_save = Instant::now();
+                last_checkpoint = Some(dir.clone());
+                step_dir = Some(dir);
+            }
+            if val_now && let Some(v) = or_save!(validate(&model, state.step, epoch)) {
+                or_save!(metrics.write(&v));
                 obs.validation(&v);
-                if state.best_val.is_none_or(|b| v.val.l2_avg.avg < b) {
+                if improves(state.best_val, v.val.l2_avg.avg) {
                     state.best_val = Some(v.val.l2_avg.avg);
                     state.best_step = Some(state.step);
                     save_to(&out.join("best"), &model, &processor, None, &state)?;
+                    if let Some(dir) = &step_dir {
+                        update_state(dir, &state)?;
+                    }
                 }
                 last_val = Some(v.val.clone());
                 val_logs.push(v);
-            }
-            let ckpt_now =
-                (cfg.checkpoint_every > 0 && state.step % cfg.checkpoint_every == 0) || epoch_end || stop_now;
-            if ckpt_now {
-                let dir = save_step(out, &model, &processor, &optim, &state, cfg.keep_checkpoints)?;
-                obs.checkpoint(&dir);
-                last_checkpoint = Some(dir);
             }
             if epoch_end {
                 loss_curve(&out.join("loss_curve.png"), cfg.mode, &step_logs, &val_logs)?;
@@ -549,5 +610,74 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
         best: state.best_val.zip(state.best_step),
         last_checkpoint,
         interrupted,
+        skipped: skipped_total,
     })
+}
+
+/// A fresh run's folder must not hold another run's files: its `latest`, or the metrics and
+/// configuration of a run that stopped before its first checkpoint (a fresh start would
+/// overwrite them).
+fn check_fresh(out: &Path) -> Result<()> {
+    let refuse = |reason: String| Err(TrainError::Config { path: None, reason });
+    if out.join(crate::checkpoint::LATEST).exists() {
+        return refuse(format!(
+            "{} already holds a training run: resume it with --resume {0}, or choose another --out",
+            out.display()
+        ));
+    }
+    let earlier: Vec<&str> =
+        ["metrics.jsonl", "train_config.json", "checkpoints"].into_iter().filter(|f| out.join(f).exists()).collect();
+    if !earlier.is_empty() {
+        return refuse(format!(
+            "{} holds {} of an earlier run that wrote no checkpoint: choose another --out, or remove them",
+            out.display(),
+            earlier.join(", ")
+        ));
+    }
+    Ok(())
+}
+
+/// Every image (and, for RGB-D, LiDAR sweep) a record names exists: a missing file stops the
+/// run before its first step, not hours into it.
+fn check_files(src: &ExampleSource, index: &Path) -> Result<()> {
+    for r in &src.records {
+        let files = std::iter::once(&r.image).chain(src.depth.as_ref().map(|_| &r.lidar));
+        for f in files {
+            let path = src.dataroot.join(f);
+            if !path.is_file() {
+                return Err(TrainError::Sample {
+                    token: r.sample_token.clone(),
+                    path,
+                    reason: format!("named by {} but not a file", index.display()),
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Whether a validation L2 is a new best: a NaN or infinite one never is.
+pub fn improves(best: Option<f64>, l2: f64) -> bool {
+    l2.is_finite() && best.is_none_or(|b| l2 < b)
+}
+
+/// The error `e` that stops the run, after saving the steps done since the last checkpoint.
+#[allow(clippy::too_many_arguments)]
+fn stopped(
+    e: TrainError,
+    out: &Path,
+    model: &MaxV1,
+    processor: &Processor,
+    optim: &ModuleOptimizer,
+    state: &TrainState,
+    keep: usize,
+    saved_step: usize,
+) -> TrainError {
+    if state.step == saved_step || first_non_finite(model).is_some() {
+        return e;
+    }
+    match save_step(out, model, processor, optim, state, keep) {
+        Ok(checkpoint) => TrainError::Stopped { step: state.step, checkpoint, source: Box::new(e) },
+        Err(_) => e,
+    }
 }
