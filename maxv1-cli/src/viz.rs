@@ -81,7 +81,7 @@ pub fn draw(
             .filter(|p| !p.failed)
             .map(|p| Prediction { points: std::array::from_fn(|k| p.waypoints[k]) });
         let gt = r.trajectory();
-        let mut title = format!("{} {}", r.scene, &r.sample_token[..8.min(r.sample_token.len())]);
+        let mut title = format!("{} {}", r.scene, r.sample_token.chars().take(8).collect::<String>());
         if let Some(p) = &pred
             && gt.valid[5]
         {
@@ -96,7 +96,7 @@ pub fn draw(
             agents: agents.boxes(&db, sample_row, &s.lidar_top.global_from_ego.inverse()),
             title,
         };
-        let file = out.join(format!("{i:03}_{}.png", r.sample_token));
+        let file = out.join(format!("{i:03}_{}.png", maxv1_eval::viz::file_stem(&r.sample_token)));
         render_sample(&view).save(&file).with_context(|| format!("writing {}", file.display()))?;
         written.push(file);
     }

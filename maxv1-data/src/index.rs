@@ -170,8 +170,23 @@ pub fn write_index(path: &Path, records: &[IndexRecord]) -> Result<()> {
 }
 
 /// Reads `index.jsonl`; a bad line is reported with its line number.
+/// Every record's `image` and `lidar` must stay inside the dataroot they are relative to
+/// ([`crate::durable::stays_inside`]): an index is data, not a licence to open any file.
 pub fn read_index(path: &Path) -> Result<Vec<IndexRecord>> {
-    Ok(crate::jsonl::read(path)?.into_iter().map(|(_, r)| r).collect())
+    let rows: Vec<(usize, IndexRecord)> = crate::jsonl::read(path)?;
+    for (line, r) in &rows {
+        for (field, value) in [("image", &r.image), ("lidar", &r.lidar)] {
+            if !value.is_empty() && !crate::durable::stays_inside(Path::new(value)) {
+                return Err(DataError::BadFile {
+                    path: path.to_path_buf(),
+                    reason: format!(
+                        "line {line}: {field} '{value}' leaves the dataroot (absolute, or with '..'); paths in an index are relative to it"
+                    ),
+                });
+            }
+        }
+    }
+    Ok(rows.into_iter().map(|(_, r)| r).collect())
 }
 
 /// Samples per heading category, in [`HeadingCategory::ALL`] order.

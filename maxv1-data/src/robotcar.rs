@@ -56,6 +56,19 @@ fn bad(path: &Path, reason: impl Into<String>) -> DataError {
     DataError::BadFile { path: path.to_path_buf(), reason: reason.into() }
 }
 
+/// The latest timestamp accepted (us): 2^53, exact in an f64 and some 285 years after 1970. Below
+/// it every difference and offset of two timestamps fits an i64, so none can wrap into a
+/// "valid" waypoint hundreds of kilometres away.
+pub const MAX_TIMESTAMP_US: i64 = 1 << 53;
+
+fn check_timestamp(path: &Path, place: &str, t: i64) -> Result<()> {
+    if (0..=MAX_TIMESTAMP_US).contains(&t) {
+        Ok(())
+    } else {
+        Err(bad(path, format!("{place}: timestamp {t} is outside 0..={MAX_TIMESTAMP_US} us")))
+    }
+}
+
 /// Reads `gps/ins.csv`; the header must name the 15 columns and timestamps must increase.
 pub fn read_ins(path: &Path) -> Result<Vec<InsRow>> {
     let mut rdr =
@@ -91,6 +104,7 @@ pub fn read_ins(path: &Path) -> Result<Vec<InsRow>> {
             .get(ct)
             .and_then(|v| v.parse::<i64>().ok())
             .ok_or_else(|| bad(path, format!("row {row}: 'timestamp' is not an integer")))?;
+        check_timestamp(path, &format!("row {row}"), timestamp)?;
         if let Some(prev) = out.last()
             && timestamp <= prev.timestamp
         {
@@ -121,6 +135,7 @@ pub fn read_stereo_timestamps(path: &Path) -> Result<Vec<i64>> {
             line.split_whitespace().next().and_then(|v| v.parse().ok()).ok_or_else(|| {
                 bad(path, format!("line {}: '{line}' does not start with an integer timestamp", i + 1))
             })?;
+        check_timestamp(path, &format!("line {}", i + 1), t)?;
         if out.last().is_some_and(|&p| t <= p) {
             return Err(bad(path, format!("line {}: timestamp {t} does not increase", i + 1)));
         }

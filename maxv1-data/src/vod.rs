@@ -194,9 +194,10 @@ fn frames(root: &Path, split: VodSplit) -> Result<Vec<Frame>> {
 
 /// The VoD index: one record per frame with a pose, sequences split at gaps.
 pub fn vod_index(root: &Path, opts: &VodOptions) -> Result<Vec<IndexRecord>> {
-    if opts.frame_rate.is_nan() || opts.frame_rate <= 0.0 || (opts.frame_rate * 0.5).fract().abs() > 1e-9 {
+    let rate = opts.frame_rate;
+    if !(rate.is_finite() && rate > 0.0 && rate <= 1000.0) || (rate * 0.5).fract().abs() > 1e-9 {
         return Err(DataError::InvalidOption(format!(
-            "--frame-rate {} must be a positive multiple of 2 (waypoints are 0.5 s apart)",
+            "--frame-rate {} must be a multiple of 2 in 2..=1000 (waypoints are 0.5 s apart)",
             opts.frame_rate
         )));
     }

@@ -194,6 +194,9 @@ fn broken_chains_are_named() {
         })
     });
     assert!(e.contains("broken chain") && e.contains("belongs to scene"), "{e}");
+    // A count no table can hold is checked against the chain, not allocated.
+    let e = broken(|d| edit_table(d, "scene", |rows| rows[0]["nbr_samples"] = Value::from(4_294_967_295u64)));
+    assert!(e.contains("broken chain in scene 'scene-0001'") && e.contains("nbr_samples is 4294967295"), "{e}");
     // A sample without its CAM_FRONT keyframe.
     let e = broken(|d| edit_table(d, "sample_data", |rows| rows[2]["is_key_frame"] = Value::from(false)));
     assert!(e.contains("no keyframe sample_data for channel CAM_FRONT"), "{e}");
@@ -231,4 +234,25 @@ fn bad_files_are_named() {
 fn zero_quaternion_is_an_invalid_record() {
     let e = broken(|d| edit_table(d, "ego_pose", |rows| rows[0]["rotation"] = serde_json::json!([0.0, 0.0, 0.0, 0.0])));
     assert!(e.contains("invalid value in ego_pose") && e.contains("rotation"), "{e}");
+}
+
+#[test]
+fn index_paths_that_leave_the_dataroot_are_refused() {
+    let d = tempfile::tempdir().unwrap();
+    world(d.path(), &small(1, 9));
+    let recs = index(d.path(), &IndexOptions::default()).unwrap();
+    let path = d.path().join("idx.jsonl");
+    maxv1_data::index::write_index(&path, &recs).unwrap();
+    assert_eq!(maxv1_data::index::read_index(&path).unwrap().len(), recs.len());
+    for (field, bad) in [("image", "../../etc/hostname"), ("lidar", "/etc/hostname")] {
+        let mut r = recs.clone();
+        if field == "image" {
+            r[2].image = bad.into();
+        } else {
+            r[2].lidar = bad.into();
+        }
+        maxv1_data::index::write_index(&path, &r).unwrap();
+        let e = maxv1_data::index::read_index(&path).unwrap_err().to_string();
+        assert!(e.contains("idx.jsonl") && e.contains("line 3") && e.contains(&format!("{field} '{bad}'")), "{e}");
+    }
 }

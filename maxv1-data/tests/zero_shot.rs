@@ -144,6 +144,12 @@ fn vod_bad_input_is_named() {
     let e = read_kitti_calib(&d.path().join("lidar/training/calib/00003.txt")).unwrap_err().to_string();
     assert!(e.contains("Tr_velo_to_cam") || e.contains("12"), "{e}");
     assert!(vod_index(d.path(), &VodOptions { frame_rate: 7.0, check_files: false, ..VodOptions::default() }).is_err());
+    for rate in [f64::INFINITY, f64::NAN, 0.0, -2.0, 1e6] {
+        let e = vod_index(d.path(), &VodOptions { frame_rate: rate, check_files: false, ..VodOptions::default() })
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("frame-rate") && e.contains("2..=1000"), "{rate}: {e}");
+    }
 }
 
 // ---- Oxford RobotCar generator -----------------------------------------------------------
@@ -261,6 +267,17 @@ fn robotcar_bad_input_is_named() {
     std::fs::write(root.join("stereo.timestamps"), "12 1\n11 1\n").unwrap();
     let e = robotcar::read_stereo_timestamps(&root.join("stereo.timestamps")).unwrap_err().to_string();
     assert!(e.contains("line 2"), "{e}");
+    // Timestamps at the i64 extremes would wrap into far-away "valid" waypoints.
+    std::fs::write(root.join("stereo.timestamps"), format!("1 1\n{} 1\n", i64::MAX)).unwrap();
+    let e = robotcar::read_stereo_timestamps(&root.join("stereo.timestamps")).unwrap_err().to_string();
+    assert!(e.contains("line 2") && e.contains(&i64::MAX.to_string()) && e.contains("0..=9007199254740992"), "{e}");
+    let mut lines: Vec<String> = text.lines().map(String::from).collect();
+    let last = lines.len() - 1;
+    let tail = lines[last].split_once(',').unwrap().1.to_string();
+    lines[last] = format!("{},{tail}", i64::MAX);
+    std::fs::write(&ins, lines.join("\n") + "\n").unwrap();
+    let e = robotcar::read_ins(&ins).unwrap_err().to_string();
+    assert!(e.contains("ins.csv") && e.contains(&format!("row {}", last + 1)) && e.contains("outside"), "{e}");
 }
 
 // ---- Demosaicing -------------------------------------------------------------------------

@@ -60,6 +60,20 @@ pub struct SampleView {
     pub title: String,
 }
 
+/// Resampled points per straight segment of a drawn path, at most.
+const MAX_STEPS_PER_SEGMENT: f64 = 400.0;
+
+/// A sample token as part of a file name: ASCII letters, digits, `-` and `_` kept, anything
+/// else (a path separator, `..`, a non-ASCII character) replaced by `_`, at most 64 characters.
+pub fn file_stem(token: &str) -> String {
+    let stem: String = token
+        .chars()
+        .take(64)
+        .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' })
+        .collect();
+    if stem.is_empty() { "_".into() } else { stem }
+}
+
 /// The path from the ego origin through `points`, resampled every 0.5 m, with its heading.
 fn dense_path(points: &[[f64; 2]]) -> Vec<([f64; 2], f64)> {
     let mut path = vec![[0.0, 0.0]];
@@ -73,7 +87,9 @@ fn dense_path(points: &[[f64; 2]]) -> Vec<([f64; 2], f64)> {
             continue;
         }
         yaw = dy.atan2(dx);
-        let n = (len / 0.5).ceil() as usize;
+        // At most MAX_STEPS_PER_SEGMENT points: the segment is straight, so a far-off waypoint
+        // (a diverged model's 1e9 m) costs no more than a 200 m one.
+        let n = (len / 0.5).ceil().min(MAX_STEPS_PER_SEGMENT) as usize;
         for i in 0..n {
             let t = i as f64 / n as f64;
             out.push(([w[0][0] + t * dx, w[0][1] + t * dy], yaw));
@@ -236,5 +252,33 @@ mod tests {
         assert_eq!(img.width(), 1600 + 675);
         let has = |c: Color| img.pixels().any(|p| p.0 == c);
         assert!(has(GREEN) && has(ORANGE) && has(WHITE));
+    }
+
+    #[test]
+    fn far_off_and_non_finite_waypoints_cost_a_bounded_path() {
+        let diverged: Vec<[f64; 2]> = (1..=10).map(|k| [1e9 * k as f64, -3e8]).collect();
+        assert!(dense_path(&diverged).len() <= 10 * MAX_STEPS_PER_SEGMENT as usize + 1);
+        let inf = [[f64::INFINITY, 0.0], [f64::NAN, 1.0]];
+        assert!(dense_path(&inf).len() <= 2 * MAX_STEPS_PER_SEGMENT as usize + 1);
+        // And the picture of such a prediction is still drawn, at its usual size.
+        let gt = Trajectory { points: std::array::from_fn(|k| [4.0 * (k + 1) as f64, 0.0]), valid: [true; 10] };
+        let v = SampleView {
+            image: RgbImage::new(320, 180),
+            camera: nuscenes_camera(),
+            gt,
+            pred: Some(Prediction { points: std::array::from_fn(|k| diverged[k]) }),
+            agents: vec![],
+            title: "diverged".into(),
+        };
+        assert_eq!(render_sample(&v).height(), 360);
+    }
+
+    #[test]
+    fn file_stems_stay_inside_the_folder() {
+        assert_eq!(file_stem("ab12-cd_EF"), "ab12-cd_EF");
+        assert_eq!(file_stem("../../etc/passwd"), "______etc_passwd");
+        assert_eq!(file_stem("é/x"), "__x");
+        assert_eq!(file_stem(""), "_");
+        assert_eq!(file_stem(&"a".repeat(100)).len(), 64);
     }
 }

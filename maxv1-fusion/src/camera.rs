@@ -37,9 +37,16 @@ pub struct NuScenesChain {
     pub ego_from_cam: Pose,
 }
 
+/// The widest or tallest image a camera may have: 16k px a side (nuScenes' is 1600x900; a
+/// 16384 x 16384 depth map is 1 GiB of f32).
+pub const MAX_IMAGE_SIDE: u32 = 16_384;
+
 fn check_size(width: u32, height: u32, context: &str) -> Result<()> {
     if width == 0 || height == 0 {
         return Err(FusionError::ZeroSizeImage { width, height, context: context.to_string() });
+    }
+    if width > MAX_IMAGE_SIDE || height > MAX_IMAGE_SIDE {
+        return Err(FusionError::ImageTooLarge { width, height, max: MAX_IMAGE_SIDE, context: context.to_string() });
     }
     Ok(())
 }

@@ -24,6 +24,18 @@ pub enum FusionError {
         /// What is wrong.
         reason: String,
     },
+    /// An image size no camera has: a depth map of it could not be allocated.
+    #[error("image size {width}x{height}{context} is over {max} px a side")]
+    ImageTooLarge {
+        /// Width.
+        width: u32,
+        /// Height.
+        height: u32,
+        /// The bound.
+        max: u32,
+        /// Where the size came from.
+        context: String,
+    },
     /// A zero-size output image.
     #[error("zero-size image ({width}x{height}){context}")]
     ZeroSizeImage {

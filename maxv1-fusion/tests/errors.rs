@@ -52,6 +52,9 @@ fn non_invertible_and_non_rigid_extrinsics() {
 fn bad_intrinsics_and_zero_size() {
     let e = LidarToCamera::from_matrices(&Matrix4::identity(), k(), 0, 50).unwrap_err();
     assert!(matches!(e, FusionError::ZeroSizeImage { width: 0, height: 50, .. }), "{e}");
+    // A calibrated size no camera has is refused before a 40 GB depth map is allocated.
+    let e = LidarToCamera::from_matrices(&Matrix4::identity(), k(), 100_000, 100_000).unwrap_err();
+    assert!(e.to_string().contains("100000x100000") && e.to_string().contains("16384 px a side"), "{e}");
     let mut skewed_row = k();
     skewed_row[(2, 0)] = 0.1;
     assert!(

@@ -53,6 +53,11 @@ pub fn prompt_ids(
     pixels: &PixelValues,
     prompt: &str,
 ) -> Result<Vec<u32>> {
+    if let Some(token) = tokenizer.special_token_in(prompt) {
+        return Err(ModelError::Mismatch(format!(
+            "the prompt holds the special token '{token}' as text (from a description or instruction?): it would be read as that token; remove it"
+        )));
+    }
     let text = tokenizer.render(&[Message::user_with_image(prompt)], true)?;
     let merge = config.vision.spatial_merge_size as u32;
     let expanded = ChatTokenizer::expand_image_pads(&text, &[pixels.merged_tokens(merge)])?;
@@ -72,9 +77,7 @@ impl Backbone {
     pub fn load(dir: &Path, device: &Device) -> Result<Backbone> {
         let config = QwenVlConfig::from_file(&dir.join("config.json"))?;
         let tokenizer = ChatTokenizer::from_dir(dir)?;
-        let pp = dir.join("preprocessor_config.json");
-        let image_processor =
-            if pp.is_file() { ImageProcessorConfig::from_file(&pp)? } else { ImageProcessorConfig::default() };
+        let image_processor = ImageProcessorConfig::for_model(dir, &config)?;
         let mut w = Weights::open(dir)?;
         let vision = VisionTower::load(&mut w, &config.vision, device)?;
         let text = TextModel::load(&mut w, &config.text, device)?;

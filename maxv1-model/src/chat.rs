@@ -71,10 +71,53 @@ impl Message {
 pub struct ChatTokenizer {
     /// The tokenizer.
     pub tokenizer: Tokenizer,
-    /// The chat template source, as read (compiled once into the private environment).
+    /// The chat template source, as read.
     pub template: String,
-    /// The template compiled once (rendering runs for every training sample).
+    /// The same, compiled once (rendering runs for every training sample).
+    compiled: ChatTemplate,
+}
+
+/// Instructions one rendering may execute: the Qwen2.5-VL template takes about a hundred per
+/// message, so this is room for conversations far longer than a driving prompt, while a
+/// template that loops without end stops in well under a second.
+pub const CHAT_TEMPLATE_FUEL: u64 = 1_000_000;
+
+/// A compiled chat template, rendered as transformers' `apply_chat_template(..., tokenize=False)`.
+pub struct ChatTemplate {
+    /// Where it came from (a file, a file and key, or the built-in one), for errors.
+    pub source: String,
     env: minijinja::Environment<'static>,
+}
+
+impl ChatTemplate {
+    /// Compiles `text`; `source` names it in errors.
+    pub fn compile(text: String, source: String) -> Result<ChatTemplate> {
+        let mut env = minijinja::Environment::new();
+        // Templates are written for Python's jinja2: keep trailing newlines, no auto-escaping.
+        env.set_keep_trailing_newline(true);
+        env.set_fuel(Some(CHAT_TEMPLATE_FUEL));
+        env.add_template_owned("chat", text)
+            .map_err(|e| ModelError::Mismatch(format!("chat template {source}: {e}")))?;
+        Ok(ChatTemplate { source, env })
+    }
+
+    /// The conversation rendered, with the assistant prompt appended when
+    /// `add_generation_prompt`; a template that runs out of [`CHAT_TEMPLATE_FUEL`] is an error.
+    pub fn render(&self, messages: &[Message], add_generation_prompt: bool) -> Result<String> {
+        let ctx = minijinja::context! {
+            messages => minijinja::Value::from_serialize(messages),
+            add_generation_prompt => add_generation_prompt,
+            add_vision_id => false,
+        };
+        self.env.get_template("chat").and_then(|t| t.render(ctx)).map_err(|e| {
+            let why = if e.kind() == minijinja::ErrorKind::OutOfFuel {
+                format!("stopped after {CHAT_TEMPLATE_FUEL} instructions (a loop without end?)")
+            } else {
+                e.to_string()
+            };
+            ModelError::Mismatch(format!("chat template {}: {why}", self.source))
+        })
+    }
 }
 
 impl std::fmt::Debug for ChatTokenizer {
@@ -94,8 +137,8 @@ impl ChatTokenizer {
         let tokenizer = Tokenizer::from_file(&tok_path).map_err(|e| bad(&tok_path, e.to_string()))?;
         let jinja = dir.join("chat_template.jinja");
         let cfg = dir.join("tokenizer_config.json");
-        let template = if jinja.is_file() {
-            std::fs::read_to_string(&jinja).map_err(|e| bad(&jinja, e.to_string()))?
+        let (template, template_source) = if jinja.is_file() {
+            (std::fs::read_to_string(&jinja).map_err(|e| bad(&jinja, e.to_string()))?, jinja.display().to_string())
         } else if let Some(t) = cfg
             .is_file()
             .then(|| std::fs::read_to_string(&cfg).map_err(|e| bad(&cfg, e.to_string())))
@@ -104,30 +147,34 @@ impl ChatTokenizer {
             .transpose()?
             .and_then(|v| v.get("chat_template").and_then(|t| t.as_str()).map(String::from))
         {
-            t
+            (t, format!("{} (chat_template)", cfg.display()))
         } else {
-            QWEN2_5_VL_TEMPLATE.to_string()
+            (QWEN2_5_VL_TEMPLATE.to_string(), "the built-in Qwen2.5-VL template".to_string())
         };
-        let mut env = minijinja::Environment::new();
-        // Templates are written for Python's jinja2: keep trailing newlines, no auto-escaping.
-        env.set_keep_trailing_newline(true);
-        env.add_template_owned("chat", template.clone())
-            .map_err(|e| ModelError::Mismatch(format!("chat template of {}: {e}", dir.display())))?;
-        Ok(ChatTokenizer { tokenizer, template, env })
+        let compiled = ChatTemplate::compile(template.clone(), template_source)?;
+        Ok(ChatTokenizer { tokenizer, template, compiled })
+    }
+
+    /// Where the chat template came from: its file (and key), or the built-in Qwen2.5-VL one.
+    pub fn template_source(&self) -> &str {
+        &self.compiled.source
     }
 
     /// The conversation rendered by the chat template (as `apply_chat_template(...,
     /// tokenize=False)`), with the assistant prompt appended when `add_generation_prompt`.
     pub fn render(&self, messages: &[Message], add_generation_prompt: bool) -> Result<String> {
-        let ctx = minijinja::context! {
-            messages => minijinja::Value::from_serialize(messages),
-            add_generation_prompt => add_generation_prompt,
-            add_vision_id => false,
-        };
-        self.env
-            .get_template("chat")
-            .and_then(|t| t.render(ctx))
-            .map_err(|e| ModelError::Mismatch(format!("chat template: {e}")))
+        self.compiled.render(messages, add_generation_prompt)
+    }
+
+    /// The first added special token (`<|image_pad|>`, `<|im_end|>`, the waypoint token ...)
+    /// written out inside `text`. Text from a record must not hold one: the tokenizer would read
+    /// it as that token, not as characters, and break the sample's layout.
+    pub fn special_token_in(&self, text: &str) -> Option<String> {
+        let decoder = self.tokenizer.get_added_tokens_decoder();
+        let mut specials: Vec<&str> =
+            decoder.values().filter(|t| t.special && !t.content.is_empty()).map(|t| t.content.as_str()).collect();
+        specials.sort_unstable();
+        specials.into_iter().find(|s| text.contains(s)).map(String::from)
     }
 
     /// Replaces the i-th `<|image_pad|>` with `merged_tokens[i]` copies (the processor's expansion).

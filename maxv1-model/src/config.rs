@@ -9,6 +9,13 @@ use serde_json::Value;
 
 use crate::error::{ModelError, Result};
 
+/// Most layers (decoder layers, vision blocks) a configuration may name.
+pub const MAX_LAYERS: usize = 1024;
+/// Widest model (hidden size) a configuration may name.
+pub const MAX_WIDTH: usize = 65_536;
+/// Largest vocabulary a configuration may name.
+pub const MAX_VOCAB: usize = 1 << 22;
+
 /// The Qwen2 language model.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct TextConfig {
@@ -120,7 +127,11 @@ impl Reader<'_> {
     }
 
     fn token(&self, key: &str) -> Result<u32> {
-        self.root.get(key).and_then(Value::as_u64).map(|v| v as u32).ok_or_else(|| self.missing(key))
+        let v = self.root.get(key).and_then(Value::as_u64).ok_or_else(|| self.missing(key))?;
+        u32::try_from(v).map_err(|_| ModelError::BadConfig {
+            path: self.path.to_path_buf(),
+            reason: format!("'{key}' = {v} is not a token id (at most {})", u32::MAX),
+        })
     }
 }
 
@@ -202,6 +213,37 @@ impl QwenVlConfig {
     fn validate(&self, path: &Path) -> Result<()> {
         let bad = |reason: String| Err(ModelError::BadConfig { path: path.to_path_buf(), reason });
         let t = &self.text;
+        let v = &self.vision;
+        // Far above any released checkpoint (Qwen2.5-VL-72B: 80 layers, width 8192, 152k
+        // tokens); a value past them is a broken file, and would otherwise ask for an
+        // allocation that cannot succeed.
+        let caps = [
+            ("num_hidden_layers", t.num_hidden_layers, MAX_LAYERS),
+            ("vision_config.depth", v.depth, MAX_LAYERS),
+            ("hidden_size", t.hidden_size, MAX_WIDTH),
+            ("intermediate_size", t.intermediate_size, 8 * MAX_WIDTH),
+            ("vision_config.hidden_size", v.hidden_size, MAX_WIDTH),
+            ("vision_config.intermediate_size", v.intermediate_size, 8 * MAX_WIDTH),
+            ("vocab_size", t.vocab_size, MAX_VOCAB),
+            ("vision_config.patch_size", v.patch_size, 64),
+            ("vision_config.temporal_patch_size", v.temporal_patch_size, 16),
+            ("vision_config.spatial_merge_size", v.spatial_merge_size, 16),
+            ("vision_config.in_channels", v.in_channels, 16),
+        ];
+        for (key, value, cap) in caps {
+            if value == 0 || value > cap {
+                return bad(format!("'{key}' = {value} is outside 1..={cap}"));
+            }
+        }
+        let unit = v.spatial_merge_size * v.patch_size;
+        // transformers floors `window_size / unit` to merged tokens per window side; zero of them
+        // is no window at all.
+        if v.window_size < unit {
+            return bad(format!(
+                "vision_config.window_size {} is under spatial_merge_size x patch_size = {unit} (one merged token)",
+                v.window_size
+            ));
+        }
         if t.num_attention_heads == 0 || !t.hidden_size.is_multiple_of(t.num_attention_heads) {
             return bad(format!(
                 "hidden_size {} is not a multiple of num_attention_heads {}",
@@ -217,7 +259,6 @@ impl QwenVlConfig {
         if t.mrope_section.iter().sum::<usize>() * 2 != t.head_dim() {
             return bad(format!("mrope_section {:?} must sum to head_dim / 2 = {}", t.mrope_section, t.head_dim() / 2));
         }
-        let v = &self.vision;
         if v.num_heads == 0 || !v.hidden_size.is_multiple_of(v.num_heads) {
             return bad(format!("vision hidden_size {} is not a multiple of num_heads {}", v.hidden_size, v.num_heads));
         }
@@ -270,5 +311,30 @@ mod tests {
         assert!(e.contains("config.json") && e.contains("'image_token_id'"), "{e}");
         let broken = good.replace("[7, 15, 23, 31]", "[7, 15, 23, 32]");
         assert!(QwenVlConfig::from_json(&broken, p).unwrap_err().to_string().contains("block 32"));
+    }
+
+    #[test]
+    fn sizes_from_the_file_are_bounded() {
+        let good = include_str!("../tests/fixtures/config/qwen2_5_vl_3b_hub.json");
+        let p = Path::new("ckpt/config.json");
+        let err = |from: &str, to: &str| {
+            assert!(good.contains(from), "fixture lacks {from}");
+            QwenVlConfig::from_json(&good.replace(from, to), p).unwrap_err().to_string()
+        };
+        let e = err("\"num_hidden_layers\": 36", "\"num_hidden_layers\": 1000000000000000000");
+        assert!(
+            e.contains("ckpt/config.json")
+                && e.contains("'num_hidden_layers' = 1000000000000000000")
+                && e.contains("1..=1024"),
+            "{e}"
+        );
+        let e = err("\"depth\": 32", "\"depth\": 1000000000000000000");
+        assert!(e.contains("'vision_config.depth'"), "{e}");
+        let e = err("\"window_size\": 112", "\"window_size\": 0");
+        assert!(e.contains("window_size 0") && e.contains("= 28"), "{e}");
+        let e = err("\"window_size\": 112", "\"window_size\": 27");
+        assert!(e.contains("window_size 27"), "{e}");
+        let e = err("\"image_token_id\": 151655", "\"image_token_id\": 4294967296");
+        assert!(e.contains("'image_token_id' = 4294967296") && e.contains("4294967295"), "{e}");
     }
 }

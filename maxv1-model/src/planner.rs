@@ -262,9 +262,7 @@ impl Processor {
         let im_end_id = tokenizer
             .token_id("<|im_end|>")
             .ok_or_else(|| io_err(&dir.join("tokenizer.json"), "no <|im_end|> token"))?;
-        let pp = dir.join("preprocessor_config.json");
-        let image_processor =
-            if pp.is_file() { ImageProcessorConfig::from_file(&pp)? } else { ImageProcessorConfig::default() };
+        let image_processor = ImageProcessorConfig::for_model(dir, &config)?;
         Ok(Processor { config, config_json, tokenizer, image_processor, settings, waypoint_id, im_end_id })
     }
 

@@ -96,6 +96,12 @@ pub fn stable_hash(s: &str) -> u64 {
     s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3))
 }
 
+/// A name without folders, `..` or a root: a file directly inside the folder it is read from.
+fn is_plain_file_name(name: &str) -> bool {
+    let mut parts = Path::new(name).components();
+    matches!((parts.next(), parts.next()), (Some(std::path::Component::Normal(_)), None))
+}
+
 impl Weights {
     /// Opens every safetensors file of a checkpoint folder.
     pub fn open(dir: &Path) -> Result<Weights> {
@@ -104,7 +110,20 @@ impl Weights {
             let text = std::fs::read_to_string(&index).map_err(|e| bad(&index, e.to_string()))?;
             let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| bad(&index, e.to_string()))?;
             let map = v.get("weight_map").and_then(|m| m.as_object()).ok_or_else(|| bad(&index, "no weight_map"))?;
-            map.values().filter_map(|f| f.as_str().map(String::from)).collect::<BTreeSet<_>>().into_iter().collect()
+            let names: Vec<String> = map
+                .values()
+                .filter_map(|f| f.as_str().map(String::from))
+                .collect::<BTreeSet<_>>()
+                .into_iter()
+                .collect();
+            // Shard names are file names in the checkpoint folder, never paths out of it.
+            if let Some(n) = names.iter().find(|n| !is_plain_file_name(n)) {
+                return Err(bad(
+                    &index,
+                    format!("weight_map names shard '{n}', which is not a file name in the folder"),
+                ));
+            }
+            names
         } else {
             vec!["model.safetensors".into()]
         };
@@ -260,6 +279,20 @@ mod tests {
     use safetensors::tensor::TensorView;
 
     use super::*;
+
+    #[test]
+    fn shard_names_stay_in_the_folder() {
+        let d = tempfile::tempdir().unwrap();
+        let index =
+            serde_json::json!({"weight_map": {"a": "model-00001-of-00002.safetensors", "b": "../../etc/hostname"}});
+        std::fs::write(d.path().join("model.safetensors.index.json"), index.to_string()).unwrap();
+        let e = Weights::open(d.path()).unwrap_err().to_string();
+        assert!(e.contains("model.safetensors.index.json") && e.contains("shard '../../etc/hostname'"), "{e}");
+        assert!(is_plain_file_name("model-00001-of-00002.safetensors"));
+        for bad in ["/etc/hostname", "sub/x.safetensors", "..", ""] {
+            assert!(!is_plain_file_name(bad), "{bad}");
+        }
+    }
 
     #[test]
     fn both_key_spellings_shapes_and_unused() {

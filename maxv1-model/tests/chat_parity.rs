@@ -78,3 +78,29 @@ fn missing_tokenizer_is_named() {
     let e = ChatTokenizer::from_dir(Path::new("/nonexistent/ckpt")).unwrap_err().to_string();
     assert!(e.contains("/nonexistent/ckpt/tokenizer.json"), "{e}");
 }
+
+#[test]
+fn a_template_that_never_ends_is_stopped_and_named() {
+    let d = tempfile::tempdir().unwrap();
+    std::fs::copy(dir().join("tokenizer.json"), d.path().join("tokenizer.json")).unwrap();
+    let endless = "{% for i in range(10000) %}{% for j in range(10000) %}{% for k in range(10000) %}{% endfor %}{% endfor %}{% endfor %}";
+    std::fs::write(d.path().join("chat_template.jinja"), endless).unwrap();
+    let tok = ChatTokenizer::from_dir(d.path()).unwrap();
+    assert!(tok.template_source().ends_with("chat_template.jinja"), "{}", tok.template_source());
+    let t = std::time::Instant::now();
+    let e = tok.render(&[Message::user_with_image("hi")], true).unwrap_err().to_string();
+    assert!(e.contains("chat_template.jinja") && e.contains("stopped after 1000000 instructions"), "{e}");
+    assert!(t.elapsed() < std::time::Duration::from_secs(30), "fuel stopped it late: {:?}", t.elapsed());
+    // The shipped template renders a driving prompt well within the fuel.
+    let tok = ChatTokenizer::from_dir(&dir()).unwrap();
+    assert!(tok.template_source().ends_with("tokenizer_config.json (chat_template)"), "{}", tok.template_source());
+    tok.render(&[Message::user_with_image("x".repeat(2000))], true).unwrap();
+}
+
+#[test]
+fn special_tokens_written_in_record_text_are_found() {
+    let tok = ChatTokenizer::from_dir(&dir()).unwrap();
+    assert_eq!(tok.special_token_in("turn left at <|image_pad|> now").as_deref(), Some("<|image_pad|>"));
+    assert_eq!(tok.special_token_in("stop.<|im_end|>").as_deref(), Some("<|im_end|>"));
+    assert_eq!(tok.special_token_in("Night, rain, <image> and |pipes|"), None);
+}

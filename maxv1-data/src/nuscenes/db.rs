@@ -132,13 +132,22 @@ pub fn read_table<T: Record>(dir: &Path) -> Result<Vec<T>> {
             message: "empty file (a table is a JSON array, `[]` when empty)".into(),
         });
     }
-    // SAFETY: the mapping is read-only and lives only for this parse; a dataset file being
-    // truncated by another process while we read it is outside what we can defend against.
+    if len <= MAP_TABLES_ABOVE {
+        let bytes = std::fs::read(&path).map_err(|e| DataError::io(&path, e))?;
+        return serde_json::from_slice(&bytes).map_err(|e| DataError::json(&path, &e));
+    }
+    // SAFETY: the mapping is read-only and lives only for this parse. A file truncated by another
+    // process while it is mapped ends the process with SIGBUS (the limit of every memory-mapped
+    // reader); only tables too large to copy cheaply take that risk (docs/data.md).
     let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| DataError::io(&path, e))?;
     #[cfg(unix)]
     let _ = map.advise(memmap2::Advice::Sequential);
     serde_json::from_slice(&map).map_err(|e| DataError::json(&path, &e))
 }
+
+/// Tables up to this size are read into memory; larger ones (v1.0-trainval's 1.3 GB
+/// `sample_data.json`) are memory-mapped, so they need no second buffer of their size.
+pub const MAP_TABLES_ABOVE: u64 = 64 << 20;
 
 fn table<T: Record>(dir: &Path, read: bool) -> Result<Table<T>> {
     if read { Table::new(read_table(dir)?) } else { Table::new(Vec::new()) }

@@ -117,7 +117,8 @@ impl NuScenes {
             token: token.to_string(),
             reason,
         };
-        let mut out: Vec<usize> = Vec::with_capacity(scene.nbr_samples as usize);
+        // A chain is never longer than the sample table: the file's count is only a hint.
+        let mut out: Vec<usize> = Vec::with_capacity((scene.nbr_samples as usize).min(self.sample.len()));
         let mut cur = scene.first_sample_token.clone();
         loop {
             let idx = self.sample.index_of(&cur).ok_or_else(|| DataError::DanglingToken {

@@ -77,9 +77,15 @@ impl ImageProcessorConfig {
     /// `size.shortest_edge` / `size.longest_edge` (pixel counts despite the names); missing keys
     /// take the defaults.
     pub fn from_file(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| ModelError::BadConfig { path: path.to_path_buf(), reason: e.to_string() })?;
+        Self::from_json(&text, path)
+    }
+
+    /// Parses the text of a `preprocessor_config.json`; `path` names it in errors.
+    pub fn from_json(text: &str, path: &Path) -> Result<Self> {
         let bad = |reason: String| ModelError::BadConfig { path: path.to_path_buf(), reason };
-        let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
-        let raw: RawConfig = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+        let raw: RawConfig = serde_json::from_str(text).map_err(|e| bad(e.to_string()))?;
         let d = Self::default();
         let cfg = ImageProcessorConfig {
             min_pixels: raw.min_pixels.or(raw.size.as_ref().and_then(|s| s.shortest_edge)).unwrap_or(d.min_pixels),
@@ -93,6 +99,37 @@ impl ImageProcessorConfig {
         if cfg.min_pixels > cfg.max_pixels || cfg.patch_size == 0 || cfg.merge_size == 0 || cfg.temporal_patch_size == 0
         {
             return Err(bad(format!("inconsistent settings: {cfg:?}")));
+        }
+        if cfg.patch_size > 64 || cfg.merge_size > 16 || cfg.temporal_patch_size > 16 {
+            return Err(bad(format!(
+                "patch_size {} / merge_size {} / temporal_patch_size {} past 64 / 16 / 16",
+                cfg.patch_size, cfg.merge_size, cfg.temporal_patch_size
+            )));
+        }
+        Ok(cfg)
+    }
+
+    /// The checkpoint folder's `preprocessor_config.json` (the defaults where it has none),
+    /// checked against the model it feeds: patches of another size than the patch embedding's
+    /// would only fail later, as a shape error deep in the vision tower.
+    pub fn for_model(dir: &Path, model: &crate::config::QwenVlConfig) -> Result<Self> {
+        let path = dir.join("preprocessor_config.json");
+        let cfg = if path.is_file() { Self::from_file(&path)? } else { Self::default() };
+        let v = &model.vision;
+        let pairs = [
+            ("patch_size", cfg.patch_size as usize, "patch_size", v.patch_size),
+            ("merge_size", cfg.merge_size as usize, "spatial_merge_size", v.spatial_merge_size),
+            ("temporal_patch_size", cfg.temporal_patch_size as usize, "temporal_patch_size", v.temporal_patch_size),
+        ];
+        for (key, value, model_key, model_value) in pairs {
+            if value != model_value {
+                return Err(ModelError::BadConfig {
+                    path,
+                    reason: format!(
+                        "'{key}' = {value} but config.json's vision_config.{model_key} = {model_value}: the image would be cut into patches the model cannot take"
+                    ),
+                });
+            }
         }
         Ok(cfg)
     }
@@ -129,6 +166,15 @@ pub fn smart_resize(height: u32, width: u32, factor: u32, min_pixels: u64, max_p
         hb = (h * beta / f).ceil() * f;
         wb = (w * beta / f).ceil() * f;
     }
+    if hb < f || wb < f {
+        return Err(ModelError::BadImage {
+            height,
+            width,
+            reason: format!(
+                "resizes to {hb} x {wb} pixels, under one {factor} x {factor} patch group: min_pixels {min_pixels} is too small for an image this size (the hub's is 3136)"
+            ),
+        });
+    }
     Ok((hb as u32, wb as u32))
 }
 
@@ -164,8 +210,31 @@ pub fn preprocess(image: &RgbImage, cfg: &ImageProcessorConfig) -> Result<PixelV
 /// The size smart_resize gives `image` (`(width, height)`): an RGB-D caller projects its depth
 /// map at this size, so the sparse depth is never resampled.
 pub fn resized_size(width: u32, height: u32, cfg: &ImageProcessorConfig) -> Result<(u32, u32)> {
-    let (h, w) = smart_resize(height, width, cfg.factor(), cfg.min_pixels, cfg.max_pixels)?;
+    let (h, w) = bounded_resize(height, width, cfg)?;
     Ok((w, h))
+}
+
+/// Most patches one image may become: 4x a native nuScenes frame's 1596x896 = 7,296 (a
+/// 3.2-megapixel image at patch 14). The full-attention ViT blocks score every pair of
+/// patches, so far larger images cannot be meant; the hub's `max_pixels` (12.8 M) would let a
+/// 4K frame through as 42k patches.
+pub const MAX_IMAGE_PATCHES: u64 = 16_384;
+
+/// `smart_resize` under `cfg`, refusing sizes past [`MAX_IMAGE_PATCHES`]; `(h, w)`.
+fn bounded_resize(height: u32, width: u32, cfg: &ImageProcessorConfig) -> Result<(u32, u32)> {
+    let (h, w) = smart_resize(height, width, cfg.factor(), cfg.min_pixels, cfg.max_pixels)?;
+    let patches = (h / cfg.patch_size) as u64 * (w / cfg.patch_size) as u64;
+    if patches > MAX_IMAGE_PATCHES {
+        let most = MAX_IMAGE_PATCHES * (cfg.patch_size as u64).pow(2);
+        return Err(ModelError::BadImage {
+            height,
+            width,
+            reason: format!(
+                "resizes to {w} x {h} = {patches} patches, over the {MAX_IMAGE_PATCHES} one image may take: set max_pixels to at most {most}"
+            ),
+        });
+    }
+    Ok((h, w))
 }
 
 /// Metres that map to 1.0 in the depth channel of RGB-D input.
@@ -200,7 +269,7 @@ fn resized<'a>(
     cfg: &ImageProcessorConfig,
 ) -> Result<(std::borrow::Cow<'a, RgbImage>, (u32, u32))> {
     let (h0, w0) = (image.height(), image.width());
-    let (h, w) = smart_resize(h0, w0, cfg.factor(), cfg.min_pixels, cfg.max_pixels)?;
+    let (h, w) = bounded_resize(h0, w0, cfg)?;
     if (h, w) == (h0, w0) {
         Ok((std::borrow::Cow::Borrowed(image), (h, w)))
     } else {
@@ -263,6 +332,33 @@ mod tests {
         assert_eq!(smart_resize(200, 310, 28, 3136, 12544).unwrap(), (84, 112));
         assert!(smart_resize(10, 2500, 28, 3136, 12_845_056).unwrap_err().to_string().contains("exceeds 200"));
         assert!(smart_resize(0, 5, 28, 3136, 12_845_056).is_err());
+    }
+
+    #[test]
+    fn sizes_that_cannot_be_meant_are_named_errors() {
+        // min_pixels 0 lets a 10 px image round to nothing.
+        let e = smart_resize(10, 12, 28, 0, 12_845_056).unwrap_err().to_string();
+        assert!(e.contains("0 x 0 pixels") && e.contains("min_pixels 0"), "{e}");
+        // A 4K frame at the hub's max_pixels: 42k patches.
+        let e = resized_size(3840, 2160, &ImageProcessorConfig::default()).unwrap_err().to_string();
+        assert!(e.contains("3836 x 2156 = 42196 patches") && e.contains("max_pixels to at most 3211264"), "{e}");
+        let native = ImageProcessorConfig { max_pixels: 1_433_600, ..Default::default() };
+        assert_eq!(resized_size(1600, 900, &native).unwrap(), (1596, 896));
+        assert!(preprocess(&RgbImage::new(3840, 2160), &ImageProcessorConfig::default()).is_err());
+    }
+
+    #[test]
+    fn the_preprocessor_must_cut_the_patches_the_model_takes() {
+        let d = tempfile::tempdir().unwrap();
+        let model = crate::config::QwenVlConfig::from_json(
+            include_str!("../../tests/fixtures/config/qwen2_5_vl_3b_hub.json"),
+            Path::new("config.json"),
+        )
+        .unwrap();
+        assert_eq!(ImageProcessorConfig::for_model(d.path(), &model).unwrap(), ImageProcessorConfig::default());
+        std::fs::write(d.path().join("preprocessor_config.json"), r#"{"patch_size": 16}"#).unwrap();
+        let e = ImageProcessorConfig::for_model(d.path(), &model).unwrap_err().to_string();
+        assert!(e.contains("preprocessor_config.json") && e.contains("'patch_size' = 16") && e.contains("= 14"), "{e}");
     }
 
     #[test]
