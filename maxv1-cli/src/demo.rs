@@ -347,3 +347,23 @@ pub fn run(a: DemoArgs) -> Result<()> {
     println!("done in {:.1} s", total.elapsed().as_secs_f64());
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn configs_demo_toml_is_the_demos_training_run() {
+        let a = DemoArgs {
+            out: "maxv1-demo".into(),
+            quick: false,
+            seed: 0,
+            with_text_baseline: false,
+            epochs: None,
+            placement: DeviceArgs::default(),
+        };
+        let demo = demo_config(&a, &a.out.join("world"), Mode::Regression, "model");
+        let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/demo.toml");
+        assert_eq!(TrainConfig::from_file(&file).unwrap(), demo);
+    }
+}
