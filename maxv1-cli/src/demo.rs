@@ -213,7 +213,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
         cfg.scheduled_sampling.per_epoch,
         cfg.scheduled_sampling.cap
     );
-    let trained = crate::train::run_training(&cfg, false, false)?;
+    let trained = crate::train::run_training(&cfg, false, false, false)?;
     let train_s = t.elapsed().as_secs_f64();
     timings.insert("train".into(), train_s.into());
     println!(
@@ -227,7 +227,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
     if let Some(tc) = &text_cfg {
         next_stage("the text baseline: the same model and data, waypoints as text, cross-entropy");
         let t = Instant::now();
-        let s = crate::train::run_training(tc, false, false)?;
+        let s = crate::train::run_training(tc, false, false, false)?;
         timings.insert("train_text_baseline".into(), t.elapsed().as_secs_f64().into());
         println!("    {} steps in {:.1} s", s.steps, t.elapsed().as_secs_f64());
     }

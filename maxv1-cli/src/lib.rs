@@ -29,9 +29,10 @@ mod viz;
     long_about = None
 )]
 pub struct Cli {
-    /// Log level filter (error, warn, info, debug, trace), or RUST_LOG syntax.
-    #[arg(long, global = true, default_value = "warn")]
-    pub log: String,
+    /// Log filter: a level (error, warn, info, debug, trace) or RUST_LOG syntax
+    /// (`maxv1_train=info,warn`). Without it, the RUST_LOG environment variable, else `warn`.
+    #[arg(long, global = true)]
+    pub log: Option<String>,
     #[command(subcommand)]
     command: Command,
 }
@@ -85,7 +86,7 @@ where
             return Err(anyhow::anyhow!("{}", message.trim_start_matches("error: ").trim_end()));
         }
     };
-    init_tracing(&cli.log);
+    init_tracing(cli.log.as_deref());
     match cli.command {
         Command::Demo(a) => demo::run(a),
         Command::Synth(a) => synth::run(a),
@@ -101,11 +102,21 @@ where
     }
 }
 
-fn init_tracing(filter: &str) {
-    let filter =
-        tracing_subscriber::EnvFilter::try_new(filter).unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+fn init_tracing(flag: Option<&str>) {
+    use tracing_subscriber::EnvFilter;
+    let (asked, source) = match (flag, std::env::var("RUST_LOG")) {
+        (Some(f), _) => (f.to_string(), "--log"),
+        (None, Ok(env)) => (env, "RUST_LOG"),
+        (None, Err(_)) => ("warn".to_string(), "the default"),
+    };
+    let filter = EnvFilter::try_new(&asked).unwrap_or_else(|e| {
+        eprintln!("warning: {source} '{asked}' is not a log filter ({e}); logging warnings only");
+        EnvFilter::new("warn")
+    });
     // A second call (tests run several commands in one process) keeps the first subscriber.
-    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
+    // Colours only on a terminal: a log file or a batch scheduler's output gets plain text.
+    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_ansi(ansi).with_writer(std::io::stderr).try_init();
 }
 
 /// Parses `WxH`.

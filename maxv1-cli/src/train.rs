@@ -149,22 +149,47 @@ impl TrainArgs {
     }
 }
 
-/// The progress bar of a training run.
+/// The progress of a training run: a bar on a terminal; elsewhere (a log file, `nohup`, a
+/// batch scheduler) a plain line every `log_every` steps when `step_lines`.
 pub struct Progress {
     pb: ProgressBar,
     quiet: bool,
+    step_lines: bool,
+    log_every: usize,
+    started: Option<(Instant, usize)>,
 }
 
 impl Progress {
-    /// A bar (hidden when `quiet`, e.g. under tests).
-    pub fn new(quiet: bool) -> Progress {
+    /// A bar (hidden when `quiet`, e.g. under tests); `step_lines`: plain step lines where the
+    /// bar cannot be drawn.
+    pub fn new(quiet: bool, step_lines: bool) -> Progress {
         let pb = if quiet { ProgressBar::hidden() } else { ProgressBar::new(0) };
         pb.set_style(
             ProgressStyle::with_template("    step {pos}/{len} [{bar:28}] {msg} eta {eta}")
                 .expect("constant template")
                 .progress_chars("=> "),
         );
-        Progress { pb, quiet }
+        Progress { pb, quiet, step_lines, log_every: 1, started: None }
+    }
+
+    /// The plain line of step `l`: where it stands, its figures, and the time left at the pace
+    /// since the run (or its resume) started.
+    fn step_line(&self, l: &StepLog) -> String {
+        let total = self.pb.length().unwrap_or(0) as usize;
+        let eta = self.started.and_then(|(t0, first)| {
+            let done = l.step.checked_sub(first).filter(|&d| d > 0)?;
+            Some(t0.elapsed().as_secs_f64() / done as f64 * total.saturating_sub(l.step) as f64)
+        });
+        format!(
+            "    step {}/{total} epoch {} loss {:.4} lr {:.2e} p_ss {:.2} {:.1} samples/s eta {}",
+            l.step,
+            l.epoch + 1,
+            l.loss,
+            l.lr,
+            l.p_ss,
+            l.samples_per_s,
+            eta.map_or("-".into(), |s| indicatif::HumanDuration(std::time::Duration::from_secs_f64(s)).to_string())
+        )
     }
 
     fn say(&self, s: String) {
@@ -182,6 +207,8 @@ impl Progress {
 
 impl Observer for Progress {
     fn start(&mut self, i: &RunInfo) {
+        self.log_every = i.log_every.max(1);
+        self.started = Some((Instant::now(), i.start_step));
         self.pb.set_length(i.total_steps as u64);
         self.pb.set_position(i.start_step as u64);
         self.pb.reset_eta();
@@ -214,11 +241,18 @@ impl Observer for Progress {
     }
 
     fn step(&mut self, l: &StepLog) {
+        if self.step_lines && !self.quiet && self.pb.is_hidden() && l.step.is_multiple_of(self.log_every) {
+            println!("{}", self.step_line(l));
+        }
         self.pb.set_position(l.step as u64);
         self.pb.set_message(format!(
             "loss {:.3} lr {:.1e} p_ss {:.1} {:.1} samples/s",
             l.loss, l.lr, l.p_ss, l.samples_per_s
         ));
+    }
+
+    fn phase(&mut self, what: &str) {
+        self.pb.set_message(format!("{what} ..."));
     }
 
     fn validation(&mut self, v: &ValLog) {
@@ -271,11 +305,12 @@ fn interrupt_flag() -> Arc<AtomicBool> {
     .clone()
 }
 
-/// Runs a configured training with a progress bar; returns the summary.
-pub fn run_training(cfg: &TrainConfig, resume: bool, quiet: bool) -> Result<Summary> {
+/// Runs a configured training with a progress bar (and plain step lines off a terminal when
+/// `step_lines`); returns the summary.
+pub fn run_training(cfg: &TrainConfig, resume: bool, quiet: bool, step_lines: bool) -> Result<Summary> {
     let flag = interrupt_flag();
     flag.store(false, Ordering::SeqCst);
-    let mut progress = Progress::new(quiet);
+    let mut progress = Progress::new(quiet, step_lines);
     let s = train(cfg, resume, &mut progress, &flag)?;
     drop(progress);
     Ok(s)
@@ -301,7 +336,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
         cfg.out.display()
     );
     let t = Instant::now();
-    let s = run_training(&cfg, resume, false)?;
+    let s = run_training(&cfg, resume, false, true)?;
     println!(
         "{} after {} steps in {:.1} s; last loss {}",
         if s.interrupted { "stopped" } else { "done" },
@@ -316,10 +351,14 @@ pub fn run(a: TrainArgs) -> Result<()> {
         println!("checkpoint: {}", c.display());
     }
     println!(
-        "metrics: {}  loss curve: {}",
+        "metrics: {}  loss curve: {}  tensorboard --logdir {}",
         cfg.out.join("metrics.jsonl").display(),
-        cfg.out.join("loss_curve.png").display()
+        cfg.out.join("loss_curve.png").display(),
+        cfg.out.display()
     );
+    if s.skipped > 0 {
+        println!("{} training samples could not be loaded and were skipped (skip_bad_samples)", s.skipped);
+    }
     if s.interrupted {
         println!("resume with: maxv1 train --resume {}", cfg.out.display());
     }

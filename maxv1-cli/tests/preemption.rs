@@ -31,6 +31,7 @@ fn start_training(root: &Path, index: &Path, out: &Path, batch: usize) -> Child 
         .args(["train", "--model", "tiny", "--epochs", "1000", "--batch-size", &batch.to_string(), "--lr", "1e-3"])
         .args(["--index", index.to_str().unwrap(), "--dataroot", root.to_str().unwrap()])
         .args(["--out", out.to_str().unwrap()])
+        .env("RUST_LOG", "maxv1_train=info")
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -97,6 +98,11 @@ fn sigterm_checkpoints_then_exits_and_the_run_resumes() {
     let stdout = String::from_utf8_lossy(&done.stdout);
     assert!(done.status.success(), "{done:?}");
     assert!(stdout.contains("stopped after") && stdout.contains("resume with"), "{stdout}");
+    // Off a terminal, each step is a plain line (the bar cannot be drawn), and RUST_LOG is read.
+    assert!(stdout.contains("    step 1/10000 epoch 1 loss ") && stdout.contains(" samples/s eta "), "{stdout}");
+    let stderr = String::from_utf8_lossy(&done.stderr);
+    assert!(stderr.contains("model loaded from") && stderr.contains("written in"), "{stderr}");
+    assert!(!stderr.contains('\u{1b}'), "no colour codes in a log file: {stderr}");
     let step = checkpoint_step(&out);
     assert!(step >= 1, "checkpoint of step {step}");
 

@@ -148,6 +148,8 @@ pub fn build_index(db: &NuScenes, opts: &IndexOptions, progress: &(dyn Fn(usize)
             present: db.scene.len(),
         });
     }
+    let _span =
+        tracing::info_span!("indexing", version = %db.version, split = %opts.split, scenes = scenes.len()).entered();
     let keyframes = db.keyframe_lookup()?;
     let done = std::sync::atomic::AtomicUsize::new(0);
     let per_scene: Vec<Vec<IndexRecord>> = scenes
@@ -161,7 +163,9 @@ pub fn build_index(db: &NuScenes, opts: &IndexOptions, progress: &(dyn Fn(usize)
             Ok(scene_records(&scene, opts))
         })
         .collect::<Result<_>>()?;
-    Ok(per_scene.into_iter().flatten().collect())
+    let records: Vec<IndexRecord> = per_scene.into_iter().flatten().collect();
+    tracing::info!(records = records.len(), "indexed");
+    Ok(records)
 }
 
 /// Writes records as JSON Lines, atomically (temporary file, then rename).

@@ -14,7 +14,8 @@
 //! - [`lora`]: LoRA adapters (Burn's own) with ids and initialisation that resume exactly;
 //! - [`checkpoint`]: durable checkpoints that resume exactly;
 //! - [`run_lock`]: one trainer per run folder;
-//! - [`predict`]: batched inference into maxv1-eval's prediction records.
+//! - [`predict`]: batched inference into maxv1-eval's prediction records;
+//! - [`tensorboard`]: the run's curves as TensorBoard event files.
 #![deny(missing_docs)]
 
 pub mod checkpoint;
@@ -27,6 +28,7 @@ pub mod parallel;
 pub mod predict;
 pub mod run_lock;
 pub mod scheduled_sampling;
+pub mod tensorboard;
 pub mod trainer;
 
 pub use error::{Result, TrainError};

@@ -35,6 +35,7 @@ use crate::parallel::{Executor, MicroBatch, MicroOutcome};
 use crate::predict::{predict, spread};
 use crate::run_lock::RunLock;
 use crate::scheduled_sampling::{mix, stream, teacher_forcing};
+use crate::tensorboard::EventWriter;
 
 /// One line of `metrics.jsonl` per logged step.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -118,6 +119,8 @@ pub struct RunInfo {
     pub trainable_parameters: usize,
     /// Training samples per heading category.
     pub category_counts: [usize; 4],
+    /// Steps between logged steps (`log_every`).
+    pub log_every: usize,
 }
 
 /// Receives the progress of a run (the CLI draws a progress bar; tests record).
@@ -130,6 +133,8 @@ pub trait Observer {
     fn validation(&mut self, _log: &ValLog) {}
     /// A checkpoint was written.
     fn checkpoint(&mut self, _dir: &Path) {}
+    /// Work between steps begins: loading the model, writing a checkpoint, validating.
+    fn phase(&mut self, _what: &str) {}
 }
 
 /// An observer that ignores everything.
@@ -275,7 +280,7 @@ fn base_model_dir(cfg: &TrainConfig) -> PathBuf {
 }
 
 /// Runs (or with `resume`, continues) the training described by `cfg`. Writes into `cfg.out`:
-/// `train_config.json`, `metrics.jsonl`, `loss_curve.png`, `checkpoints/step-N/`, `latest`,
+/// `train_config.json`, `metrics.jsonl`, `tensorboard/`, `loss_curve.png`, `checkpoints/step-N/`, `latest`,
 /// `best/`. Returns when the steps are done, or early, after a checkpoint, when `stop` is set.
 pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &AtomicBool) -> Result<Summary> {
     cfg.validate()?;
@@ -315,6 +320,8 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
     maxv1_data::durable::write(&cfg_path, serde_json::to_string_pretty(cfg).expect("json").as_bytes())
         .map_err(|e| TrainError::io(&cfg_path, e))?;
 
+    obs.phase("loading the model");
+    let load = tracing::info_span!("loading the model", dir = %model_dir.display()).entered();
     let mut processor = Processor::from_dir(&model_dir, cfg.mode, cfg.fusion)?;
     if processor.settings.mode != cfg.mode || processor.settings.fusion != cfg.fusion {
         return Err(TrainError::Config {
@@ -356,6 +363,8 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
             .load(&p)
             .map_err(|e| TrainError::Checkpoint { path: p.clone(), reason: format!("optimizer state: {e:?}") })?;
     }
+    drop(load);
+    tracing::info!(parameters, trainable_parameters, "model loaded from {}", model_dir.display());
     let processor = Arc::new(processor);
 
     // Data.
@@ -424,9 +433,11 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
         parameters,
         trainable_parameters,
         category_counts: sampler.category_counts(),
+        log_every: cfg.log_every,
     });
 
     let (mut metrics, mut step_logs, mut val_logs) = MetricsFile::open(&out.join("metrics.jsonl"), state.step)?;
+    let mut events = EventWriter::create(&out.join(TENSORBOARD_DIR), resume.then_some(state.step))?;
     let mut state = state;
     let mut last_loss = None;
     let mut last_val = val_logs.last().map(|v| v.val.clone());
@@ -434,6 +445,7 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
 
     let validate = |model: &MaxV1, step: usize, epoch: usize| -> Result<Option<ValLog>> {
         let Some((src, idx)) = &val else { return Ok(None) };
+        let _span = tracing::info_span!("validation", step, samples = idx.len()).entered();
         let inference = model.valid();
         let p = predict(&inference, &processor, src, idx, cfg.batch_size, &|_| {})?;
         let gt: Vec<IndexRecord> = idx.iter().map(|&i| src.records[i].clone()).collect();
@@ -550,6 +562,7 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
             obs.step(&log);
             if state.step % cfg.log_every == 0 || state.step == total_steps {
                 or_save!(metrics.write(&log));
+                or_save!(events.scalars(log.step, &step_scalars(&log)));
                 step_logs.push(log);
             }
             let epoch_end = state.step % steps_per_epoch == 0 || state.step == total_steps;
@@ -572,15 +585,34 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
                 if let Some(key) = first_non_finite(&model) {
                     return Err(TrainError::NonFiniteWeights { key, step: state.step, last_checkpoint });
                 }
+                obs.phase("writing a checkpoint");
+                let t = Instant::now();
                 let dir = save_step(out, &model, &processor, &optim, &state, cfg.keep_checkpoints)?;
+                tracing::info!(
+                    step = state.step,
+                    "checkpoint {} written in {:.1} s",
+                    dir.display(),
+                    t.elapsed().as_secs_f64()
+                );
                 obs.checkpoint(&dir);
                 saved_step = state.step;
                 last_save = Instant::now();
                 last_checkpoint = Some(dir.clone());
                 step_dir = Some(dir);
             }
+            if val_now {
+                obs.phase("validating");
+            }
             if val_now && let Some(v) = or_save!(validate(&model, state.step, epoch)) {
+                tracing::info!(
+                    step = v.step,
+                    l2_avg = v.val.l2_avg.avg,
+                    l2_max = v.val.l2_max.avg,
+                    "validated on {} samples",
+                    v.val.n
+                );
                 or_save!(metrics.write(&v));
+                or_save!(events.scalars(v.step, &val_scalars(&v.val)));
                 obs.validation(&v);
                 if improves(state.best_val, v.val.l2_avg.avg) {
                     state.best_val = Some(v.val.l2_avg.avg);
@@ -625,8 +657,10 @@ fn check_fresh(out: &Path) -> Result<()> {
             out.display()
         ));
     }
-    let earlier: Vec<&str> =
-        ["metrics.jsonl", "train_config.json", "checkpoints"].into_iter().filter(|f| out.join(f).exists()).collect();
+    let earlier: Vec<&str> = ["metrics.jsonl", "train_config.json", "checkpoints", TENSORBOARD_DIR]
+        .into_iter()
+        .filter(|f| out.join(f).exists())
+        .collect();
     if !earlier.is_empty() {
         return refuse(format!(
             "{} holds {} of an earlier run that wrote no checkpoint: choose another --out, or remove them",
@@ -654,6 +688,35 @@ fn check_files(src: &ExampleSource, index: &Path) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// The folder of a run's TensorBoard event files (`tensorboard --logdir OUT`).
+pub const TENSORBOARD_DIR: &str = "tensorboard";
+
+/// A logged step as TensorBoard scalars.
+fn step_scalars(l: &StepLog) -> Vec<(&'static str, f64)> {
+    vec![
+        ("train/loss", l.loss),
+        ("train/lr", l.lr),
+        ("train/p_ss", l.p_ss),
+        ("train/ss_fraction", l.ss_fraction),
+        ("train/samples_per_s", l.samples_per_s),
+    ]
+}
+
+/// A validation as TensorBoard scalars: both L2 conventions at 1, 2, 3 s and their mean.
+fn val_scalars(v: &ValFigures) -> Vec<(&'static str, f64)> {
+    let (a, m) = (&v.l2_avg, &v.l2_max);
+    vec![
+        ("val/l2_avg_1s", a.at_1s),
+        ("val/l2_avg_2s", a.at_2s),
+        ("val/l2_avg_3s", a.at_3s),
+        ("val/l2_avg", a.avg),
+        ("val/l2_max_1s", m.at_1s),
+        ("val/l2_max_2s", m.at_2s),
+        ("val/l2_max_3s", m.at_3s),
+        ("val/l2_max", m.avg),
+    ]
 }
 
 /// Whether a validation L2 is a new best: a NaN or infinite one never is.

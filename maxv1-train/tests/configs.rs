@@ -76,7 +76,10 @@ fn the_paper_configurations_say_what_the_paper_says() {
         assert_eq!(c.precision, Precision::Bf16, "{name}");
     }
     let gpus = load("8-gpu.toml");
-    assert_eq!((gpus.devices, gpus.grad_accum, gpus.multi_device_optim), ((0..8).collect(), 1, MultiDeviceOptim::Sharded));
+    assert_eq!(
+        (gpus.devices, gpus.grad_accum, gpus.multi_device_optim),
+        ((0..8).collect(), 1, MultiDeviceOptim::Sharded)
+    );
     let lora = load("lora-3b.toml");
     let l = lora.lora.expect("a [lora] table");
     assert_eq!((l.rank, l.alpha, l.vision, l.targets.len()), (16, 32.0, false, 7));

@@ -161,6 +161,8 @@ impl NuScenes {
         if !dir.is_dir() {
             return Err(DataError::MissingTable { table: "scene", path: dir.join("scene.json") });
         }
+        let _span = tracing::info_span!("loading nuScenes tables", version, dataroot = %dataroot.display()).entered();
+        let t0 = std::time::Instant::now();
         let d = dir.as_path();
         let ann = opts.annotations;
         // The two big tables go to their own threads; the small ones share a third.
@@ -186,6 +188,12 @@ impl NuScenes {
             },
         );
         let (scene, sample, calibrated_sensor, sensor, log, map, category, attribute, visibility) = rest?;
+        tracing::info!(
+            scenes = scene.len(),
+            samples = sample.len(),
+            "tables loaded in {:.1} s",
+            t0.elapsed().as_secs_f64()
+        );
         Ok(NuScenes {
             dataroot,
             version: version.to_string(),
