@@ -138,6 +138,8 @@ fn synth_prepare_train_predict_metrics_viz() {
         i,
         "--dataroot",
         r,
+        "--model",
+        "tiny",
         "--max-steps",
         "2",
         "--lora-rank",
@@ -162,6 +164,8 @@ fn synth_prepare_train_predict_metrics_viz() {
         i,
         "--dataroot",
         r,
+        "--model",
+        "tiny",
         "--max-steps",
         "2",
         "--batch-size",
@@ -188,6 +192,12 @@ fn synth_prepare_train_predict_metrics_viz() {
         .unwrap_err();
     assert!(format!("{e:#}").contains("cannot be used with"), "{e:#}");
 
+    // A run must say what it fine-tunes: no silent tiny model.
+    let e =
+        maxv1(&["train", "--config", s(&cfg), "--index", i, "--dataroot", r, "--out", s(&d.path().join("nomodel"))])
+            .unwrap_err();
+    assert!(format!("{e:#}").contains("no model to train"), "{e:#}");
+    assert!(!d.path().join("nomodel").exists(), "nothing was written");
     // A folder that holds no model is named in the error.
     let e = maxv1(&["predict", "--model", s(d.path()), "--index", i, "--dataroot", r, "--out", s(&pred)]).unwrap_err();
     assert!(format!("{e:#}").contains("neither a run folder"), "{e:#}");

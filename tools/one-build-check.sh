@@ -6,14 +6,14 @@
 # dev-dependency turns on a feature of a crate the binary also uses, that crate and everything
 # above it (for ciborium: burn-pack, burn-core, all of burn and the maxv1 crates) is compiled
 # again for the tests. This compares the features of every package in both graphs and names
-# each one that differs.
+# each one that differs, for this machine's target (the one the two commands build).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 # Each package (name + version) with the sorted set of its feature lists: a crate can appear
 # more than once in a graph (built for build scripts and for the target, with other features).
 features() {
-  cargo tree ${CARGO_TREE_FLAGS---locked} --target all --prefix none -f '{p}|{f}' "$@" |
+  cargo tree ${CARGO_TREE_FLAGS---locked} --prefix none -f '{p}|{f}' "$@" |
     sed 's/ (\*)$//; s/ (proc-macro)//' | sort -u |
     awk -F '|' '{ v = "[" $2 "]"; if ($1 in s) s[$1] = s[$1] " " v; else s[$1] = v } END { for (k in s) print k "|" s[k] }' |
     sort -t '|' -k1,1

@@ -15,7 +15,8 @@ use crate::placement::DeviceArgs;
 /// Arguments of `maxv1 inspect`.
 #[derive(Debug, Args)]
 pub struct InspectArgs {
-    /// Checkpoint folder (config.json, safetensors, tokenizer.json, preprocessor_config.json).
+    /// Checkpoint folder (config.json, safetensors, tokenizer.json, preprocessor_config.json), or
+    /// a hub id `org/name[@revision]` from the HuggingFace cache.
     #[arg(long)]
     pub model: PathBuf,
     /// The image.
@@ -39,7 +40,8 @@ pub fn run(a: InspectArgs) -> Result<()> {
     let placement = a.placement.placement();
     let device = placement.device()?;
     let t = Instant::now();
-    let bb = Backbone::load(&a.model, &device).with_context(|| format!("loading {}", a.model.display()))?;
+    let dir = crate::model_dir(&a.model)?;
+    let bb = Backbone::load(&dir, &device).with_context(|| format!("loading {}", dir.display()))?;
     let (c, v) = (&bb.config.text, &bb.config.vision);
     println!(
         "{} from {} in {:.2} s on {} ({}): {:.3} B parameters; LLM {} layers x {} (heads {}, kv {}, head_dim {}), vocab rows {}, {} head; ViT {} blocks x {} (full attention {:?})",

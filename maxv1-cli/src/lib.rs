@@ -126,6 +126,16 @@ fn parse_size(s: &str) -> Result<(u32, u32), String> {
     Ok((p(w)?, p(h)?))
 }
 
+/// The folder a `--model` names: itself, or a hub id's snapshot in the HuggingFace cache
+/// (downloaded there first when missing and `HF_HUB_OFFLINE` is unset).
+fn model_dir(arg: &std::path::Path) -> Result<std::path::PathBuf> {
+    use maxv1_model::hub::{HubEnv, ModelSource};
+    let source = ModelSource::parse(&arg.to_string_lossy());
+    HubEnv::from_env()
+        .resolve(&source)?
+        .with_context(|| "`tiny` is a preset to train from scratch (maxv1 train --model tiny), not a model to load")
+}
+
 /// Creates a folder and names it in the error.
 fn create_dir(p: &std::path::Path) -> Result<()> {
     std::fs::create_dir_all(p).with_context(|| format!("creating {}", p.display()))

@@ -32,7 +32,9 @@ pub struct TrainArgs {
     /// Configuration file (TOML or JSON).
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Checkpoint folder (Qwen2.5-VL-3B/7B, MiMo-VL-7B, or one written by maxv1), or `tiny`.
+    /// What to fine-tune (required, here or in --config): a checkpoint folder (Qwen2.5-VL-3B/7B,
+    /// MiMo-VL-7B, or one written by maxv1), a hub id `org/name[@revision]` (found in the
+    /// HuggingFace cache, downloaded there if missing and HF_HUB_OFFLINE is unset), or `tiny`.
     #[arg(long)]
     pub model: Option<String>,
     /// Training index (`maxv1 prepare`).
@@ -379,7 +381,8 @@ fn parse_shard(s: &str) -> Result<(usize, usize), String> {
 /// The model and the samples of `maxv1 predict` and `maxv1 eval`.
 #[derive(Debug, Args)]
 pub struct ModelOnIndex {
-    /// A run folder of `maxv1 train` (its newest checkpoint), a checkpoint, or `best/`.
+    /// A run folder of `maxv1 train` (its newest checkpoint), a checkpoint, `best/`, or a hub id
+    /// of such a checkpoint.
     #[arg(long)]
     pub model: PathBuf,
     /// The index to predict (the ground truth for eval).
@@ -420,7 +423,7 @@ pub(crate) struct Loaded {
 }
 
 pub(crate) fn load(model: &Path, max_pixels: Option<u64>, placement: Placement) -> Result<Loaded> {
-    let dir = resolve(model)?;
+    let dir = resolve(&crate::model_dir(model)?)?;
     let mut processor = Processor::from_dir(&dir, Mode::Regression, false)?;
     if !dir.join(maxv1_model::planner::HEAD_FILE).is_file() && processor.settings.mode == Mode::Regression {
         bail!(

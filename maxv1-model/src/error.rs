@@ -26,6 +26,16 @@ pub enum ModelError {
     /// A backend, device or precision this build or machine cannot give.
     #[error("{0}")]
     Backend(String),
+    /// A hub model that cannot be found in the cache or downloaded.
+    #[error("hub model {id}@{revision}: {reason}")]
+    Hub {
+        /// `org/name`.
+        id: String,
+        /// Branch, tag or commit.
+        revision: String,
+        /// What failed, and what to do.
+        reason: String,
+    },
     /// Token ids and image grids that do not fit together.
     #[error("prompt and images do not match: {0}")]
     Mismatch(String),

@@ -10,6 +10,8 @@
 //!   forms;
 //! - [`chat`]: the checkpoint's tokenizer and chat template, image-pad expansion and the
 //!   waypoint placeholder token;
+//! - [`hub`]: `--model` as a folder, `tiny` or a hub id found in (or downloaded into) the
+//!   HuggingFace cache;
 //! - [`positions`]: the vision tower's window index and segment boundaries, its 2-D rotary
 //!   position ids, and the language model's 3-D M-RoPE position ids with the rope delta
 //!   (`get_rope_index`).
@@ -36,6 +38,7 @@ pub mod config;
 pub mod device;
 pub mod error;
 pub mod export;
+pub mod hub;
 pub mod planner;
 pub mod positions;
 pub mod preprocess;

@@ -80,7 +80,9 @@ impl ScheduledSamplingConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrainConfig {
-    /// A checkpoint folder (Qwen2.5-VL / MiMo-VL, or one written by `maxv1 train`), or `tiny`.
+    /// A checkpoint folder (Qwen2.5-VL / MiMo-VL, or one written by `maxv1 train`), a hub id
+    /// (`org/name[@revision]`, from the HuggingFace cache), or `tiny`. No default: a run must
+    /// say what it fine-tunes.
     pub model: String,
     /// Training index (`maxv1 prepare`).
     pub index: PathBuf,
@@ -176,7 +178,7 @@ pub struct TrainConfig {
 impl Default for TrainConfig {
     fn default() -> Self {
         TrainConfig {
-            model: "tiny".into(),
+            model: String::new(),
             index: PathBuf::from("train.jsonl"),
             dataroot: PathBuf::from("."),
             val_index: None,
@@ -284,6 +286,11 @@ impl TrainConfig {
         }
         if self.precision == Precision::Bf16 && !self.backend.supports_bf16() {
             return bad("bf16 needs a backend with bf16 (flex, wgpu, cuda), not ndarray");
+        }
+        if self.model.trim().is_empty() {
+            return bad(
+                "no model to train: set model (a checkpoint folder, a hub id such as Qwen/Qwen2.5-VL-3B-Instruct, or tiny)",
+            );
         }
         Ok(())
     }

@@ -22,6 +22,7 @@ use maxv1_eval::plot::plot_curves;
 use maxv1_eval::report::{ReportOptions, build_report};
 use maxv1_loss::{IGNORE_INDEX, distance_loss, next_token_cross_entropy};
 use maxv1_model::device::Placement;
+use maxv1_model::hub::{HubEnv, ModelSource};
 use maxv1_model::planner::{HEAD_FILE, MaxV1, Mode, NUM_WAYPOINTS, Processor, WaypointHead};
 use serde::{Deserialize, Serialize};
 
@@ -273,10 +274,12 @@ fn loss_curve(path: &Path, mode: Mode, steps: &[StepLog], vals: &[ValLog]) -> Re
     img.save(path).map_err(|e| TrainError::io(path, std::io::Error::other(e.to_string())))
 }
 
-/// The model a run starts from: `cfg.model`, or for the `tiny` preset the folder it is written
-/// to in the run (kept: a LoRA run resumes from it).
-fn base_model_dir(cfg: &TrainConfig) -> PathBuf {
-    if cfg.model == "tiny" { cfg.out.join("tiny-init") } else { PathBuf::from(&cfg.model) }
+/// The model a run starts from: `cfg.model` (a folder, or a hub id resolved in the HuggingFace
+/// cache), or for the `tiny` preset the folder it is written to in the run (kept: a LoRA run
+/// resumes from it).
+fn base_model_dir(cfg: &TrainConfig) -> Result<PathBuf> {
+    let source = ModelSource::parse(&cfg.model);
+    Ok(HubEnv::from_env().resolve(&source)?.unwrap_or_else(|| cfg.out.join("tiny-init")))
 }
 
 /// Runs (or with `resume`, continues) the training described by `cfg`. Writes into `cfg.out`:
@@ -310,7 +313,7 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
         (dir, state)
     } else {
         check_fresh(out)?;
-        let dir = base_model_dir(cfg);
+        let dir = base_model_dir(cfg)?;
         if cfg.model == "tiny" {
             maxv1_model::presets::write_tiny(&dir, cfg.seed)?;
         }
@@ -339,7 +342,7 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
     let mut model = match (&cfg.lora, resume) {
         // The checkpoint holds merged weights; LoRA continues from the base and the saved factors.
         (Some(l), true) => {
-            let mut m = MaxV1::load(&base_model_dir(cfg), &processor, cfg.seed, &device)?;
+            let mut m = MaxV1::load(&base_model_dir(cfg)?, &processor, cfg.seed, &device)?;
             m.head = WaypointHead::from_file(&model_dir.join(HEAD_FILE), processor.config.text.hidden_size, &device)?;
             crate::lora::restore(crate::lora::attach(m, l, cfg.seed)?, &model_dir.join(crate::lora::ADAPTER_FILE))?
         }
