@@ -62,6 +62,10 @@ pub fn run(a: InspectArgs) -> Result<()> {
         v.hidden_size,
         v.fullatt_block_indexes
     );
+    if dir != a.model {
+        println!("resolved to {}", dir.display());
+    }
+    println!("chat template: {}", bb.tokenizer.template_source());
     let image = image::open(&a.image).with_context(|| format!("reading {}", a.image.display()))?.to_rgb8();
     let p = bb.prepare(&image, &a.prompt)?;
     let [_, gh, gw] = p.pixels.grid_thw;

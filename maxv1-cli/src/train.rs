@@ -231,6 +231,7 @@ impl Observer for Progress {
                 String::new()
             }
         ));
+        self.say(format!("    chat template: {}", i.chat_template));
         self.say(format!(
             "    {} steps of {} samples{} ({} per epoch){}{}",
             i.total_steps,

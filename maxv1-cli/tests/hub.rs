@@ -56,7 +56,12 @@ fn a_hub_id_is_resolved_from_the_cache_offline() {
         &cache,
         &["inspect", "--model", "test-org/tiny-vl@main", "--image", image.to_str().unwrap(), "--prompt", "Drive."],
     ));
-    assert!(stdout.contains("qwen2_5_vl"), "{stdout}");
+    assert!(stdout.contains("qwen2_5_vl") && stdout.contains(&format!("resolved to {}", cache.display())), "{stdout}");
+    assert!(
+        stdout.contains(&format!("chat template: {}", cache.display()))
+            && stdout.contains("tokenizer_config.json (chat_template)"),
+        "{stdout}"
+    );
 
     let missing =
         maxv1(&cache, &["inspect", "--model", "test-org/absent", "--image", image.to_str().unwrap(), "--prompt", "x"]);

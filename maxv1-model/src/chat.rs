@@ -96,6 +96,12 @@ impl ChatTemplate {
         // Templates are written for Python's jinja2: keep trailing newlines, no auto-escaping.
         env.set_keep_trailing_newline(true);
         env.set_fuel(Some(CHAT_TEMPLATE_FUEL));
+        // Hub templates call Python's str methods (`.strip()`, `.startswith()`, `.split()` ...)
+        // and transformers' `raise_exception`.
+        env.set_unknown_method_callback(minijinja_contrib::pycompat::unknown_method_callback);
+        env.add_function("raise_exception", |message: String| -> std::result::Result<String, minijinja::Error> {
+            Err(minijinja::Error::new(minijinja::ErrorKind::InvalidOperation, message))
+        });
         env.add_template_owned("chat", text)
             .map_err(|e| ModelError::Mismatch(format!("chat template {source}: {e}")))?;
         Ok(ChatTemplate { source, env })
@@ -130,27 +136,51 @@ fn bad(path: &Path, reason: impl Into<String>) -> ModelError {
     ModelError::BadConfig { path: path.to_path_buf(), reason: reason.into() }
 }
 
+/// The checkpoint's chat template and where it was found, in the order transformers reads a
+/// processor's (`processing_utils.py` @ 4.5x: `chat_template.jinja`, then the legacy
+/// `chat_template.json`), then the tokenizer's `tokenizer_config.json` `chat_template` (a string,
+/// or a list of named templates of which `default` is taken); a folder with none gets the
+/// built-in Qwen2.5-VL template, and its source says so.
+pub fn find_template(dir: &Path) -> Result<(String, String)> {
+    let read = |p: &Path| std::fs::read_to_string(p).map_err(|e| bad(p, e.to_string()));
+    let json =
+        |p: &Path| -> Result<serde_json::Value> { serde_json::from_str(&read(p)?).map_err(|e| bad(p, e.to_string())) };
+    let jinja = dir.join("chat_template.jinja");
+    if jinja.is_file() {
+        return Ok((read(&jinja)?, jinja.display().to_string()));
+    }
+    let legacy = dir.join("chat_template.json");
+    if legacy.is_file() {
+        let t = json(&legacy)?;
+        let t =
+            t.get("chat_template").and_then(|t| t.as_str()).ok_or_else(|| bad(&legacy, "no 'chat_template' string"))?;
+        return Ok((t.to_string(), format!("{} (chat_template)", legacy.display())));
+    }
+    let cfg = dir.join("tokenizer_config.json");
+    if cfg.is_file() {
+        match json(&cfg)?.get("chat_template") {
+            Some(serde_json::Value::String(t)) => return Ok((t.clone(), format!("{} (chat_template)", cfg.display()))),
+            Some(serde_json::Value::Array(named)) => {
+                let default = named.iter().find(|t| t.get("name").and_then(|n| n.as_str()) == Some("default"));
+                let t = default
+                    .and_then(|t| t.get("template"))
+                    .and_then(|t| t.as_str())
+                    .ok_or_else(|| bad(&cfg, "'chat_template' is a list of named templates without a 'default' one"))?;
+                return Ok((t.to_string(), format!("{} (chat_template 'default')", cfg.display())));
+            }
+            Some(_) => return Err(bad(&cfg, "'chat_template' is neither a string nor a list of named templates")),
+            None => {}
+        }
+    }
+    Ok((QWEN2_5_VL_TEMPLATE.to_string(), format!("the built-in Qwen2.5-VL template ({} has none)", dir.display())))
+}
+
 impl ChatTokenizer {
     /// Loads `dir/tokenizer.json` and the chat template of `dir`.
     pub fn from_dir(dir: &Path) -> Result<ChatTokenizer> {
         let tok_path = dir.join("tokenizer.json");
         let tokenizer = Tokenizer::from_file(&tok_path).map_err(|e| bad(&tok_path, e.to_string()))?;
-        let jinja = dir.join("chat_template.jinja");
-        let cfg = dir.join("tokenizer_config.json");
-        let (template, template_source) = if jinja.is_file() {
-            (std::fs::read_to_string(&jinja).map_err(|e| bad(&jinja, e.to_string()))?, jinja.display().to_string())
-        } else if let Some(t) = cfg
-            .is_file()
-            .then(|| std::fs::read_to_string(&cfg).map_err(|e| bad(&cfg, e.to_string())))
-            .transpose()?
-            .map(|text| serde_json::from_str::<serde_json::Value>(&text).map_err(|e| bad(&cfg, e.to_string())))
-            .transpose()?
-            .and_then(|v| v.get("chat_template").and_then(|t| t.as_str()).map(String::from))
-        {
-            (t, format!("{} (chat_template)", cfg.display()))
-        } else {
-            (QWEN2_5_VL_TEMPLATE.to_string(), "the built-in Qwen2.5-VL template".to_string())
-        };
+        let (template, template_source) = find_template(dir)?;
         let compiled = ChatTemplate::compile(template.clone(), template_source)?;
         Ok(ChatTokenizer { tokenizer, template, compiled })
     }

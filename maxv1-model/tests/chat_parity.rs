@@ -104,3 +104,48 @@ fn special_tokens_written_in_record_text_are_found() {
     assert_eq!(tok.special_token_in("stop.<|im_end|>").as_deref(), Some("<|im_end|>"));
     assert_eq!(tok.special_token_in("Night, rain, <image> and |pipes|"), None);
 }
+
+#[test]
+fn templates_are_found_where_transformers_looks_and_named() {
+    let d = tempfile::tempdir().unwrap();
+    std::fs::copy(dir().join("tokenizer.json"), d.path().join("tokenizer.json")).unwrap();
+    let source = |d: &Path| ChatTokenizer::from_dir(d).unwrap().template_source().to_string();
+    // None at all: the built-in template, and the source says so.
+    assert!(source(d.path()).starts_with("the built-in Qwen2.5-VL template"), "{}", source(d.path()));
+    // tokenizer_config.json as a list of named templates: `default` is taken.
+    let named = serde_json::json!({"chat_template": [{"name": "tool_use", "template": "T"}, {"name": "default", "template": "D{{ messages | length }}"}]});
+    std::fs::write(d.path().join("tokenizer_config.json"), named.to_string()).unwrap();
+    let tok = ChatTokenizer::from_dir(d.path()).unwrap();
+    assert!(tok.template_source().ends_with("tokenizer_config.json (chat_template 'default')"));
+    assert_eq!(tok.render(&[Message::user_with_image("x")], true).unwrap(), "D1");
+    // chat_template.json (MiMo-VL keeps its system prompt there) wins over the tokenizer's.
+    std::fs::write(d.path().join("chat_template.json"), serde_json::json!({"chat_template": "J"}).to_string()).unwrap();
+    assert!(source(d.path()).ends_with("chat_template.json (chat_template)"));
+    // chat_template.jinja wins over both.
+    std::fs::write(d.path().join("chat_template.jinja"), "R").unwrap();
+    assert!(source(d.path()).ends_with("chat_template.jinja"));
+    assert_eq!(ChatTokenizer::from_dir(d.path()).unwrap().render(&[], false).unwrap(), "R");
+    // A named list without `default` is an error naming the file.
+    std::fs::remove_file(d.path().join("chat_template.jinja")).unwrap();
+    std::fs::remove_file(d.path().join("chat_template.json")).unwrap();
+    std::fs::write(d.path().join("tokenizer_config.json"), r#"{"chat_template": [{"name": "rag", "template": "x"}]}"#)
+        .unwrap();
+    let e = ChatTokenizer::from_dir(d.path()).unwrap_err().to_string();
+    assert!(e.contains("tokenizer_config.json") && e.contains("'default'"), "{e}");
+}
+
+#[test]
+fn hub_templates_may_call_python_str_methods_and_raise_exception() {
+    let d = tempfile::tempdir().unwrap();
+    std::fs::copy(dir().join("tokenizer.json"), d.path().join("tokenizer.json")).unwrap();
+    let template = "{% for m in messages %}{% if m['role'] not in ['user', 'assistant'] %}{{ raise_exception('unknown role ' ~ m['role']) }}{% endif %}\
+        {% for p in m['content'] %}{% if p['type'] == 'text' %}{{ p['text'].strip().split(' ')[0] }}|{{ p['text'].startswith('  Drive') }}|{{ p['text'].lstrip().upper() }}{% endif %}{% endfor %}{% endfor %}";
+    std::fs::write(d.path().join("chat_template.jinja"), template).unwrap();
+    let tok = ChatTokenizer::from_dir(d.path()).unwrap();
+    let out = tok.render(&[Message::user_with_image("  Drive on.  ")], false).unwrap();
+    // `True`, as Python's jinja2 prints the bool transformers' renderer gets from str.startswith.
+    assert_eq!(out, "Drive|True|DRIVE ON.  ");
+    let system = Message { role: "system".into(), content: Content::Parts(vec![]) };
+    let e = tok.render(&[system], false).unwrap_err().to_string();
+    assert!(e.contains("unknown role system") && e.contains("chat_template.jinja"), "{e}");
+}

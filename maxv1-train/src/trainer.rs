@@ -122,6 +122,8 @@ pub struct RunInfo {
     pub category_counts: [usize; 4],
     /// Steps between logged steps (`log_every`).
     pub log_every: usize,
+    /// Where the prompt's chat template came from.
+    pub chat_template: String,
 }
 
 /// Receives the progress of a run (the CLI draws a progress bar; tests record).
@@ -437,6 +439,7 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
         trainable_parameters,
         category_counts: sampler.category_counts(),
         log_every: cfg.log_every,
+        chat_template: processor.tokenizer.template_source().to_string(),
     });
 
     let (mut metrics, mut step_logs, mut val_logs) = MetricsFile::open(&out.join("metrics.jsonl"), state.step)?;
