@@ -198,6 +198,35 @@ fn synth_prepare_train_predict_metrics_viz() {
             .unwrap_err();
     assert!(format!("{e:#}").contains("no model to train"), "{e:#}");
     assert!(!d.path().join("nomodel").exists(), "nothing was written");
+    // Any key from the command line, recorded for the resume.
+    let set = d.path().join("set");
+    let set_args =
+        ["--set", "scheduled_sampling.enabled=false", "--set", "checkpoint_minutes=5", "--set", "log_every=1"];
+    maxv1(
+        &[
+            &["train", "--model", "tiny", "--index", i, "--dataroot", r, "--max-steps", "1", "--out", s(&set)][..],
+            &set_args,
+        ]
+        .concat(),
+    )
+    .unwrap();
+    let set_cfg = maxv1_train::trainer::run_config(&set).unwrap();
+    assert_eq!((set_cfg.scheduled_sampling.enabled, set_cfg.checkpoint_minutes), (false, 5.0));
+    let e = maxv1(&[
+        "train",
+        "--model",
+        "tiny",
+        "--index",
+        i,
+        "--dataroot",
+        r,
+        "--set",
+        "warmup=3",
+        "--out",
+        s(&d.path().join("y")),
+    ])
+    .unwrap_err();
+    assert!(format!("{e:#}").contains("unknown key 'warmup'"), "{e:#}");
     // A folder that holds no model is named in the error.
     let e = maxv1(&["predict", "--model", s(d.path()), "--index", i, "--dataroot", r, "--out", s(&pred)]).unwrap_err();
     assert!(format!("{e:#}").contains("neither a run folder"), "{e:#}");

@@ -100,6 +100,10 @@ pub struct TrainArgs {
     /// overridden by --epochs / --max-steps).
     #[arg(long, conflicts_with_all = ["config", "model", "index", "out"])]
     pub resume: Option<PathBuf>,
+    /// Any configuration key, `key=value` (repeatable): `--set scheduled_sampling.cap=0.5`,
+    /// `--set checkpoint_every=500`, `--set lora.rank=8`; applied after the file and the flags.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
     #[command(flatten)]
     pub placement: DeviceArgs,
 }
@@ -147,6 +151,10 @@ impl TrainArgs {
         }
         let p = self.placement.over(Placement { backend: c.backend, index: c.device, precision: c.precision });
         (c.backend, c.device, c.precision) = (p.backend, p.index, p.precision);
+        for kv in &self.set {
+            let (k, v) = kv.split_once('=').with_context(|| format!("--set {kv}: expected KEY=VALUE"))?;
+            c.set(k.trim(), v.trim())?;
+        }
         Ok((c, resume))
     }
 }

@@ -75,13 +75,20 @@ fn checkpoint_step(out: &Path) -> usize {
     serde_json::from_str::<serde_json::Value>(&state).unwrap()["step"].as_u64().unwrap() as usize
 }
 
+/// A training of `batch` samples a step into `dir/run`, past its first step: the trainer, the
+/// world's dataroot and index, and the run folder.
+fn training_under_way(dir: &Path, batch: usize) -> (Child, PathBuf, PathBuf, PathBuf) {
+    let (root, index) = world(dir);
+    let out = dir.join("run");
+    let mut child = start_training(&root, &index, &out, batch);
+    wait_for_a_step(&mut child, &out);
+    (child, root, index, out)
+}
+
 #[test]
 fn sigterm_checkpoints_then_exits_and_the_run_resumes() {
     let d = tempfile::tempdir().unwrap();
-    let (root, index) = world(d.path());
-    let out = d.path().join("run");
-    let mut child = start_training(&root, &index, &out, 1);
-    wait_for_a_step(&mut child, &out);
+    let (child, root, index, out) = training_under_way(d.path(), 1);
 
     // Meanwhile a second trainer on the same folder is refused, naming the first.
     let second = Command::new(BIN)
@@ -114,12 +121,9 @@ fn sigterm_checkpoints_then_exits_and_the_run_resumes() {
 #[test]
 fn a_second_signal_exits_at_once() {
     let d = tempfile::tempdir().unwrap();
-    let (root, index) = world(d.path());
-    let out = d.path().join("run");
     // Steps of 48 samples take long enough that the second signal lands while the first one's
     // step is still running (two signals sent back to back would merge into one).
-    let mut child = start_training(&root, &index, &out, 48);
-    wait_for_a_step(&mut child, &out);
+    let (mut child, _, _, out) = training_under_way(d.path(), 48);
     let stderr = child.stderr.take().unwrap();
     let (tx, lines) = std::sync::mpsc::channel();
     std::thread::spawn(move || {

@@ -295,6 +295,40 @@ impl TrainConfig {
         Ok(())
     }
 
+    /// Sets one key from the command line (`--set key=value`): `key` is a field, or a table's
+    /// field with a dot (`scheduled_sampling.cap`, `lora.rank`); `value` is read as a TOML value
+    /// (`2e-5`, `true`, `[0, 1]`, `"cuda"`), or as a string when it is not one (`cuda`). An
+    /// unknown key or a value of the wrong type is an error naming both.
+    pub fn set(&mut self, key: &str, value: &str) -> Result<()> {
+        let bad = |reason: String| TrainError::Config { path: None, reason: format!("--set {key}={value}: {reason}") };
+        let parsed: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
+            .ok()
+            .and_then(|mut t| t.remove("v"))
+            .unwrap_or_else(|| toml::Value::String(value.to_string()));
+        let parsed = serde_json::to_value(parsed).map_err(|e| bad(e.to_string()))?;
+        let mut tree = serde_json::to_value(&*self).expect("json");
+        let mut node = &mut tree;
+        let parts: Vec<&str> = key.split('.').collect();
+        for (i, part) in parts.iter().enumerate() {
+            let obj = match node {
+                serde_json::Value::Null if parts[..i] == ["lora"] => {
+                    // The absent optional `[lora]` table: start it from its defaults.
+                    *node = serde_json::to_value(LoraConfig::default()).expect("json");
+                    node.as_object_mut().expect("a table")
+                }
+                serde_json::Value::Object(o) => o,
+                _ => return Err(bad(format!("'{}' is not a table", parts[..i].join(".")))),
+            };
+            if !obj.contains_key(*part) {
+                return Err(bad(format!("unknown key '{}'", parts[..=i].join("."))));
+            }
+            node = obj.get_mut(*part).expect("checked");
+        }
+        *node = parsed;
+        *self = serde_json::from_value(tree).map_err(|e| bad(e.to_string()))?;
+        Ok(())
+    }
+
     /// The keys, other than [`RESUMABLE_KEYS`], whose values differ from `saved`, each as
     /// `key: saved -> now`.
     pub fn changes_breaking_resume(&self, saved: &TrainConfig) -> Vec<String> {
@@ -353,6 +387,29 @@ mod tests {
         assert!((c.lr_at(9, 14) - 0.5).abs() < 1e-12);
         let l = TrainConfig { lr: 2.0, schedule: LrSchedule::Linear, ..Default::default() };
         assert_eq!(l.lr_at(5, 10), 1.0);
+    }
+
+    #[test]
+    fn any_key_can_be_set_from_the_command_line() {
+        let mut c = TrainConfig::default();
+        c.set("lr", "2e-5").unwrap();
+        c.set("scheduled_sampling.cap", "0.5").unwrap();
+        c.set("devices", "[0, 1]").unwrap();
+        c.set("backend", "ndarray").unwrap();
+        c.set("max_pixels", "200704").unwrap();
+        c.set("lora.rank", "8").unwrap();
+        assert_eq!((c.lr, c.scheduled_sampling.cap, c.devices.clone()), (2e-5, 0.5, vec![0, 1]));
+        assert_eq!(
+            (c.backend, c.max_pixels, c.lora.as_ref().map(|l| l.rank)),
+            (Backend::Ndarray, Some(200704), Some(8))
+        );
+        assert_eq!(c.lora.as_ref().unwrap().alpha, LoraConfig::default().alpha, "the rest of [lora] from its defaults");
+        let e = c.set("learning_rate", "1").unwrap_err().to_string();
+        assert!(e.contains("--set learning_rate=1") && e.contains("unknown key 'learning_rate'"), "{e}");
+        let e = c.set("scheduled_sampling.capp", "1").unwrap_err().to_string();
+        assert!(e.contains("unknown key 'scheduled_sampling.capp'"), "{e}");
+        let e = c.set("batch_size", "eight").unwrap_err().to_string();
+        assert!(e.contains("batch_size") && e.contains("eight"), "{e}");
     }
 
     #[test]
