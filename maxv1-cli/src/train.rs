@@ -400,7 +400,9 @@ pub struct ModelOnIndex {
     /// Dataroot of its images (and, for eval, of the tables: collision rate, pictures).
     #[arg(long)]
     pub dataroot: PathBuf,
-    /// Samples in flight at once.
+    /// Samples decoded and predicted in parallel, one chunk at a time: each sample runs its own
+    /// forward passes on its own thread (not a padded tensor batch), so this sets how many
+    /// threads and images are in memory at once.
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
     #[command(flatten)]
