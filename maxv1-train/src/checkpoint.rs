@@ -100,23 +100,23 @@ pub fn update_state(dir: &Path, state: &TrainState) -> Result<()> {
 /// The module path of the first parameter of `model` holding a NaN or an infinity.
 pub fn first_non_finite(model: &MaxV1) -> Option<String> {
     struct Finite {
-        path: Vec<String>,
+        path: crate::lora::PathStack,
         found: Option<String>,
     }
     impl ModuleVisitor for Finite {
         fn enter_module(&mut self, name: &str, _: &str) {
-            self.path.push(name.to_string());
+            self.path.enter(name);
         }
         fn exit_module(&mut self, _: &str, _: &str) {
-            self.path.pop();
+            self.path.exit();
         }
         fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
             if self.found.is_none() && !param.val().is_finite().all().into_scalar::<bool>() {
-                self.found = Some(self.path.join("."));
+                self.found = Some(self.path.key());
             }
         }
     }
-    let mut v = Finite { path: Vec::new(), found: None };
+    let mut v = Finite { path: Default::default(), found: None };
     model.visit(&mut v);
     v.found
 }

@@ -84,14 +84,18 @@ impl LoraConfig {
 
 /// Tracks the module path during a visit or a map.
 #[derive(Default)]
-struct PathStack(Vec<String>);
+pub(crate) struct PathStack(Vec<String>);
 
 impl PathStack {
-    fn enter(&mut self, name: &str) {
+    pub(crate) fn enter(&mut self, name: &str) {
         self.0.push(name.to_string());
     }
-    fn exit(&mut self) {
+    pub(crate) fn exit(&mut self) {
         self.0.pop();
+    }
+    /// The current path, `text.layers.3.q_proj.weight`.
+    pub(crate) fn key(&self) -> String {
+        self.0.join(".")
     }
     /// `Some(key)` when the current parameter is a LoRA factor: `<base path>.lora_a` / `.lora_b`.
     fn factor_key(&self) -> Option<String> {

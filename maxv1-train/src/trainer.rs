@@ -606,7 +606,7 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
                 last_checkpoint = Some(dir.clone());
                 step_dir = Some(dir);
             }
-            if val_now {
+            if val_now && val.is_some() {
                 obs.phase("validating");
             }
             if val_now && let Some(v) = or_save!(validate(&model, state.step, epoch)) {
