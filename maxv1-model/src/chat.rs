@@ -200,7 +200,8 @@ impl ChatTokenizer {
     /// written out inside `text`. Text from a record must not hold one: the tokenizer would read
     /// it as that token, not as characters, and break the sample's layout.
     pub fn special_token_in(&self, text: &str) -> Option<String> {
-        let decoder = self.tokenizer.get_added_tokens_decoder();
+        // Borrowed, not `get_added_tokens_decoder()`'s copy: this runs for every prompt.
+        let decoder = self.tokenizer.get_added_vocabulary().get_added_tokens_decoder();
         let mut specials: Vec<&str> =
             decoder.values().filter(|t| t.special && !t.content.is_empty()).map(|t| t.content.as_str()).collect();
         specials.sort_unstable();
