@@ -54,9 +54,7 @@ pub fn prompt_ids(
     prompt: &str,
 ) -> Result<Vec<u32>> {
     if let Some(token) = tokenizer.special_token_in(prompt) {
-        return Err(ModelError::Mismatch(format!(
-            "the prompt holds the special token '{token}' as text (from a description or instruction?): it would be read as that token; remove it"
-        )));
+        return Err(ModelError::SpecialTokenInPrompt { token: token.to_string() });
     }
     let text = tokenizer.render(&[Message::user_with_image(prompt)], true)?;
     let merge = config.vision.spatial_merge_size as u32;
@@ -123,7 +121,7 @@ impl Backbone {
                     .into_data()
                     .convert::<f32>()
                     .try_to_vec::<f32>()
-                    .map_err(|e| ModelError::Mismatch(format!("{e:?}")))?,
+                    .map_err(|e| ModelError::Readback { what: "logits".into(), reason: format!("{e:?}") })?,
             );
         }
         Ok(out)

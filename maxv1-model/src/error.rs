@@ -44,9 +44,82 @@ pub enum ModelError {
         /// What is wrong, or the bound it broke.
         reason: String,
     },
+    /// A tensor the architecture needs is not in the checkpoint.
+    #[error("{}: no tensor '{key}'{}", .origin.display(), expected_shape(.expected))]
+    MissingTensor {
+        /// The key (hub spelling).
+        key: String,
+        /// The checkpoint folder or file.
+        origin: PathBuf,
+        /// The shape the configuration implies, when known.
+        expected: Option<Vec<usize>>,
+    },
+    /// A tensor of another shape than the configuration implies.
+    #[error("{}: tensor '{key}' has shape {found:?}, expected {expected:?}", .file.display())]
+    ShapeMismatch {
+        /// The key.
+        key: String,
+        /// The safetensors file holding it.
+        file: PathBuf,
+        /// Its shape in the file.
+        found: Vec<usize>,
+        /// The shape the configuration implies.
+        expected: Vec<usize>,
+    },
+    /// A tensor that cannot be read as stored: a dtype other than bf16 and f32, bytes that do
+    /// not fill its shape, a 2-D view of a tensor that is not 2-D, a tensor read twice.
+    #[error("{}: tensor '{key}' {reason}", .file.display())]
+    BadTensor {
+        /// The key.
+        key: String,
+        /// The safetensors file holding it.
+        file: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+    /// The tokenizer failed to encode or decode.
+    #[error("tokenizer: {0}")]
+    Tokenizer(String),
+    /// Prompt text (a description or instruction) that holds a special token as text.
+    #[error(
+        "the prompt holds the special token '{token}' as text (from a description or instruction?): it would be read as that token; remove it"
+    )]
+    SpecialTokenInPrompt {
+        /// The token.
+        token: String,
+    },
     /// Token ids and image grids that do not fit together.
     #[error("prompt and images do not match: {0}")]
-    Mismatch(String),
+    PromptImages(String),
+    /// A regression sample whose answer is not the 10 waypoint placeholders.
+    #[error("a regression sample ends with 10 waypoint placeholders; this one has {answer_tokens} answer tokens")]
+    NotWaypointSample {
+        /// Tokens after the prompt.
+        answer_tokens: usize,
+    },
+    /// A text-baseline training sample without an answer.
+    #[error("a text-baseline training sample needs an answer")]
+    MissingAnswer,
+    /// A decoded waypoint that is not finite (a diverged model).
+    #[error("waypoint {step} is not finite: {value:?}")]
+    NonFinite {
+        /// Its step (1-based).
+        step: usize,
+        /// Its values.
+        value: Vec<f32>,
+    },
+    /// Tensor values that could not be read back from the device.
+    #[error("reading {what} back from the device: {reason}")]
+    Readback {
+        /// What was read.
+        what: String,
+        /// The backend's error.
+        reason: String,
+    },
+}
+
+fn expected_shape(shape: &Option<Vec<usize>>) -> String {
+    shape.as_ref().map(|s| format!(" (expected shape {s:?})")).unwrap_or_default()
 }
 
 /// Result alias of this crate.

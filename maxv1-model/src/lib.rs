@@ -18,6 +18,8 @@
 //!
 //! - [`device`]: the backend (flex, ndarray, wgpu, cuda), device and precision chosen at run time;
 //! - [`weights`]: checkpoint tensors (single file or shards, both key spellings, bf16 / f32);
+//! - [`attention`]: attention within segments (vision windows, images) and causal attention,
+//!   in bounded blocks of scores;
 //! - [`vision`]: the Qwen2.5-ViT vision tower in Burn;
 //! - [`text`]: the Qwen2 decoder with M-RoPE, GQA and a KV cache;
 //! - [`backbone`]: a checkpoint folder behind one API (prepare, prefill, greedy decoding);
@@ -32,6 +34,7 @@
 //! ```
 #![deny(missing_docs)]
 
+pub mod attention;
 pub mod backbone;
 pub mod chat;
 pub mod config;

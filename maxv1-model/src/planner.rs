@@ -373,7 +373,10 @@ impl Processor {
 }
 
 fn to_vec<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
-    t.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| ModelError::Mismatch(format!("{e:?}")))
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .map_err(|e| ModelError::Readback { what: "waypoints".into(), reason: format!("{e:?}") })
 }
 
 impl MaxV1 {
@@ -456,9 +459,7 @@ impl MaxV1 {
         let device = self.device();
         let n = s.ids.len() - s.prompt_len;
         if n != NUM_WAYPOINTS || s.ids[s.prompt_len..].iter().any(|&t| t as usize != self.waypoint_token_id) {
-            return Err(ModelError::Mismatch(format!(
-                "a regression sample ends with {NUM_WAYPOINTS} waypoint placeholders; this one has {n} answer tokens"
-            )));
+            return Err(ModelError::NotWaypointSample { answer_tokens: n });
         }
         let emb = self.embed(s, &s.ids, &device)?;
         let answer = emb.clone().narrow(0, s.prompt_len, n) + self.head.encode(prev);
@@ -492,7 +493,7 @@ impl MaxV1 {
             let w = self.head.decode(h);
             let v = to_vec(w.clone())?;
             if !v.iter().all(|x| x.is_finite()) {
-                return Err(ModelError::Mismatch(format!("waypoint {} is not finite: {v:?}", t + 1)));
+                return Err(ModelError::NonFinite { step: t + 1, value: v });
             }
             *slot = [v[0], v[1]];
             prev = w;
@@ -507,7 +508,7 @@ impl MaxV1 {
         let device = self.device();
         let n = s.ids.len() - s.prompt_len;
         if n == 0 {
-            return Err(ModelError::Mismatch("a text-baseline training sample needs an answer".into()));
+            return Err(ModelError::MissingAnswer);
         }
         let emb = self.embed(s, &s.ids, &device)?;
         let h = self.text.hidden(emb, &s.positions, &mut KvCache::default());

@@ -108,12 +108,12 @@ pub fn rope_index(input_ids: &[u32], image_token_id: u32, grids: &[[u32; 3]], me
             continue;
         }
         let &[t, gh, gw] = images.next().ok_or_else(|| {
-            ModelError::Mismatch(format!("image token at position {i} but only {} image grids", grids.len()))
+            ModelError::PromptImages(format!("image token at position {i} but only {} image grids", grids.len()))
         })?;
         let (lh, lw) = ((gh / merge) as i64, (gw / merge) as i64);
         let n = (t as i64 * lh * lw) as usize;
         if input_ids[i..].len() < n || input_ids[i..i + n].iter().any(|&id| id != image_token_id) {
-            return Err(ModelError::Mismatch(format!(
+            return Err(ModelError::PromptImages(format!(
                 "the image at token {i} has grid {:?} and needs {n} consecutive image tokens",
                 [t, gh, gw]
             )));
@@ -133,7 +133,7 @@ pub fn rope_index(input_ids: &[u32], image_token_id: u32, grids: &[[u32; 3]], me
         i += n;
     }
     if images.next().is_some() {
-        return Err(ModelError::Mismatch(format!("{} image grids but fewer images in the prompt", grids.len())));
+        return Err(ModelError::PromptImages(format!("{} image grids but fewer images in the prompt", grids.len())));
     }
     let max = pos.iter().flatten().copied().max().unwrap_or(-1);
     Ok(RopePositions { rope_delta: max + 1 - input_ids.len() as i64, positions: pos })

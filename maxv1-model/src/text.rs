@@ -5,9 +5,10 @@
 
 use burn::module::{Module, Param};
 use burn::nn::Linear;
-use burn::tensor::activation::{silu, softmax};
+use burn::tensor::activation::silu;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
+use crate::attention::causal_attention;
 use crate::config::TextConfig;
 use crate::error::{ModelError, Result};
 use crate::export::{NamedTensor, push, push_linear};
@@ -123,12 +124,12 @@ impl TextModel {
             return if image_rows.is_empty() {
                 Ok(emb)
             } else {
-                Err(ModelError::Mismatch(format!("{} image tokens but no vision features", image_rows.len())))
+                Err(ModelError::PromptImages(format!("{} image tokens but no vision features", image_rows.len())))
             };
         };
         let [m, _] = vision.dims();
         if m != image_rows.len() {
-            return Err(ModelError::Mismatch(format!("{} image tokens but {m} vision features", image_rows.len())));
+            return Err(ModelError::PromptImages(format!("{} image tokens but {m} vision features", image_rows.len())));
         }
         // Gather from [embeddings; vision]: row i is embedding i, or vision row k for the k-th image token.
         let mut source: Vec<i64> = (0..ids.len() as i64).collect();
@@ -234,11 +235,7 @@ impl TextModel {
         let (hd, heads, kvh) = (self.head_dim, self.heads, self.kv_heads);
         let (cos, sin) = self.rope(positions, &device);
         let past = cache.len;
-        // Causal mask over [past + new]: new token i sees keys 0..=past + i.
         let total = past + l;
-        let mask: Vec<f32> =
-            (0..l * total).map(|k| if k % total <= past + k / total { 0.0 } else { f32::NEG_INFINITY }).collect();
-        let mask = Tensor::<2>::from_data(TensorData::new(mask, [l, total]), &device).unsqueeze_dim::<3>(0);
         let mut hidden = Vec::new();
         if all {
             hidden.push(x.clone());
@@ -265,8 +262,7 @@ impl TextModel {
             let rep = heads / kvh;
             let expand = |t: Tensor<3>| t.unsqueeze_dim::<4>(1).repeat_dim(1, rep).reshape([heads, total, hd]);
             let (k, v) = (expand(k), expand(v));
-            let scores = q.matmul(k.swap_dims(1, 2)).mul_scalar((hd as f64).powf(-0.5)) + mask.clone();
-            let attn = softmax(scores, 2).matmul(v).swap_dims(0, 1).reshape([l, d]);
+            let attn = causal_attention(q, k, v, past, (hd as f64).powf(-0.5)).swap_dims(0, 1).reshape([l, d]);
             x = x + layer.o_proj.forward(attn);
             let h = layer.post_attention_layernorm.forward(x.clone());
             x = x + layer.down_proj.forward(silu(layer.gate_proj.forward(h.clone())) * layer.up_proj.forward(h));

@@ -5,10 +5,11 @@
 
 use burn::module::{Module, Param};
 use burn::nn::Linear;
-use burn::tensor::activation::{gelu, silu, softmax};
+use burn::tensor::activation::{gelu, silu};
 use burn::tensor::{DType, Device, FloatDType, Int, Tensor, TensorData};
 use rand::SeedableRng;
 
+use crate::attention::segment_attention;
 use crate::config::VisionConfig;
 use crate::error::Result;
 use crate::export::{NamedTensor, push, push_linear};
@@ -83,16 +84,6 @@ pub(crate) fn rotate_half(x: Tensor<3>) -> Tensor<3> {
     let a = x.clone().narrow(2, 0, d / 2);
     let b = x.narrow(2, d / 2, d / 2);
     Tensor::cat(vec![b.neg(), a], 2).reshape([n, h, d])
-}
-
-/// Additive mask: 0 inside the same segment of `cu`, -inf elsewhere.
-fn segment_mask(cu: &[usize], n: usize, device: &Device) -> Tensor<2> {
-    let mut seg = vec![0usize; n];
-    for (i, w) in cu.windows(2).enumerate() {
-        seg[w[0]..w[1]].fill(i);
-    }
-    let data: Vec<f32> = (0..n * n).map(|k| if seg[k / n] == seg[k % n] { 0.0 } else { f32::NEG_INFINITY }).collect();
-    Tensor::from_data(TensorData::new(data, [n, n]), device)
 }
 
 impl VisionTower {
@@ -219,11 +210,10 @@ impl VisionTower {
             .select(0, order.clone())
             .unsqueeze_dim::<3>(1);
         let mut x = pixel_values.matmul(self.patch_embed.val()).select(0, order);
-        let window_mask = segment_mask(&layout.cu_window_seqlens, n, &device);
-        let full_mask = segment_mask(&layout.cu_seqlens, n, &device);
         let scale = (hd as f64).powf(-0.5);
         for (b, blk) in self.blocks.iter().enumerate() {
-            let mask = if self.full_attention.contains(&b) { full_mask.clone() } else { window_mask.clone() };
+            let segments =
+                if self.full_attention.contains(&b) { &layout.cu_seqlens } else { &layout.cu_window_seqlens };
             let qkv = blk.qkv.forward(blk.norm1.forward(x.clone())).reshape([n, 3, self.heads, hd]);
             let q = qkv.clone().narrow(1, 0, 1).reshape([n, self.heads, hd]);
             let k = qkv.clone().narrow(1, 1, 1).reshape([n, self.heads, hd]);
@@ -232,8 +222,7 @@ impl VisionTower {
             let k = k.clone() * cos.clone() + rotate_half(k) * sin.clone();
             // [heads, N, hd]
             let (q, k, v) = (q.swap_dims(0, 1), k.swap_dims(0, 1), v.swap_dims(0, 1));
-            let scores = q.matmul(k.swap_dims(1, 2)).mul_scalar(scale) + mask.unsqueeze_dim::<3>(0);
-            let attn = softmax(scores, 2).matmul(v).swap_dims(0, 1).reshape([n, self.hidden]);
+            let attn = segment_attention(q, k, v, segments, scale).swap_dims(0, 1).reshape([n, self.hidden]);
             x = x + blk.proj.forward(attn);
             let h = blk.norm2.forward(x.clone());
             x = x + blk.down_proj.forward(silu(blk.gate_proj.forward(h.clone())) * blk.up_proj.forward(h));

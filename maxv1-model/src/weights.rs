@@ -183,12 +183,24 @@ impl Weights {
 
     fn check_shape(&self, key: &str, shape: &[usize]) -> Result<()> {
         match self.keys.get(key) {
-            None => Err(ModelError::Mismatch(format!("checkpoint has no tensor '{key}' (expected shape {shape:?})"))),
-            Some(e) if e.shape != shape => {
-                Err(ModelError::Mismatch(format!("tensor '{key}' has shape {:?}, expected {shape:?}", e.shape)))
-            }
+            None => Err(self.missing(key, Some(shape))),
+            Some(e) if e.shape != shape => Err(ModelError::ShapeMismatch {
+                key: key.into(),
+                file: self.files[e.file].0.clone(),
+                found: e.shape.clone(),
+                expected: shape.to_vec(),
+            }),
             Some(_) => Ok(()),
         }
+    }
+
+    /// The error for a tensor that is not there, naming the checkpoint (its folder when sharded).
+    fn missing(&self, key: &str, expected: Option<&[usize]>) -> ModelError {
+        let origin = match &self.files[..] {
+            [(file, _)] => file.clone(),
+            files => files.first().and_then(|(f, _)| f.parent()).map(Path::to_path_buf).unwrap_or_default(),
+        };
+        ModelError::MissingTensor { key: key.into(), origin, expected: expected.map(<[usize]>::to_vec) }
     }
 
     /// Takes tensor `key` (hub spelling) of any shape: its shape and its values as f32.
@@ -200,9 +212,11 @@ impl Weights {
     /// mapped bytes into the one buffer that is kept, so loading holds at most the mapped pages
     /// of one tensor besides the weights.
     fn decode(&mut self, key: &str, transposed: bool) -> Result<(Vec<usize>, Vec<f32>)> {
-        let e = self.keys.get(key).ok_or_else(|| ModelError::Mismatch(format!("checkpoint has no tensor '{key}'")))?;
+        let e = self.keys.get(key).ok_or_else(|| self.missing(key, None))?;
+        let bad_tensor =
+            |reason: String| ModelError::BadTensor { key: key.into(), file: self.files[e.file].0.clone(), reason };
         if self.taken.contains(key) {
-            return Err(ModelError::Mismatch(format!("tensor '{key}' taken twice")));
+            return Err(bad_tensor("taken twice".into()));
         }
         let data = &self.files[e.file].1[e.bytes.clone()];
         let n: usize = e.shape.iter().product();
@@ -210,17 +224,15 @@ impl Weights {
             Dtype::F32 => 4,
             Dtype::BF16 => 2,
             other => {
-                return Err(ModelError::Mismatch(format!(
-                    "tensor '{key}' has dtype {other:?}; bf16 and f32 are supported"
-                )));
+                return Err(bad_tensor(format!("has dtype {other:?}; bf16 and f32 are supported")));
             }
         };
         if data.len() != n * width {
-            return Err(ModelError::Mismatch(format!("tensor '{key}': {} bytes for shape {:?}", data.len(), e.shape)));
+            return Err(bad_tensor(format!("has {} bytes for shape {:?}", data.len(), e.shape)));
         }
         let rows_cols = match (transposed, e.shape.as_slice()) {
             (true, &[r, c]) => Some((r, c)),
-            (true, other) => return Err(ModelError::Mismatch(format!("tensor '{key}' of shape {other:?} is not 2-D"))),
+            (true, other) => return Err(bad_tensor(format!("of shape {other:?} is not 2-D"))),
             (false, _) => None,
         };
         let values = match e.dtype {
@@ -339,12 +351,25 @@ mod tests {
         assert_eq!(v, vec![1.0, 2.0, 3.0, 4.0]);
         let n: Vec<f32> = w.take("model.norm.weight", [2], &device).unwrap().into_data().try_to_vec().unwrap();
         assert_eq!(n, vec![1.5, 1.5]);
-        let e = w.take::<1>("lm_head.weight", [4], &device).unwrap_err().to_string();
-        assert!(e.contains("'lm_head.weight'") && e.contains("[2, 2]") && e.contains("[4]"), "{e}");
-        let e = w.take::<1>("model.embed_tokens.weight", [4], &device).unwrap_err().to_string();
-        assert!(e.contains("no tensor 'model.embed_tokens.weight'"), "{e}");
+        let file = d.join("model.safetensors");
+        match w.take::<1>("lm_head.weight", [4], &device).unwrap_err() {
+            ModelError::ShapeMismatch { key, file: f, found, expected } => {
+                assert_eq!((key.as_str(), f, found, expected), ("lm_head.weight", file.clone(), vec![2, 2], vec![4]));
+            }
+            other => panic!("{other}"),
+        }
+        let e = w.take::<1>("model.embed_tokens.weight", [4], &device).unwrap_err();
+        assert!(
+            matches!(&e, ModelError::MissingTensor { key, origin, expected: Some(s) }
+                if key == "model.embed_tokens.weight" && *origin == file && s == &[4]),
+            "{e:?}"
+        );
+        let e = e.to_string();
+        assert!(e.contains("model.safetensors: no tensor 'model.embed_tokens.weight' (expected shape [4])"), "{e}");
         assert_eq!(w.unused(""), vec!["lm_head.weight".to_string()]);
-        assert!(w.take::<1>("model.norm.weight", [2], &device).unwrap_err().to_string().contains("taken twice"));
+        let e = w.take::<1>("model.norm.weight", [2], &device).unwrap_err();
+        assert!(matches!(&e, ModelError::BadTensor { key, .. } if key == "model.norm.weight"), "{e:?}");
+        assert!(e.to_string().contains("tensor 'model.norm.weight' taken twice"), "{e}");
         // A stored head beside tied embeddings is skipped, and said; untied, it would be an
         // extra tensor.
         assert_eq!(w.check_unused(&d, true).unwrap(), vec!["lm_head.weight".to_string()]);

@@ -11,8 +11,13 @@ use maxv1_model::positions::{rope_index, window_layout};
 use maxv1_model::preprocess::{ImageProcessorConfig, preprocess};
 use safetensors::SafeTensors;
 
+/// The committed fixtures: under the crate folder of the run (`cargo test` sets
+/// `CARGO_MANIFEST_DIR`, as tools/gpu-check.sh does for the bundled test binary), else of the
+/// build.
 fn fixtures() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
+    let dir =
+        std::env::var_os("CARGO_MANIFEST_DIR").map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from);
+    dir.join("tests/fixtures")
 }
 
 fn ints(st: &SafeTensors, name: &str) -> Vec<i64> {
@@ -69,6 +74,10 @@ fn inputs_and_positions_match_transformers() {
         assert_eq!(l.window_index.iter().map(|&v| v as i64).collect::<Vec<_>>(), ints(&r, "window_index"));
         assert_eq!(l.cu_window_seqlens.iter().map(|&v| v as i64).collect::<Vec<_>>(), ints(&r, "cu_window_seqlens"));
         assert!(l.cu_window_seqlens.len() > 2, "the fixture has several windows");
+        // Ragged: the right or bottom edge windows are smaller, so the per-window attention that
+        // the parity below checks batches windows of more than one length.
+        let lens: std::collections::BTreeSet<usize> = l.cu_window_seqlens.windows(2).map(|w| w[1] - w[0]).collect();
+        assert!(lens.len() > 1, "{name}: window lengths {lens:?}");
 
         // 3-D positions and the rope delta.
         let p = rope_index(&ids, cfg.image_token_id, &grids, 2).unwrap();

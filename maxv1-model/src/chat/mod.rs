@@ -235,7 +235,7 @@ impl ChatTokenizer {
     pub fn expand_image_pads(text: &str, merged_tokens: &[usize]) -> Result<String> {
         let parts: Vec<&str> = text.split(IMAGE_PAD).collect();
         if parts.len() - 1 != merged_tokens.len() {
-            return Err(ModelError::Mismatch(format!(
+            return Err(ModelError::PromptImages(format!(
                 "the prompt has {} image placeholders but {} images were given",
                 parts.len() - 1,
                 merged_tokens.len()
@@ -256,7 +256,7 @@ impl ChatTokenizer {
         self.tokenizer
             .encode(text, false)
             .map(|e| e.get_ids().to_vec())
-            .map_err(|e| ModelError::Mismatch(format!("tokenizer: {e}")))
+            .map_err(|e| ModelError::Tokenizer(e.to_string()))
     }
 
     /// The id of a token string, if it is in the vocabulary.

@@ -1,0 +1,236 @@
+//! Scaled dot-product attention that builds only the scores it needs, a bounded block at a time.
+//!
+//! transformers never forms the dense `[heads, N, N]` matrix either: the vision tower attends
+//! within `cu_window_seqlens` windows (8 x 8 merged tokens, smaller at the image's right and
+//! bottom edges) and `cu_seqlens` images (`modeling_qwen2_5_vl.py` @ 5.27.1,
+//! `Qwen2_5_VLVisionAttention` with flash-attention's varlen kernels or one SDPA call per
+//! segment), and the decoder's causal prefill is one SDPA call. Here:
+//!
+//! - [`segment_attention`]: each query attends the keys of its own segment. Segments of equal
+//!   length are batched into one `[S, heads, L, L]` product, so ragged edge windows need no
+//!   padding and no mask; the scores held are `sum_s L_s^2` per head instead of `N^2`.
+//! - [`causal_attention`]: query `i` of `l` new tokens attends keys `0..=past + i`.
+//!
+//! Both take queries in chunks so that no block of scores has more than [`SCORE_BUDGET`]
+//! elements, and are plain tensor operations, so autodiff differentiates them as it does the
+//! dense computation (the values are the same up to float summation order: the keys a mask
+//! would have removed contribute exact zeros there).
+
+use std::collections::BTreeMap;
+
+use burn::tensor::activation::softmax;
+use burn::tensor::{Int, Tensor, TensorData};
+
+/// The most score elements (over all heads) one block holds: 2^24, 64 MiB in f32.
+pub const SCORE_BUDGET: usize = 1 << 24;
+
+/// Queries per block when each query has `keys` keys over `heads` heads (at least 1).
+fn query_chunk(heads: usize, keys: usize) -> usize {
+    (SCORE_BUDGET / (heads * keys).max(1)).max(1)
+}
+
+/// softmax(q k^T * scale + mask) v for `[B, heads, Lq, hd]` queries and `[B, heads, Lk, hd]`
+/// keys and values; `mask` `[Lq, Lk]` is added to every batch and head.
+fn sdpa(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, scale: f64, mask: Option<Tensor<2>>) -> Tensor<4> {
+    let scores = q.matmul(k.swap_dims(2, 3)).mul_scalar(scale);
+    let scores = match mask {
+        Some(m) => scores + m.unsqueeze_dims::<4>(&[0, 1]),
+        None => scores,
+    };
+    softmax(scores, 3).matmul(v)
+}
+
+/// Attention within segments: query `i` in `cu[s]..cu[s + 1]` attends keys of that segment only.
+///
+/// # Shapes
+/// - `q`, `k`, `v`: `[heads, N, hd]`
+/// - `cu`: segment boundaries, `0 = cu[0] <= cu[1] <= ... = N`
+/// - returns `[heads, N, hd]`
+pub fn segment_attention(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, cu: &[usize], scale: f64) -> Tensor<3> {
+    let [h, n, d] = q.dims();
+    let device = q.device();
+    let mut by_len: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
+    for w in cu.windows(2).filter(|w| w[1] > w[0]) {
+        by_len.entry(w[1] - w[0]).or_default().push(w[0]);
+    }
+    let mut outs = Vec::new();
+    let mut order: Vec<i64> = Vec::with_capacity(n);
+    for (len, starts) in by_len {
+        // Segments per batch within the budget; a segment over it alone goes by query chunks.
+        let per_batch = SCORE_BUDGET / (h * len * len).max(1);
+        if per_batch == 0 {
+            for s in starts {
+                let [qs, ks, vs] = [&q, &k, &v].map(|t| t.clone().narrow(1, s, len));
+                outs.push(chunked(qs, ks, vs, scale, None));
+                order.extend((s..s + len).map(|i| i as i64));
+            }
+            continue;
+        }
+        for batch in starts.chunks(per_batch) {
+            let idx: Vec<i64> = batch.iter().flat_map(|&s| (s..s + len).map(|i| i as i64)).collect();
+            let m = idx.len();
+            order.extend_from_slice(&idx);
+            let sel = Tensor::<1, Int>::from_data(TensorData::new(idx, [m]), &device);
+            let group =
+                |t: &Tensor<3>| t.clone().select(1, sel.clone()).reshape([h, batch.len(), len, d]).swap_dims(0, 1);
+            let o = sdpa(group(&q), group(&k), group(&v), scale, None);
+            outs.push(o.swap_dims(0, 1).reshape([h, m, d]));
+        }
+    }
+    let out = Tensor::cat(outs, 1);
+    if order.iter().enumerate().all(|(i, &o)| o == i as i64) {
+        return out;
+    }
+    // out[order[i]] = cat[i]
+    let mut inverse = vec![0i64; n];
+    for (i, &o) in order.iter().enumerate() {
+        inverse[o as usize] = i as i64;
+    }
+    out.select(1, Tensor::<1, Int>::from_data(TensorData::new(inverse, [n]), &device))
+}
+
+/// Causal attention of `l` new queries over `past + l` keys (the KV cache, then the new
+/// tokens): query `i` attends keys `0..=past + i`.
+///
+/// # Shapes
+/// - `q`: `[heads, l, hd]`; `k`, `v`: `[heads, past + l, hd]`
+/// - returns `[heads, l, hd]`
+pub fn causal_attention(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, past: usize, scale: f64) -> Tensor<3> {
+    chunked(q, k, v, scale, Some(past))
+}
+
+/// Queries in blocks of [`query_chunk`]; with `causal = Some(past)`, block `c0..c0 + c` sees the
+/// first `past + c0 + c` keys, under a causal mask.
+fn chunked(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, scale: f64, causal: Option<usize>) -> Tensor<3> {
+    let [h, l, d] = q.dims();
+    let total = k.dims()[1];
+    let device = q.device();
+    let step = query_chunk(h, total);
+    let mut outs = Vec::with_capacity(l.div_ceil(step));
+    for c0 in (0..l).step_by(step) {
+        let c = step.min(l - c0);
+        let qc = q.clone().narrow(1, c0, c).unsqueeze_dim::<4>(0);
+        let (keys, mask) = match causal {
+            None => (total, None),
+            // One query sees every key it is given (a decode step): nothing to mask.
+            Some(past) if c == 1 => (past + c0 + 1, None),
+            Some(past) => {
+                let keys = past + c0 + c;
+                let first = past + c0;
+                let m: Vec<f32> =
+                    (0..c * keys).map(|j| if j % keys <= first + j / keys { 0.0 } else { f32::NEG_INFINITY }).collect();
+                (keys, Some(Tensor::<2>::from_data(TensorData::new(m, [c, keys]), &device)))
+            }
+        };
+        let kc = k.clone().narrow(1, 0, keys).unsqueeze_dim::<4>(0);
+        let vc = v.clone().narrow(1, 0, keys).unsqueeze_dim::<4>(0);
+        outs.push(sdpa(qc, kc, vc, scale, mask).reshape([h, c, d]));
+    }
+    if outs.len() == 1 { outs.pop().expect("one block") } else { Tensor::cat(outs, 1) }
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::Device;
+    use rand::SeedableRng;
+
+    use super::*;
+
+    /// The dense reference: all `[heads, N, N]` scores, masked.
+    fn dense(
+        q: Tensor<3>,
+        k: Tensor<3>,
+        v: Tensor<3>,
+        allowed: impl Fn(usize, usize) -> bool,
+        scale: f64,
+    ) -> Tensor<3> {
+        let [_, n, _] = q.dims();
+        let nk = k.dims()[1];
+        let m: Vec<f32> = (0..n * nk).map(|j| if allowed(j / nk, j % nk) { 0.0 } else { f32::NEG_INFINITY }).collect();
+        let mask = Tensor::<2>::from_data(TensorData::new(m, [n, nk]), &q.device()).unsqueeze_dim::<3>(0);
+        softmax(q.matmul(k.swap_dims(1, 2)).mul_scalar(scale) + mask, 2).matmul(v)
+    }
+
+    fn max_diff(a: Tensor<3>, b: Tensor<3>) -> f32 {
+        (a - b).abs().max().into_scalar::<f32>()
+    }
+
+    fn random(shape: [usize; 3], seed: u64, device: &Device) -> Tensor<3> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let n = shape.iter().product();
+        Tensor::from_data(TensorData::new(crate::export::normal(&mut rng, n, 1.0), shape), device)
+    }
+
+    #[test]
+    fn segments_of_ragged_lengths_match_the_masked_dense_attention() {
+        let device = Device::flex();
+        // Windows of 16 and 9 and 6 and 16 and 1 and an empty one, as an image's edge windows are.
+        let cu = [0, 16, 25, 31, 47, 48, 48];
+        let seg = |i: usize| cu.windows(2).position(|w| (w[0]..w[1]).contains(&i)).unwrap();
+        let [q, k, v] = [1, 2, 3].map(|s| random([3, 48, 8], s, &device));
+        let want = dense(q.clone(), k.clone(), v.clone(), |i, j| seg(i) == seg(j), 0.35);
+        let got = segment_attention(q, k, v, &cu, 0.35);
+        assert!(max_diff(got, want) < 1e-6);
+    }
+
+    #[test]
+    fn causal_blocks_match_the_dense_causal_attention_with_a_cache() {
+        let device = Device::flex();
+        let (past, l) = (5, 37);
+        let q = random([2, l, 4], 4, &device);
+        let [k, v] = [5, 6].map(|s| random([2, past + l, 4], s, &device));
+        let want = dense(q.clone(), k.clone(), v.clone(), |i, j| j <= past + i, 0.5);
+        assert!(max_diff(causal_attention(q.clone(), k.clone(), v.clone(), past, 0.5), want.clone()) < 1e-6);
+        // Blocks of one query: the budget at its smallest.
+        let mut outs = Vec::new();
+        for c0 in 0..l {
+            let keys = past + c0 + 1;
+            outs.push(causal_attention(
+                q.clone().narrow(1, c0, 1),
+                k.clone().narrow(1, 0, keys),
+                v.clone().narrow(1, 0, keys),
+                past + c0,
+                0.5,
+            ));
+        }
+        assert!(max_diff(Tensor::cat(outs, 1), want) < 1e-6);
+    }
+
+    #[test]
+    fn gradients_match_the_dense_computation() {
+        let device = Device::flex().autodiff();
+        let cu = [0, 7, 12, 19];
+        let seg = |i: usize| cu.windows(2).position(|w| (w[0]..w[1]).contains(&i)).unwrap();
+        let leaves = |seed: u64| [0, 1, 2].map(|s| random([2, 19, 4], seed + s, &device).require_grad());
+        let [q, k, v] = leaves(7);
+        let w = random([2, 19, 4], 10, &device);
+        let grads_of = |out: Tensor<3>, q: &Tensor<3>, k: &Tensor<3>, v: &Tensor<3>| {
+            let g = (out * w.clone()).sum().backward();
+            [q, k, v].map(|t| t.grad(&g).unwrap())
+        };
+        let a = grads_of(segment_attention(q.clone(), k.clone(), v.clone(), &cu, 0.4), &q, &k, &v);
+        let b = grads_of(dense(q.clone(), k.clone(), v.clone(), |i, j| seg(i) == seg(j), 0.4), &q, &k, &v);
+        for (x, y) in a.into_iter().zip(b) {
+            let diff = (x - y).abs().max().into_scalar::<f32>();
+            assert!(diff < 1e-5, "{diff}");
+        }
+        let [q, k, v] = leaves(11);
+        let a = grads_of(causal_attention(q.clone(), k.clone(), v.clone(), 0, 0.4), &q, &k, &v);
+        let b = grads_of(dense(q.clone(), k.clone(), v.clone(), |i, j| j <= i, 0.4), &q, &k, &v);
+        for (x, y) in a.into_iter().zip(b) {
+            let diff = (x - y).abs().max().into_scalar::<f32>();
+            assert!(diff < 1e-5, "{diff}");
+        }
+    }
+
+    #[test]
+    fn a_segment_over_the_budget_goes_by_query_blocks() {
+        // 1 head x 4200 keys: a block holds 3994 queries, so 4200 queries take two blocks.
+        assert_eq!(query_chunk(1, 4200), SCORE_BUDGET / 4200);
+        assert!(query_chunk(1, 4200) < 4200);
+        let device = Device::flex();
+        let [q, k, v] = [12, 13, 14].map(|s| random([1, 4200, 2], s, &device));
+        let want = dense(q.clone(), k.clone(), v.clone(), |_, _| true, 0.7);
+        assert!(max_diff(segment_attention(q, k, v, &[0, 4200], 0.7), want) < 1e-5);
+    }
+}
