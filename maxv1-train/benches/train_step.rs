@@ -14,7 +14,8 @@ use maxv1_loss::distance_loss;
 use maxv1_model::planner::{Answer, MaxV1, Mode, NUM_WAYPOINTS, Processor};
 use maxv1_train::examples::Example;
 use maxv1_train::gradients::MultiDeviceOptim;
-use maxv1_train::parallel::{Executor, MicroBatch};
+use maxv1_train::micro_batch::MicroBatch;
+use maxv1_train::parallel::Executor;
 use maxv1_train::scheduled_sampling::teacher_forcing;
 
 const PROMPT: &str = "You are given a description of the current scene: Synthetic cruise. You want . You are a \

@@ -102,7 +102,11 @@ impl ExampleSource {
         let r = &self.records[i];
         let path = self.dataroot.join(&r.image);
         let fail = |reason: String| TrainError::Sample { token: r.sample_token.clone(), path: path.clone(), reason };
-        let image = image::open(&path).map_err(|e| fail(e.to_string()))?.to_rgb8();
+        let image = r.load_image(&self.dataroot).map_err(|e| match e {
+            // The path is already in the message.
+            maxv1_data::DataError::BadImage { message, .. } => fail(message),
+            e => fail(e.to_string()),
+        })?;
         let pixels = match &self.depth {
             None => preprocess(&image, &processor.image_processor),
             Some(d) => {

@@ -7,6 +7,8 @@
 //! - [`examples`]: index records to model inputs (RGB or RGB-D), loaded in parallel ahead of
 //!   the training thread;
 //! - [`scheduled_sampling`]: the two-pass input mixing with probability p_ss;
+//! - [`micro_batch`]: one micro-batch's loss and its forward and backward pass (used by the
+//!   single-device step and the parallel workers alike);
 //! - [`trainer`]: the loop (balanced sampling, L2 distance loss or cross-entropy, AdamW,
 //!   global-norm clipping, validation, `metrics.jsonl`, loss curve);
 //! - [`gradients`]: a step's gradients (on one device or sharded), global-norm clipping;
@@ -24,6 +26,7 @@ pub mod error;
 pub mod examples;
 pub mod gradients;
 pub mod lora;
+pub mod micro_batch;
 pub mod parallel;
 pub mod predict;
 pub mod run_lock;

@@ -18,59 +18,11 @@ use burn::optim::{GradientsAccumulator, GradientsParams, MultiGradientsParams};
 use burn::tensor::{Device, ExecutionError};
 use burn::train::train::MultiDevicesTrainStep;
 use burn::train::{InferenceStep, ItemLazy, TrainOutput, TrainStep};
-use maxv1_model::planner::{MaxV1, Mode};
+use maxv1_model::planner::MaxV1;
 
 use crate::error::{Result, TrainError};
-use crate::examples::Example;
 use crate::gradients::{MultiDeviceOptim, StepGradients};
-
-/// One micro-batch and what its loss needs to know.
-#[derive(Debug)]
-pub struct MicroBatch {
-    /// Position in the step (0-based), in the single-device order.
-    pub index: usize,
-    /// The samples.
-    pub examples: Vec<Example>,
-    /// Regression or text.
-    pub mode: Mode,
-    /// Scheduled-sampling probability.
-    pub p_ss: f64,
-    /// Run seed (scheduled-sampling draws).
-    pub seed: u64,
-    /// Optimizer step (scheduled-sampling draws).
-    pub step: usize,
-    /// Index of its first sample in the step (scheduled-sampling draws).
-    pub first: usize,
-    /// The loss is divided by this before the backward pass (the micro-batches of the step).
-    pub divisor: f32,
-}
-
-/// What a micro-batch reports besides its gradients.
-#[derive(Debug, Clone)]
-pub struct MicroOutcome {
-    /// [`MicroBatch::index`].
-    pub index: usize,
-    /// Mean loss of its samples (before `divisor`); not finite: no gradients were taken.
-    pub loss: f64,
-    /// Placeholders fed a prediction.
-    pub fed: usize,
-    /// Placeholders that could have been.
-    pub eligible: usize,
-}
-
-/// The forward and backward pass of one micro-batch on `model`'s device.
-pub fn micro_step(model: &MaxV1, b: &MicroBatch) -> Result<(GradientsParams, MicroOutcome)> {
-    // Every sample of it was skipped as unreadable (`skip_bad_samples`): it adds nothing.
-    if b.examples.is_empty() {
-        return Ok((GradientsParams::new(), MicroOutcome { index: b.index, loss: 0.0, fed: 0, eligible: 0 }));
-    }
-    let (loss, outcome) = crate::trainer::batch_loss(model, b)?;
-    if !outcome.loss.is_finite() {
-        return Ok((GradientsParams::new(), outcome));
-    }
-    let grads = loss.div_scalar(b.divisor).backward();
-    Ok((GradientsParams::from_grads(grads, model), outcome))
-}
+use crate::micro_batch::{MicroBatch, MicroOutcome, batch_loss, micro_step};
 
 /// The model as burn-train's workers see it.
 #[derive(Module, Debug)]
@@ -109,7 +61,7 @@ impl InferenceStep for Replica {
 
     /// The micro-batch's loss without gradients.
     fn step(&self, item: MicroBatch) -> WorkerItem {
-        let r = crate::trainer::batch_loss(&self.model.valid(), &item).map(|(_, outcome)| outcome);
+        let r = batch_loss(&self.model.valid(), &item).map(|(_, outcome)| outcome);
         WorkerItem(r.map_err(|e| e.to_string()))
     }
 }

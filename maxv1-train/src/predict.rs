@@ -50,7 +50,7 @@ pub fn predict(
                     Mode::Text => {
                         let ids = model.generate_text(&ex.sample, MAX_TEXT_TOKENS, &[processor.im_end_id])?;
                         let text = processor.tokenizer.tokenizer.decode(&ids, true).map_err(|e| {
-                            maxv1_model::ModelError::Mismatch(format!("decoding the answer of {}: {e}", ex.token))
+                            maxv1_model::ModelError::Tokenizer(format!("decoding the answer of {}: {e}", ex.token))
                         })?;
                         (PredictionRecord::from_text(ex.token, &text), ids.len() + 1)
                     }

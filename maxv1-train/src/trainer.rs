@@ -12,7 +12,7 @@ use std::time::Instant;
 
 use burn::module::Module;
 use burn::optim::{AdamWConfig, ModuleOptimizer};
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::Device;
 use maxv1_data::index::{IndexRecord, read_index};
 use maxv1_data::prompt::PromptBuilder;
 use maxv1_data::sampler::{BalancedSampler, SamplingMode};
@@ -20,7 +20,6 @@ use maxv1_data::waypoints::HeadingCategory;
 use maxv1_eval::l2::Horizons;
 use maxv1_eval::plot::plot_curves;
 use maxv1_eval::report::{ReportOptions, build_report};
-use maxv1_loss::{IGNORE_INDEX, distance_loss, next_token_cross_entropy};
 use maxv1_model::device::{Placement, Precision};
 use maxv1_model::export::SaveDtype;
 use maxv1_model::hub::{HubEnv, ModelSource};
@@ -33,10 +32,10 @@ use crate::checkpoint::{
 use crate::config::TrainConfig;
 use crate::error::{Result, TrainError};
 use crate::examples::{DepthSource, ExampleSource, prefetch};
-use crate::parallel::{Executor, MicroBatch, MicroOutcome};
+use crate::micro_batch::MicroBatch;
+use crate::parallel::Executor;
 use crate::predict::{predict, spread};
 use crate::run_lock::RunLock;
-use crate::scheduled_sampling::{mix, stream, teacher_forcing};
 use crate::tensorboard::EventWriter;
 
 /// One line of `metrics.jsonl` per logged step.
@@ -169,61 +168,6 @@ pub fn run_config(run: &Path) -> Result<TrainConfig> {
     TrainConfig::from_file(&run.join("train_config.json"))
 }
 
-fn tensor2(rows: &[[f32; 2]; NUM_WAYPOINTS], device: &Device) -> Tensor<2> {
-    Tensor::from_data(TensorData::new(rows.iter().flatten().copied().collect::<Vec<_>>(), [NUM_WAYPOINTS, 2]), device)
-}
-
-/// Loss of one micro-batch (mean over its samples), and its outcome: the loss's value and the
-/// placeholders fed predictions / the placeholders that could have been.
-pub(crate) fn batch_loss(model: &MaxV1, b: &MicroBatch) -> Result<(Tensor<1>, MicroOutcome)> {
-    let (batch, mode, p_ss, seed, step, first) = (&b.examples[..], b.mode, b.p_ss, b.seed, b.step, b.first);
-    let device = model.device();
-    // The first pass of scheduled sampling runs without autodiff: it only supplies inputs.
-    let inference = (mode == Mode::Regression && p_ss > 0.0).then(|| model.valid());
-    let mut losses = Vec::with_capacity(batch.len());
-    let (mut fed, mut eligible) = (0, 0);
-    for (k, ex) in batch.iter().enumerate() {
-        let loss = match mode {
-            Mode::Regression => {
-                let tf = teacher_forcing(&ex.target);
-                let prev = match &inference {
-                    None => tf,
-                    Some(m) => {
-                        let first_pass = m.forward_waypoints(&ex.sample, tensor2(&tf, &m.device()))?;
-                        let v = first_pass.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| {
-                            maxv1_model::ModelError::Mismatch(format!("first pass of {}: {e:?}", ex.token))
-                        })?;
-                        let pred: [[f32; 2]; NUM_WAYPOINTS] = std::array::from_fn(|t| [v[2 * t], v[2 * t + 1]]);
-                        let m = mix(&ex.target, &ex.valid, &pred, p_ss, &mut stream(seed, step, first + k));
-                        fed += m.from_prediction;
-                        m.prev
-                    }
-                };
-                eligible += ex.valid[..NUM_WAYPOINTS - 1].iter().filter(|v| **v).count();
-                let pred = model.forward_waypoints(&ex.sample, tensor2(&prev, &device))?;
-                let valid: Vec<f32> = ex.valid.iter().map(|&v| if v { 1.0 } else { 0.0 }).collect();
-                let valid = Tensor::<2>::from_data(TensorData::new(valid, [1, NUM_WAYPOINTS]), &device);
-                distance_loss(pred.unsqueeze_dim(0), tensor2(&ex.target, &device).unsqueeze_dim(0), valid, None)
-            }
-            Mode::Text => {
-                let logits = model.answer_logits(&ex.sample)?; // [n, V]: row r predicts ids[prompt_len + r]
-                let [n, v] = logits.dims();
-                // next_token_cross_entropy shifts by one: label r + 1 is scored at row r.
-                let mut labels = vec![IGNORE_INDEX];
-                labels.extend(ex.sample.ids[ex.sample.prompt_len..].iter().map(|&t| t as i64));
-                let padded = Tensor::cat(vec![logits, Tensor::zeros([1, v], &device)], 0).unsqueeze_dim(0);
-                let labels = Tensor::<2, Int>::from_data(TensorData::new(labels, [1, n + 1]), &device);
-                next_token_cross_entropy(padded, labels)
-            }
-        };
-        losses.push(loss);
-    }
-    let n = losses.len();
-    let loss = Tensor::cat(losses, 0).sum().div_scalar(n as f32);
-    let value = loss.clone().into_scalar::<f64>();
-    Ok((loss, MicroOutcome { index: b.index, loss: value, fed, eligible }))
-}
-
 struct MetricsFile {
     path: PathBuf,
     file: std::fs::File,
@@ -288,12 +232,36 @@ fn base_model_dir(cfg: &TrainConfig) -> Result<PathBuf> {
 /// Runs (or with `resume`, continues) the training described by `cfg`. Writes into `cfg.out`:
 /// `train_config.json`, `metrics.jsonl`, `tensorboard/`, `loss_curve.png`, `checkpoints/step-N/`, `latest`,
 /// `best/`. Returns when the steps are done, or early, after a checkpoint, when `stop` is set.
+///
+/// The phases (private functions of this module): `prepare_run` (devices, where the weights
+/// come from, the configuration written), `load_model` (processor, model, LoRA, optimizer),
+/// `load_data` (the index, the sampler, the validation set), then the loop of `Run`: a step, a
+/// checkpoint when due, validation when due.
 pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &AtomicBool) -> Result<Summary> {
     cfg.validate()?;
+    let _lock = RunLock::acquire(&cfg.out)?;
+    let start = prepare_run(cfg, resume)?;
+    obs.phase("loading the model");
+    let loaded = load_model(cfg, resume, &start.model_dir, &start.devices[0])?;
+    let data = load_data(cfg)?;
+    let mut run = Run::new(cfg, resume, start, loaded, data, obs)?;
+    run.steps(obs, stop)?;
+    Ok(run.summary())
+}
+
+/// Where a run starts: its devices, the model folder its weights come from, the loop state.
+struct RunStart {
+    /// One autodiff device per replica; the first holds the model, the optimizer and validation.
+    devices: Vec<Device>,
+    executor: Executor,
+    model_dir: PathBuf,
+    state: TrainState,
+}
+
+/// The devices, the weights' folder (the newest checkpoint when resuming, after refusing
+/// changes that would break exactness), and `train_config.json` written.
+fn prepare_run(cfg: &TrainConfig, resume: bool) -> Result<RunStart> {
     let out = &cfg.out;
-    let _lock = RunLock::acquire(out)?;
-    // The first device holds the model, the optimizer and validation; with several, each
-    // runs a replica (see `parallel`).
     let devices = cfg
         .device_indices()
         .into_iter()
@@ -302,10 +270,7 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
             Ok(if cfg.gradient_checkpointing { base.autodiff().gradient_checkpointing() } else { base.autodiff() })
         })
         .collect::<Result<Vec<Device>>>()?;
-    let device = devices[0].clone();
     let executor = Executor::new(&devices, cfg.multi_device_optim);
-
-    // Where the weights come from, and the loop state.
     let (model_dir, state) = if resume {
         let changes = cfg.changes_breaking_resume(&run_config(out)?);
         if !changes.is_empty() {
@@ -328,10 +293,24 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
     let cfg_path = out.join("train_config.json");
     maxv1_data::durable::write(&cfg_path, serde_json::to_string_pretty(cfg).expect("json").as_bytes())
         .map_err(|e| TrainError::io(&cfg_path, e))?;
+    Ok(RunStart { devices, executor, model_dir, state })
+}
 
-    obs.phase("loading the model");
+/// The model and what drives it.
+struct LoadedModel {
+    processor: Processor,
+    model: MaxV1,
+    optim: ModuleOptimizer,
+    parameters: usize,
+    trainable_parameters: usize,
+}
+
+/// The processor (mode and fusion checked against the checkpoint's, the image budget applied),
+/// the model (with LoRA attached or restored, the vision tower frozen if asked) and AdamW (its
+/// state restored when resuming).
+fn load_model(cfg: &TrainConfig, resume: bool, model_dir: &Path, device: &Device) -> Result<LoadedModel> {
     let load = tracing::info_span!("loading the model", dir = %model_dir.display()).entered();
-    let mut processor = Processor::from_dir(&model_dir, cfg.mode, cfg.fusion)?;
+    let mut processor = Processor::from_dir(model_dir, cfg.mode, cfg.fusion)?;
     if processor.settings.mode != cfg.mode || processor.settings.fusion != cfg.fusion {
         return Err(TrainError::Config {
             path: Some(model_dir.join(maxv1_model::planner::SETTINGS_FILE)),
@@ -348,12 +327,12 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
     let mut model = match (&cfg.lora, resume) {
         // The checkpoint holds merged weights; LoRA continues from the base and the saved factors.
         (Some(l), true) => {
-            let mut m = MaxV1::load(&base_model_dir(cfg)?, &processor, cfg.seed, &device)?;
-            m.head = WaypointHead::from_file(&model_dir.join(HEAD_FILE), processor.config.text.hidden_size, &device)?;
+            let mut m = MaxV1::load(&base_model_dir(cfg)?, &processor, cfg.seed, device)?;
+            m.head = WaypointHead::from_file(&model_dir.join(HEAD_FILE), processor.config.text.hidden_size, device)?;
             crate::lora::restore(crate::lora::attach(m, l, cfg.seed)?, &model_dir.join(crate::lora::ADAPTER_FILE))?
         }
-        (Some(l), false) => crate::lora::attach(MaxV1::load(&model_dir, &processor, cfg.seed, &device)?, l, cfg.seed)?,
-        (None, _) => MaxV1::load(&model_dir, &processor, cfg.seed, &device)?,
+        (Some(l), false) => crate::lora::attach(MaxV1::load(model_dir, &processor, cfg.seed, device)?, l, cfg.seed)?,
+        (None, _) => MaxV1::load(model_dir, &processor, cfg.seed, device)?,
     };
     if cfg.freeze_vision {
         model.vision = model.vision.freeze();
@@ -374,9 +353,20 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
     }
     drop(load);
     tracing::info!(parameters, trainable_parameters, "model loaded from {}", model_dir.display());
-    let processor = Arc::new(processor);
+    Ok(LoadedModel { processor, model, optim, parameters, trainable_parameters })
+}
 
-    // Data.
+/// The training samples, how they are drawn, and the validation samples.
+struct TrainData {
+    source: Arc<ExampleSource>,
+    sampler: BalancedSampler,
+    dropped_no_future: usize,
+    val: Option<(ExampleSource, Vec<usize>)>,
+}
+
+/// Reads the index (leaving out samples with no valid future step), builds the sampler, checks
+/// that every file exists, and picks the validation samples.
+fn load_data(cfg: &TrainConfig) -> Result<TrainData> {
     let depth = |root: &Path| -> Result<Option<DepthSource>> {
         if cfg.fusion { Ok(Some(DepthSource::nuscenes(root, None)?)) } else { Ok(None) }
     };
@@ -402,7 +392,7 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
     if !cfg.skip_bad_samples {
         check_files(&source, &cfg.index)?;
     }
-    let val: Option<(ExampleSource, Vec<usize>)> = match &cfg.val_index {
+    let val = match &cfg.val_index {
         None => None,
         Some(p) => {
             let records: Vec<IndexRecord> = read_index(p)?;
@@ -422,47 +412,279 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
             Some((src, idx))
         }
     };
+    Ok(TrainData { source, sampler, dropped_no_future, val })
+}
 
-    // Each replica takes its own micro-batches: a step is batch_size x grad_accum x replicas.
-    let micro_per_step = cfg.grad_accum * executor.replicas();
-    let per_step = cfg.samples_per_step();
-    let n = source.records.len();
-    let steps_per_epoch = (n / per_step).max(1);
-    // As transformers' `TrainingArguments.max_steps`: when set it overrides the epoch count.
-    let total_steps = cfg.max_steps.unwrap_or(cfg.epochs * steps_per_epoch);
-    obs.start(&RunInfo {
-        model_dir: model_dir.clone(),
-        start_step: state.step,
-        total_steps,
-        steps_per_epoch,
-        samples_per_step: per_step,
-        replicas: executor.replicas(),
-        train_samples: n,
-        dropped_no_future,
-        val_samples: val.as_ref().map_or(0, |v| v.1.len()),
-        parameters,
-        trainable_parameters,
-        category_counts: sampler.category_counts(),
-        log_every: cfg.log_every,
-        chat_template: processor.tokenizer.template_source().to_string(),
-    });
+/// A run in progress: the model and optimizer, the data, the loop state and the logs.
+struct Run<'a> {
+    cfg: &'a TrainConfig,
+    executor: Executor,
+    /// Always `Some` between steps (a step moves it through the optimizer).
+    model: Option<MaxV1>,
+    optim: ModuleOptimizer,
+    processor: Arc<Processor>,
+    data: TrainData,
+    state: TrainState,
+    /// Micro-batches per step (`grad_accum x replicas`) and samples per step.
+    micro_per_step: usize,
+    per_step: usize,
+    steps_per_epoch: usize,
+    total_steps: usize,
+    metrics: MetricsFile,
+    events: EventWriter,
+    step_logs: Vec<StepLog>,
+    val_logs: Vec<ValLog>,
+    last_loss: Option<f64>,
+    last_val: Option<ValFigures>,
+    last_checkpoint: Option<PathBuf>,
+    /// The step of the newest checkpoint: an error after a later step saves first (`stopped`).
+    saved_step: usize,
+    last_save: Instant,
+    skipped_total: usize,
+    interrupted: bool,
+}
 
-    let (mut metrics, mut step_logs, mut val_logs) = MetricsFile::open(&out.join("metrics.jsonl"), state.step)?;
-    let mut events = EventWriter::create(&out.join(TENSORBOARD_DIR), resume.then_some(state.step))?;
-    let mut state = state;
-    let mut last_loss = None;
-    let mut last_val = val_logs.last().map(|v| v.val.clone());
-    let mut interrupted = false;
+impl<'a> Run<'a> {
+    /// The step counts, the logs (a resumed run's kept up to its step), and `obs.start`.
+    fn new(
+        cfg: &'a TrainConfig,
+        resume: bool,
+        start: RunStart,
+        loaded: LoadedModel,
+        data: TrainData,
+        obs: &mut dyn Observer,
+    ) -> Result<Run<'a>> {
+        let RunStart { executor, model_dir, state, .. } = start;
+        // Each replica takes its own micro-batches: a step is batch_size x grad_accum x replicas.
+        let micro_per_step = cfg.grad_accum * executor.replicas();
+        let per_step = cfg.samples_per_step();
+        let n = data.source.records.len();
+        let steps_per_epoch = (n / per_step).max(1);
+        // As transformers' `TrainingArguments.max_steps`: when set it overrides the epoch count.
+        let total_steps = cfg.max_steps.unwrap_or(cfg.epochs * steps_per_epoch);
+        let processor = Arc::new(loaded.processor);
+        obs.start(&RunInfo {
+            model_dir: model_dir.clone(),
+            start_step: state.step,
+            total_steps,
+            steps_per_epoch,
+            samples_per_step: per_step,
+            replicas: executor.replicas(),
+            train_samples: n,
+            dropped_no_future: data.dropped_no_future,
+            val_samples: data.val.as_ref().map_or(0, |v| v.1.len()),
+            parameters: loaded.parameters,
+            trainable_parameters: loaded.trainable_parameters,
+            category_counts: data.sampler.category_counts(),
+            log_every: cfg.log_every,
+            chat_template: processor.tokenizer.template_source().to_string(),
+        });
+        let (metrics, step_logs, val_logs) = MetricsFile::open(&cfg.out.join("metrics.jsonl"), state.step)?;
+        let events = EventWriter::create(&cfg.out.join(TENSORBOARD_DIR), resume.then_some(state.step))?;
+        Ok(Run {
+            cfg,
+            executor,
+            model: Some(loaded.model),
+            optim: loaded.optim,
+            processor,
+            data,
+            micro_per_step,
+            per_step,
+            steps_per_epoch,
+            total_steps,
+            metrics,
+            events,
+            last_val: val_logs.last().map(|v| v.val.clone()),
+            step_logs,
+            val_logs,
+            last_loss: None,
+            last_checkpoint: resume.then_some(model_dir),
+            saved_step: state.step,
+            state,
+            last_save: Instant::now(),
+            skipped_total: 0,
+            interrupted: false,
+        })
+    }
 
-    let validate = |model: &MaxV1, step: usize, epoch: usize| -> Result<Option<ValLog>> {
-        let Some((src, idx)) = &val else { return Ok(None) };
+    fn model(&self) -> &MaxV1 {
+        self.model.as_ref().expect("the model is in place between steps")
+    }
+
+    /// `e`, after saving the steps done since the last checkpoint.
+    fn stopped(&self, e: TrainError) -> TrainError {
+        stopped(e, self.cfg, self.model(), &self.processor, &self.optim, &self.state, self.saved_step)
+    }
+
+    /// Epoch after epoch until the last step, or until `stop` is set (after a checkpoint).
+    fn steps(&mut self, obs: &mut dyn Observer, stop: &AtomicBool) -> Result<()> {
+        let cfg = self.cfg;
+        let mut epoch = self.state.step / self.steps_per_epoch;
+        while self.state.step < self.total_steps && !self.interrupted {
+            let order = self.data.sampler.epoch(epoch as u64);
+            let first_step = self.state.step % self.steps_per_epoch;
+            let last_step = self.steps_per_epoch.min(first_step + (self.total_steps - self.state.step));
+            // Micro-batches of this epoch from the current step on; indices wrap so every batch is full.
+            let batches: Vec<Vec<usize>> = (first_step * self.micro_per_step..last_step * self.micro_per_step)
+                .map(|m| (0..cfg.batch_size).map(|j| order[(m * cfg.batch_size + j) % order.len()]).collect())
+                .collect();
+            let mut loader = prefetch(
+                self.data.source.clone(),
+                self.processor.clone(),
+                batches,
+                true,
+                cfg.prefetch * self.micro_per_step,
+                cfg.skip_bad_samples,
+            );
+            let p_ss = if cfg.mode == Mode::Regression { cfg.scheduled_sampling.p(epoch) } else { 0.0 };
+            for _ in first_step..last_step {
+                let log = self.step(&mut loader, epoch, p_ss)?;
+                obs.step(&log);
+                if self.state.step.is_multiple_of(cfg.log_every) || self.state.step == self.total_steps {
+                    let written =
+                        self.metrics.write(&log).and_then(|_| self.events.scalars(log.step, &step_scalars(&log)));
+                    written.map_err(|e| self.stopped(e))?;
+                    self.step_logs.push(log);
+                }
+                if self.after_step(obs, epoch, stop.load(Ordering::SeqCst))? {
+                    break;
+                }
+            }
+            epoch += 1;
+        }
+        Ok(())
+    }
+
+    /// One optimizer step: its micro-batches loaded, run (on one device or spread over the
+    /// replicas), their gradients checked, clipped and applied.
+    fn step(&mut self, loader: &mut crate::examples::Prefetch, epoch: usize, p_ss: f64) -> Result<StepLog> {
+        let cfg = self.cfg;
+        let t0 = Instant::now();
+        let lr = cfg.lr_at(self.state.step, self.total_steps);
+        let mut cats: BTreeMap<String, usize> = BTreeMap::new();
+        let mut batches = Vec::with_capacity(self.micro_per_step);
+        let mut skipped = 0;
+        for index in 0..self.micro_per_step {
+            let next = loader.next().unwrap_or_else(|| {
+                Err(TrainError::Config { path: None, reason: "the data loader stopped early".into() })
+            });
+            let loaded = next.map_err(|e| self.stopped(e))?;
+            skipped += loaded.skipped;
+            let examples = loaded.examples;
+            for ex in &examples {
+                *cats.entry(ex.category.name().to_string()).or_default() += 1;
+            }
+            batches.push(MicroBatch {
+                index,
+                examples,
+                mode: cfg.mode,
+                p_ss,
+                seed: cfg.seed,
+                step: self.state.step,
+                first: index * cfg.batch_size,
+                divisor: self.micro_per_step as f32,
+            });
+        }
+        self.skipped_total += skipped;
+        // The step's loss is the mean over the micro-batches that ran (all, unless every
+        // sample of one was skipped).
+        let ran = batches.iter().filter(|b| !b.examples.is_empty()).count().max(1);
+        let (mut loss_sum, mut fed, mut eligible) = (0.0, 0, 0);
+        let (step, last_checkpoint) = (self.state.step, &self.last_checkpoint);
+        let mut grads = self.executor.run(self.model(), batches, &mut |o| {
+            if !o.loss.is_finite() {
+                return Err(TrainError::Diverged {
+                    step: step + 1,
+                    loss: o.loss,
+                    last_checkpoint: last_checkpoint.clone(),
+                });
+            }
+            loss_sum += o.loss;
+            fed += o.fed;
+            eligible += o.eligible;
+            Ok(())
+        })?;
+        grads.check(self.model(), cfg.grad_clip, step + 1, &self.last_checkpoint)?;
+        let model = self.model.take().expect("the model is in place between steps");
+        self.model = Some(grads.apply(&mut self.optim, lr, model));
+        self.state.step += 1;
+        self.state.samples_seen += self.per_step;
+        let loss = loss_sum / ran as f64;
+        self.last_loss = Some(loss);
+        Ok(StepLog {
+            step: self.state.step,
+            epoch,
+            loss,
+            lr,
+            p_ss,
+            samples_per_s: self.per_step as f64 / t0.elapsed().as_secs_f64(),
+            ss_fraction: if eligible == 0 { 0.0 } else { fed as f64 / eligible as f64 },
+            categories: cats,
+            skipped,
+        })
+    }
+
+    /// After a step: a checkpoint when due (before validating, so a failing validation loses no
+    /// steps), validation when due, the loss curve at an epoch's end. Returns whether to stop.
+    fn after_step(&mut self, obs: &mut dyn Observer, epoch: usize, stop_now: bool) -> Result<bool> {
+        let (cfg, step) = (self.cfg, self.state.step);
+        let epoch_end = step.is_multiple_of(self.steps_per_epoch) || step == self.total_steps;
+        // Every val_every steps and at the end of the run, or at each epoch's end.
+        let val_now =
+            if cfg.val_every > 0 { step.is_multiple_of(cfg.val_every) || step == self.total_steps } else { epoch_end };
+        let minutes =
+            cfg.checkpoint_minutes > 0.0 && self.last_save.elapsed().as_secs_f64() >= 60.0 * cfg.checkpoint_minutes;
+        let ckpt_now =
+            (cfg.checkpoint_every > 0 && step.is_multiple_of(cfg.checkpoint_every)) || epoch_end || stop_now || minutes;
+        let step_dir = if ckpt_now { Some(self.checkpoint(obs)?) } else { None };
+        if val_now && self.data.val.is_some() {
+            obs.phase("validating");
+            let v = self.validate(epoch).map_err(|e| self.stopped(e))?;
+            self.record_validation(obs, v, step_dir.as_deref())?;
+        }
+        if epoch_end {
+            loss_curve(&cfg.out.join("loss_curve.png"), cfg.mode, &self.step_logs, &self.val_logs)?;
+        }
+        self.interrupted = stop_now;
+        Ok(stop_now)
+    }
+
+    /// Writes `checkpoints/step-N` (never with a non-finite weight) and points `latest` at it.
+    fn checkpoint(&mut self, obs: &mut dyn Observer) -> Result<PathBuf> {
+        if let Some(key) = first_non_finite(self.model()) {
+            return Err(TrainError::NonFiniteWeights {
+                key,
+                step: self.state.step,
+                last_checkpoint: self.last_checkpoint.clone(),
+            });
+        }
+        obs.phase("writing a checkpoint");
+        let t = Instant::now();
+        let dir = save_step(self.model(), &self.processor, &self.optim, &self.state, self.cfg)?;
+        tracing::info!(
+            step = self.state.step,
+            "checkpoint {} written in {:.1} s",
+            dir.display(),
+            t.elapsed().as_secs_f64()
+        );
+        obs.checkpoint(&dir);
+        self.saved_step = self.state.step;
+        self.last_save = Instant::now();
+        self.last_checkpoint = Some(dir.clone());
+        Ok(dir)
+    }
+
+    /// Predicts the validation samples and scores them (maxv1-eval, valid-step protocol).
+    fn validate(&self, epoch: usize) -> Result<ValLog> {
+        let (src, idx) = self.data.val.as_ref().expect("validate is called with a validation set");
+        let step = self.state.step;
         let _span = tracing::info_span!("validation", step, samples = idx.len()).entered();
-        let inference = model.valid();
-        let p = predict(&inference, &processor, src, idx, cfg.batch_size, &|_| {})?;
+        let inference = self.model().valid();
+        let p = predict(&inference, &self.processor, src, idx, self.cfg.batch_size, &|_| {})?;
         let gt: Vec<IndexRecord> = idx.iter().map(|&i| src.records[i].clone()).collect();
         let opts = ReportOptions { allow_missing: false, ..Default::default() };
         let report = build_report(&gt, &p.records, None, &opts)?;
-        Ok(Some(ValLog {
+        Ok(ValLog {
             step,
             epoch,
             val: ValFigures {
@@ -472,187 +694,46 @@ pub fn train(cfg: &TrainConfig, resume: bool, obs: &mut dyn Observer, stop: &Ato
                 failed: report.n_failed,
                 tokens_per_trajectory: p.tokens_per_trajectory,
             },
-        }))
-    };
-
-    let mut epoch = state.step / steps_per_epoch;
-    let mut last_checkpoint = if resume { Some(model_dir.clone()) } else { None };
-    let mut saved_step = state.step;
-    let mut last_save = Instant::now();
-    let mut skipped_total = 0;
-    // Any error after a step was applied first saves the steps done (see `stopped`).
-    macro_rules! or_save {
-        ($e:expr) => {
-            match $e {
-                Ok(v) => v,
-                Err(e) => return Err(stopped(e, cfg, &model, &processor, &optim, &state, saved_step)),
-            }
-        };
+        })
     }
-    while state.step < total_steps && !interrupted {
-        let order = sampler.epoch(epoch as u64);
-        let first_step = state.step % steps_per_epoch;
-        let last_step = steps_per_epoch.min(first_step + (total_steps - state.step));
-        // Micro-batches of this epoch from the current step on; indices wrap so every batch is full.
-        let batches: Vec<Vec<usize>> = (first_step * micro_per_step..last_step * micro_per_step)
-            .map(|m| (0..cfg.batch_size).map(|j| order[(m * cfg.batch_size + j) % order.len()]).collect())
-            .collect();
-        let mut stream_of_batches = prefetch(
-            source.clone(),
-            processor.clone(),
-            batches,
-            true,
-            cfg.prefetch * micro_per_step,
-            cfg.skip_bad_samples,
+
+    /// Logs a validation and, when it is the best so far, writes `best/` (and records it in
+    /// this step's checkpoint, if one was just written).
+    fn record_validation(&mut self, obs: &mut dyn Observer, v: ValLog, step_dir: Option<&Path>) -> Result<()> {
+        tracing::info!(
+            step = v.step,
+            l2_avg = v.val.l2_avg.avg,
+            l2_max = v.val.l2_max.avg,
+            "validated on {} samples",
+            v.val.n
         );
-        let p_ss = if cfg.mode == Mode::Regression { cfg.scheduled_sampling.p(epoch) } else { 0.0 };
-        for _ in first_step..last_step {
-            let t0 = Instant::now();
-            let lr = cfg.lr_at(state.step, total_steps);
-            let mut cats: BTreeMap<String, usize> = BTreeMap::new();
-            let mut batches = Vec::with_capacity(micro_per_step);
-            let mut skipped = 0;
-            for index in 0..micro_per_step {
-                let loaded = or_save!(stream_of_batches.next().unwrap_or_else(|| Err(TrainError::Config {
-                    path: None,
-                    reason: "the data loader stopped early".into(),
-                })));
-                skipped += loaded.skipped;
-                let examples = loaded.examples;
-                for ex in &examples {
-                    *cats.entry(ex.category.name().to_string()).or_default() += 1;
-                }
-                batches.push(MicroBatch {
-                    index,
-                    examples,
-                    mode: cfg.mode,
-                    p_ss,
-                    seed: cfg.seed,
-                    step: state.step,
-                    first: index * cfg.batch_size,
-                    divisor: micro_per_step as f32,
-                });
-            }
-            skipped_total += skipped;
-            // The step's loss is the mean over the micro-batches that ran (all, unless every
-            // sample of one was skipped).
-            let ran = batches.iter().filter(|b| !b.examples.is_empty()).count().max(1);
-            let (mut loss_sum, mut fed, mut eligible) = (0.0, 0, 0);
-            let mut grads = executor.run(&model, batches, &mut |o| {
-                if !o.loss.is_finite() {
-                    return Err(TrainError::Diverged {
-                        step: state.step + 1,
-                        loss: o.loss,
-                        last_checkpoint: last_checkpoint.clone(),
-                    });
-                }
-                loss_sum += o.loss;
-                fed += o.fed;
-                eligible += o.eligible;
-                Ok(())
-            })?;
-            grads.check(&model, cfg.grad_clip, state.step + 1, &last_checkpoint)?;
-            model = grads.apply(&mut optim, lr, model);
-            state.step += 1;
-            state.samples_seen += per_step;
-            let loss = loss_sum / ran as f64;
-            last_loss = Some(loss);
-            let log = StepLog {
-                step: state.step,
-                epoch,
-                loss,
-                lr,
-                p_ss,
-                samples_per_s: per_step as f64 / t0.elapsed().as_secs_f64(),
-                ss_fraction: if eligible == 0 { 0.0 } else { fed as f64 / eligible as f64 },
-                categories: cats,
-                skipped,
-            };
-            obs.step(&log);
-            if state.step % cfg.log_every == 0 || state.step == total_steps {
-                or_save!(metrics.write(&log));
-                or_save!(events.scalars(log.step, &step_scalars(&log)));
-                step_logs.push(log);
-            }
-            let epoch_end = state.step % steps_per_epoch == 0 || state.step == total_steps;
-            let stop_now = stop.load(Ordering::SeqCst);
-            // Every val_every steps and at the end of the run, or at each epoch's end.
-            let val_now = if cfg.val_every > 0 {
-                state.step % cfg.val_every == 0 || state.step == total_steps
-            } else {
-                epoch_end
-            };
-            let minutes =
-                cfg.checkpoint_minutes > 0.0 && last_save.elapsed().as_secs_f64() >= 60.0 * cfg.checkpoint_minutes;
-            let ckpt_now = (cfg.checkpoint_every > 0 && state.step % cfg.checkpoint_every == 0)
-                || epoch_end
-                || stop_now
-                || minutes;
-            // The checkpoint comes before validation, so a failing validation loses no steps.
-            let mut step_dir = None;
-            if ckpt_now {
-                if let Some(key) = first_non_finite(&model) {
-                    return Err(TrainError::NonFiniteWeights { key, step: state.step, last_checkpoint });
-                }
-                obs.phase("writing a checkpoint");
-                let t = Instant::now();
-                let dir = save_step(&model, &processor, &optim, &state, cfg)?;
-                tracing::info!(
-                    step = state.step,
-                    "checkpoint {} written in {:.1} s",
-                    dir.display(),
-                    t.elapsed().as_secs_f64()
-                );
-                obs.checkpoint(&dir);
-                saved_step = state.step;
-                last_save = Instant::now();
-                last_checkpoint = Some(dir.clone());
-                step_dir = Some(dir);
-            }
-            if val_now && val.is_some() {
-                obs.phase("validating");
-            }
-            if val_now && let Some(v) = or_save!(validate(&model, state.step, epoch)) {
-                tracing::info!(
-                    step = v.step,
-                    l2_avg = v.val.l2_avg.avg,
-                    l2_max = v.val.l2_max.avg,
-                    "validated on {} samples",
-                    v.val.n
-                );
-                or_save!(metrics.write(&v));
-                or_save!(events.scalars(v.step, &val_scalars(&v.val)));
-                obs.validation(&v);
-                if improves(state.best_val, v.val.l2_avg.avg) {
-                    state.best_val = Some(v.val.l2_avg.avg);
-                    state.best_step = Some(state.step);
-                    save_to(&out.join("best"), &model, &processor, None, &state, cfg)?;
-                    if let Some(dir) = &step_dir {
-                        update_state(dir, &state)?;
-                    }
-                }
-                last_val = Some(v.val.clone());
-                val_logs.push(v);
-            }
-            if epoch_end {
-                loss_curve(&out.join("loss_curve.png"), cfg.mode, &step_logs, &val_logs)?;
-            }
-            if stop_now {
-                interrupted = true;
-                break;
+        let written = self.metrics.write(&v).and_then(|_| self.events.scalars(v.step, &val_scalars(&v.val)));
+        written.map_err(|e| self.stopped(e))?;
+        obs.validation(&v);
+        if improves(self.state.best_val, v.val.l2_avg.avg) {
+            self.state.best_val = Some(v.val.l2_avg.avg);
+            self.state.best_step = Some(self.state.step);
+            save_to(&self.cfg.out.join("best"), self.model(), &self.processor, None, &self.state, self.cfg)?;
+            if let Some(dir) = step_dir {
+                update_state(dir, &self.state)?;
             }
         }
-        epoch += 1;
+        self.last_val = Some(v.val.clone());
+        self.val_logs.push(v);
+        Ok(())
     }
-    Ok(Summary {
-        steps: state.step,
-        last_loss,
-        last_val,
-        best: state.best_val.zip(state.best_step),
-        last_checkpoint,
-        interrupted,
-        skipped: skipped_total,
-    })
+
+    fn summary(&self) -> Summary {
+        Summary {
+            steps: self.state.step,
+            last_loss: self.last_loss,
+            last_val: self.last_val.clone(),
+            best: self.state.best_val.zip(self.state.best_step),
+            last_checkpoint: self.last_checkpoint.clone(),
+            interrupted: self.interrupted,
+            skipped: self.skipped_total,
+        }
+    }
 }
 
 /// A fresh run's folder must not hold another run's files: its `latest`, or the metrics and

@@ -255,3 +255,56 @@ fn samples_with_no_valid_future_are_left_out_of_training() {
     // With one sample a step, a drawn sample without a future would log a loss of exactly 0.
     assert!(steps(&cfg.out).iter().all(|l| l.loss > 0.0));
 }
+
+#[test]
+fn robotcar_frames_reach_the_model_demosaiced_and_cropped() {
+    use maxv1_data::prompt::PromptBuilder;
+    use maxv1_model::planner::{Mode, Processor};
+    use maxv1_model::preprocess::preprocess;
+    use maxv1_train::examples::ExampleSource;
+
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("tiny");
+    maxv1_model::presets::write_tiny(&dir, 0).unwrap();
+    let proc = Processor::from_dir(&dir, Mode::Regression, false).unwrap();
+    // A raw 1280x960 GBRG frame of one colour, as the RobotCar stereo camera stores it.
+    let raw = image::GrayImage::from_fn(1280, 960, |x, y| {
+        image::Luma([match (y % 2, x % 2) {
+            (0, 0) | (1, 1) => 100,
+            (0, 1) => 50,
+            _ => 200,
+        }])
+    });
+    std::fs::create_dir_all(tmp.path().join("stereo/centre")).unwrap();
+    raw.save(tmp.path().join("stereo/centre/1.png")).unwrap();
+    let record = maxv1_data::index::IndexRecord {
+        dataset: "robotcar".into(),
+        sample_token: "1".into(),
+        scene: "traversal".into(),
+        timestamp: 1,
+        image: "stereo/centre/1.png".into(),
+        lidar: String::new(),
+        waypoints: [[1.0, 0.0]; 10],
+        valid: [true; 10],
+        category: maxv1_data::waypoints::HeadingCategory::Straight,
+        description: String::new(),
+        instruction: String::new(),
+        frame: Default::default(),
+    };
+    let src = ExampleSource {
+        records: vec![record],
+        dataroot: tmp.path().to_path_buf(),
+        prompts: PromptBuilder::default(),
+        depth: None,
+    };
+    let ex = src.load(&proc, 0, false).unwrap();
+    // What the model sees is the demosaiced 16:9 colour image (1280x720, R 200, G 100, B 50
+    // inside), not the 4:3 mosaic read as grey.
+    let rgb = maxv1_data::robotcar::load_image(&tmp.path().join("stereo/centre/1.png"), &Default::default()).unwrap();
+    assert_eq!((rgb.dimensions(), rgb.get_pixel(640, 360).0), ((1280, 720), [200, 100, 50]));
+    let expected = preprocess(&rgb, &proc.image_processor).unwrap();
+    let grey = preprocess(&image::DynamicImage::ImageLuma8(raw).to_rgb8(), &proc.image_processor).unwrap();
+    assert_eq!(ex.sample.pixels.grid_thw, expected.grid_thw);
+    assert_ne!(ex.sample.pixels.grid_thw, grey.grid_thw);
+    assert!(ex.sample.pixels.data == expected.data, "the model's pixels are not the demosaiced frame's");
+}

@@ -15,7 +15,8 @@ use maxv1_train::checkpoint::resolve;
 use maxv1_train::config::TrainConfig;
 use maxv1_train::examples::Example;
 use maxv1_train::gradients::{MultiDeviceOptim, StepGradients};
-use maxv1_train::parallel::{Executor, MicroBatch, Replica};
+use maxv1_train::micro_batch::MicroBatch;
+use maxv1_train::parallel::{Executor, Replica};
 use maxv1_train::trainer::{Quiet, run_config, train};
 
 fn files(run: &std::path::Path) -> (Vec<u8>, Vec<u8>) {
