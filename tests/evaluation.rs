@@ -129,6 +129,22 @@ fn project_lidar_writes_npy_png_and_overlay() {
     assert!(e.contains("sample token 'ffffffffffffffffffffffffffffffff'") && e.contains("--sample"), "{e}");
 }
 
+/// A RobotCar traversal folder `dir/2014-12-10-18-10-50` whose INS (50 Hz from t = 1.418e15
+/// us) heads north at `speed` m/s for `secs` seconds; `stereo/centre/` is made, empty.
+fn robotcar_heading_north(dir: &Path, speed: f64, secs: f64) -> std::path::PathBuf {
+    let rc = dir.join("2014-12-10-18-10-50");
+    std::fs::create_dir_all(rc.join("gps")).unwrap();
+    std::fs::create_dir_all(rc.join("stereo/centre")).unwrap();
+    let mut ins = maxv1_data::robotcar::INS_COLUMNS.join(",") + "\n";
+    for i in 0..=(secs * 50.0) as i64 {
+        let t = 1_418_235_000_000_000 + i * 20_000;
+        let north = 5_700_000.0 + speed * 0.02 * i as f64;
+        ins += &format!("{t},INS_SOLUTION_GOOD,51.7,-1.2,100,{north},620000,-100,30U,{speed},0,0,0,0,0\n");
+    }
+    std::fs::write(rc.join("gps/ins.csv"), ins).unwrap();
+    rc
+}
+
 #[test]
 fn zero_shot_vod_and_robotcar_through_the_cli() {
     let d = tempfile::tempdir().unwrap();
@@ -185,18 +201,7 @@ fn zero_shot_vod_and_robotcar_through_the_cli() {
     assert!(r["rescaled"]["l2_max"]["3s"].as_f64().unwrap() < 1e-9);
     assert!(r["l2_max"]["3s"].as_f64().unwrap() > 1.0);
 
-    let rc = d.path().join("2014-12-10-18-10-50");
-    std::fs::create_dir_all(rc.join("gps")).unwrap();
-    std::fs::create_dir_all(rc.join("stereo/centre")).unwrap();
-    let mut ins = maxv1_data::robotcar::INS_COLUMNS.join(",") + "\n";
-    for i in 0..=500i64 {
-        let t = 1_418_235_000_000_000 + i * 20_000;
-        ins += &format!(
-            "{t},INS_SOLUTION_GOOD,51.7,-1.2,100,{},620000,-100,30U,10,0,0,0,0,0\n",
-            5_700_000.0 + 0.2 * i as f64
-        );
-    }
-    std::fs::write(rc.join("gps/ins.csv"), ins).unwrap();
+    let rc = robotcar_heading_north(d.path(), 10.0, 10.0);
     let mut stamps = String::new();
     for i in 0..80i64 {
         let t = 1_418_235_000_000_000 + i * 62_500;
@@ -245,4 +250,99 @@ fn plot_l2_takes_a_report_with_an_empty_group() {
     let plot = d.path().join("l2.png");
     maxv1(&["plot-l2", "--report", path.to_str().unwrap(), "--out", plot.to_str().unwrap()]).unwrap();
     assert!(image::open(&plot).unwrap().width() > 0);
+}
+
+/// Whether pixel `p` is the picture's ground-truth orange (drawn over the image, blended).
+fn orange(p: &image::Rgb<u8>) -> bool {
+    p.0[0] > 180 && p.0[1] > 90 && p.0[1] < 190 && p.0[2] < 90
+}
+
+/// Rows of column `u` of `img` (within `0..h`) where the orange line is.
+fn orange_rows(img: &image::RgbImage, u: u32, h: u32) -> Vec<u32> {
+    (0..h).filter(|&v| orange(img.get_pixel(u, v))).collect()
+}
+
+#[test]
+fn zero_shot_pictures_use_each_datasets_own_camera() {
+    let d = tempfile::tempdir().unwrap();
+    // VoD: a straight drive at 0.2 m per frame (10 m in 5 s), camera intrinsics fx = 200, cx = 160, cy = 90 for a
+    // 320x180 image, and a LiDAR sweep whose road lies 1.6 m below the camera.
+    let vod = d.path().join("vod");
+    let dir = vod.join("lidar/training");
+    for sub in ["image_2", "velodyne", "pose", "calib"] {
+        std::fs::create_dir_all(dir.join(sub)).unwrap();
+    }
+    let mut road = Vec::new();
+    for i in 0..300 {
+        road.extend([4.0f32 + 0.07 * i as f32, -1.5 + 0.01 * i as f32, -1.6, 0.3]);
+    }
+    let road: Vec<u8> = road.iter().flat_map(|v| v.to_le_bytes()).collect();
+    for n in 0..60u32 {
+        let id = format!("{n:05}");
+        let m = [0.0, 0.0, 1.0, 0.2 * n as f64, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 1.5, 0.0, 0.0, 0.0, 1.0];
+        let row = m.iter().map(|v| v.to_string()).collect::<Vec<_>>().join(", ");
+        std::fs::write(dir.join(format!("pose/{id}.json")), format!("{{\"UTMToCamera\": [{row}]}}\n")).unwrap();
+        // The lidar at the camera, axes x forward, y left, z up.
+        let calib = "P2: 200 0 160 0 0 200 90 0 0 0 1 0\nTr_velo_to_cam: 0 -1 0 0 0 0 -1 0 1 0 0 0\n";
+        std::fs::write(dir.join(format!("calib/{id}.txt")), calib).unwrap();
+        image::RgbImage::from_pixel(320, 180, image::Rgb([40, 40, 40]))
+            .save(dir.join(format!("image_2/{id}.jpg")))
+            .unwrap();
+        std::fs::write(dir.join(format!("velodyne/{id}.bin")), &road).unwrap();
+    }
+    let vod_index = d.path().join("vod.jsonl");
+    maxv1(&["prepare", "--dataset", "vod", "--root", s(&vod), "--split", "training", "--out", s(&vod_index)]).unwrap();
+    let pics = d.path().join("vod-pics");
+    maxv1(&["viz", "--index", s(&vod_index), "--dataroot", s(&vod), "--out", s(&pics), "--samples", "1"]).unwrap();
+    let img = image::open(pics.join("000_00000.png")).unwrap().to_rgb8();
+    // Drawn at twice the size (640 px wide). The ground truth runs straight ahead along the
+    // image's centre column; its far end (10 m, the 10th waypoint) is at v = 90 + 200 x 1.6 / 10
+    // = 122, so 244 in the picture, and nothing of it is above that.
+    let rows = orange_rows(&img, 320, 360);
+    assert!(!rows.is_empty(), "no ground truth drawn in the centre column");
+    let top = *rows.first().unwrap();
+    assert!((241..=246).contains(&top), "far end of the ground truth at row {top}, expected ~244");
+    // The same with a camera said to be 0.8 m up: the far end moves to v = 90 + 200 x 0.8 / 10.
+    let low = d.path().join("vod-low");
+    maxv1(&[
+        "viz",
+        "--index",
+        s(&vod_index),
+        "--dataroot",
+        s(&vod),
+        "--out",
+        s(&low),
+        "--samples",
+        "1",
+        "--camera-height",
+        "0.8",
+    ])
+    .unwrap();
+    let img = image::open(low.join("000_00000.png")).unwrap().to_rgb8();
+    let top = *orange_rows(&img, 320, 360).first().unwrap();
+    assert!((209..=214).contains(&top), "far end at row {top}, expected ~212");
+
+    // RobotCar: the raw 1280x960 Bayer frames, demosaiced and cropped to 1280x720, drawn with
+    // the SDK's centre-camera model. It has no camera height: the pictures ask for one.
+    let rc = robotcar_heading_north(d.path(), 2.0, 8.0);
+    let t0 = 1_418_235_000_000_000i64;
+    std::fs::write(rc.join("stereo.timestamps"), format!("{t0} 0\n")).unwrap();
+    image::GrayImage::from_pixel(1280, 960, image::Luma([60]))
+        .save(rc.join(format!("stereo/centre/{t0}.png")))
+        .unwrap();
+    let rc_index = d.path().join("robotcar.jsonl");
+    maxv1(&["prepare", "--dataset", "robotcar", "--root", s(&rc), "--out", s(&rc_index)]).unwrap();
+    let rc_pics = d.path().join("rc-pics");
+    let args = ["viz", "--index", s(&rc_index), "--dataroot", s(&rc), "--out", s(&rc_pics), "--samples", "1"];
+    let e = maxv1(&args).unwrap_err().to_string();
+    assert!(e.contains("--camera-height") && e.contains("RobotCar"), "{e}");
+    let mut with_height = args.to_vec();
+    with_height.extend(["--camera-height", "1.5"]);
+    maxv1(&with_height).unwrap();
+    let img = image::open(rc_pics.join(format!("000_{t0}.png"))).unwrap().to_rgb8();
+    assert_eq!(img.height(), 720);
+    // 2 m/s for 5 s: the far end 10 m ahead, v = 493.38 + 983.04 x 1.5 / 10 = 640.8, at the
+    // principal point's column u = 643.6.
+    let top = *orange_rows(&img, 644, 720).first().unwrap();
+    assert!((638..=643).contains(&top), "far end at row {top}, expected ~641");
 }

@@ -327,7 +327,15 @@ pub fn run(a: DemoArgs) -> Result<()> {
     next_stage("pictures: prediction (green) and ground truth (orange), L2 per step, loss curve");
     let t = Instant::now();
     let pictures = a.out.join("pictures");
-    let files = crate::viz::draw(&world, "v1.0-synth", &val, Some(&predicted.records), &pictures, 6)?;
+    let files = crate::viz::draw(
+        &world,
+        Some("v1.0-synth"),
+        &val,
+        Some(&predicted.records),
+        &Default::default(),
+        &pictures,
+        6,
+    )?;
     let plot = a.out.join("l2_per_step.png");
     let mut series = vec![
         ("zero".to_string(), zero.per_step),

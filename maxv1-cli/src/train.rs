@@ -561,6 +561,8 @@ pub struct EvalArgs {
     /// Draw this many trajectory pictures (0: none).
     #[arg(long, default_value_t = 0)]
     pub viz: usize,
+    #[command(flatten)]
+    pub rig: crate::viz::RigArgs,
     /// Name of the row in the printed table.
     #[arg(long, default_value = "Max-V1 (maxv1)")]
     pub name: String,
@@ -572,6 +574,9 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
     let i = &a.input;
     let l = load(&i.model, None, i.placement.placement())?;
     let gt = read_index(&i.index)?;
+    if a.viz > 0 {
+        crate::viz::check(&gt, &a.rig)?;
+    }
     let t = Instant::now();
     let p = predict_all(&l, gt.clone(), &i.dataroot, i.batch, i.description)?;
     let pred_path = a.out.join("pred.jsonl");
@@ -597,8 +602,8 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
     write_report(&a.out.join("report.json"), &report)?;
     println!("report: {}", a.out.join("report.json").display());
     if a.viz > 0 {
-        let version = nuscenes.context("pictures need a nuScenes-format dataroot")?;
-        let files = crate::viz::draw(&i.dataroot, &version, &gt, Some(&p.records), &a.out.join("viz"), a.viz)?;
+        let out = a.out.join("viz");
+        let files = crate::viz::draw(&i.dataroot, nuscenes.as_deref(), &gt, Some(&p.records), &a.rig, &out, a.viz)?;
         println!("{} pictures in {}", files.len(), a.out.join("viz").display());
     }
     Ok(())

@@ -57,6 +57,19 @@ impl IndexRecord {
     pub fn trajectory(&self) -> crate::waypoints::Trajectory {
         crate::waypoints::Trajectory { points: self.waypoints, valid: self.valid }
     }
+
+    /// The front image as the model sees it: `dataroot/image` decoded, and for RobotCar (raw
+    /// GBRG Bayer frames) demosaiced and cropped to 16:9 as Max-V1 does
+    /// ([`crate::robotcar::load_image`]). Training, evaluation and the pictures all read images
+    /// through here.
+    pub fn load_image(&self, dataroot: &Path) -> Result<image::RgbImage> {
+        let path = dataroot.join(&self.image);
+        if self.dataset == "robotcar" {
+            return crate::robotcar::load_image(&path, &crate::robotcar::Crop::default());
+        }
+        let img = image::open(&path).map_err(|e| DataError::BadImage { path: path.clone(), message: e.to_string() })?;
+        Ok(img.to_rgb8())
+    }
 }
 
 /// How to build the index.

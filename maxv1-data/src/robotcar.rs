@@ -15,6 +15,7 @@
 use std::path::Path;
 
 use image::{GrayImage, RgbImage};
+use nalgebra::Matrix3;
 
 use crate::error::{DataError, Result};
 use crate::index::IndexRecord;
@@ -319,10 +320,28 @@ impl Default for Crop {
 
 /// Crops rows so that width / height = `crop.aspect` (no-op if the image is already wider).
 pub fn crop_to_aspect(img: &RgbImage, crop: &Crop) -> RgbImage {
-    let keep = ((img.width() as f64 / crop.aspect).round() as u32).min(img.height());
-    let removed = img.height() - keep;
-    let top = (removed as f64 * crop.top_fraction.clamp(0.0, 1.0)).round() as u32;
+    let (keep, top) = crop_rows(img.width(), img.height(), crop);
     image::imageops::crop_imm(img, 0, top, img.width(), keep).to_image()
+}
+
+/// Rows kept and the first row kept when `crop` is applied to a `w` x `h` image.
+fn crop_rows(w: u32, h: u32, crop: &Crop) -> (u32, u32) {
+    let keep = ((w as f64 / crop.aspect).round() as u32).min(h);
+    let top = ((h - keep) as f64 * crop.top_fraction.clamp(0.0, 1.0)).round() as u32;
+    (keep, top)
+}
+
+/// The centre camera's 1280x960 frame, and its pinhole model as the SDK has it
+/// (robotcar-dataset-sdk `python/camera_model.py` reads `models/stereo_narrow_left.txt` for
+/// `stereo/centre`): fx, fy, cx, cy.
+pub const CENTRE_CAMERA: ([u32; 2], [f64; 4]) = ([1280, 960], [983.044006, 983.044006, 643.646973, 493.378998]);
+
+/// The camera matrix of a centre-camera image after `crop` (rows removed at the top move the
+/// principal point up; those at the bottom change nothing).
+pub fn centre_camera_matrix(crop: &Crop) -> Matrix3<f64> {
+    let ([w, h], [fx, fy, cx, cy]) = CENTRE_CAMERA;
+    let (_, top) = crop_rows(w, h, crop);
+    Matrix3::new(fx, 0.0, cx, 0.0, fy, cy - top as f64, 0.0, 0.0, 1.0)
 }
 
 /// Loads a raw RobotCar stereo image: decode, demosaic GBRG, crop to 16:9.

@@ -118,6 +118,14 @@ pub struct KittiCalib {
     pub cam_from_lidar: Matrix4<f64>,
 }
 
+impl KittiCalib {
+    /// The colour camera's matrix: `P2 = K [I | t]` for the rectified camera 2, so `K` is its
+    /// first three columns.
+    pub fn camera_matrix(&self) -> nalgebra::Matrix3<f64> {
+        self.p2.fixed_view::<3, 3>(0, 0).into_owned()
+    }
+}
+
 fn bad(path: &Path, reason: impl Into<String>) -> DataError {
     DataError::BadFile { path: path.to_path_buf(), reason: reason.into() }
 }
@@ -147,6 +155,39 @@ pub fn read_kitti_calib(path: &Path) -> Result<KittiCalib> {
     let mut cam_from_lidar = Matrix4::identity();
     cam_from_lidar.fixed_view_mut::<3, 4>(0, 0).copy_from(&tr);
     Ok(KittiCalib { p2: get("P2")?, cam_from_lidar })
+}
+
+/// `calib/<frame>.txt` of an indexed VoD frame, from its image path
+/// (`<part>/image_2/<frame>.jpg` -> `<part>/calib/<frame>.txt`), relative to the root.
+pub fn calib_of(image: &str) -> Option<PathBuf> {
+    let p = Path::new(image);
+    let part = p.parent()?.parent()?;
+    Some(part.join("calib").join(format!("{}.txt", p.file_stem()?.to_str()?)))
+}
+
+/// Points that [`camera_height`] needs, at least.
+pub const MIN_GROUND_POINTS: usize = 30;
+
+/// The colour camera's height above the road in one frame, from that frame's LiDAR sweep (VoD
+/// publishes none). The points 4-25 m ahead of the camera and within 2 m of its axis, moved into
+/// the camera frame (x right, y down, z forward), are mostly road; the road is the lowest surface
+/// there (vehicles and kerbs stand above it), so the height is the 80th percentile of their `y`.
+/// `None` with fewer than [`MIN_GROUND_POINTS`] such points or a height outside 0.3-4 m (a frame
+/// that sees no road ahead).
+pub fn camera_height(cloud: &crate::pointcloud::PointCloud, calib: &KittiCalib) -> Option<f64> {
+    let mut below: Vec<f64> = (0..cloud.len())
+        .filter_map(|i| {
+            let p = cloud.point(i);
+            let c = calib.cam_from_lidar * nalgebra::Vector4::new(p[0] as f64, p[1] as f64, p[2] as f64, 1.0);
+            ((4.0..=25.0).contains(&c.z) && c.x.abs() <= 2.0 && c.y.is_finite()).then_some(c.y)
+        })
+        .collect();
+    if below.len() < MIN_GROUND_POINTS {
+        return None;
+    }
+    below.sort_by(f64::total_cmp);
+    let h = below[(below.len() - 1) * 4 / 5];
+    (0.3..=4.0).contains(&h).then_some(h)
 }
 
 /// Reads `pose/<frame>.json` and returns the `poses` matrix (camera -> world, as the devkit

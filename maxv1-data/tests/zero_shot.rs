@@ -394,3 +394,84 @@ fn crop_keeps_the_top_16_9() {
     let centred = robotcar::crop_to_aspect(&img, &Crop { top_fraction: 0.5, ..Crop::default() });
     assert_eq!(centred.get_pixel(0, 0).0[0], 30); // 120 rows removed from the top
 }
+
+#[test]
+fn centre_camera_matrix_follows_the_crop() {
+    let k = robotcar::centre_camera_matrix(&Crop::default());
+    assert_eq!((k[(0, 0)], k[(0, 2)], k[(1, 2)]), (983.044006, 643.646973, 493.378998));
+    // 240 rows removed, half of them from the top: the principal point moves up 120 rows.
+    let k = robotcar::centre_camera_matrix(&Crop { top_fraction: 0.5, ..Crop::default() });
+    assert!((k[(1, 2)] - (493.378998 - 120.0)).abs() < 1e-9);
+}
+
+// ---- What the model and the pictures see ---------------------------------------------------
+
+fn record(dataset: &str, image: &str) -> maxv1_data::index::IndexRecord {
+    maxv1_data::index::IndexRecord {
+        dataset: dataset.into(),
+        sample_token: "t".into(),
+        scene: "s".into(),
+        timestamp: 0,
+        image: image.into(),
+        lidar: String::new(),
+        waypoints: [[0.0; 2]; 10],
+        valid: [false; 10],
+        category: HeadingCategory::Wait,
+        description: String::new(),
+        instruction: String::new(),
+        frame: Default::default(),
+    }
+}
+
+#[test]
+fn a_robotcar_record_loads_demosaiced_and_cropped_others_as_stored() {
+    let d = tempfile::tempdir().unwrap();
+    // A GBRG mosaic of one colour (R 200, G 100, B 50): demosaiced, every pixel has it back.
+    let raw = GrayImage::from_fn(32, 24, |x, y| {
+        Luma([match (y % 2, x % 2) {
+            (0, 0) | (1, 1) => 100,
+            (0, 1) => 50,
+            _ => 200,
+        }])
+    });
+    raw.save(d.path().join("raw.png")).unwrap();
+    let rc = record("robotcar", "raw.png").load_image(d.path()).unwrap();
+    assert_eq!(rc.dimensions(), (32, 18));
+    assert_eq!(rc.get_pixel(7, 9).0, [200, 100, 50]);
+    // The same file as a VoD or nuScenes image is taken as stored: grey.
+    let vod = record("vod", "raw.png").load_image(d.path()).unwrap();
+    assert_eq!(vod.dimensions(), (32, 24));
+    assert_eq!(vod.get_pixel(1, 1).0, [100, 100, 100]);
+    let e = record("robotcar", "missing.png").load_image(d.path()).unwrap_err().to_string();
+    assert!(e.contains("missing.png"), "{e}");
+}
+
+#[test]
+fn vod_camera_height_from_the_road_in_the_lidar() {
+    use maxv1_data::pointcloud::{PointCloud, PointLayout};
+    use maxv1_data::vod::{KittiCalib, calib_of, camera_height};
+    // Lidar x forward, y left, z up, 0.4 m above the camera and 0.3 m behind it; the road 1.62 m
+    // below the camera; a car (2 m of points, up to 1.5 m high) 10 m ahead.
+    let mut cam_from_lidar = Matrix4::zeros();
+    cam_from_lidar[(0, 1)] = -1.0;
+    cam_from_lidar[(1, 2)] = -1.0;
+    cam_from_lidar[(2, 0)] = 1.0;
+    (cam_from_lidar[(1, 3)], cam_from_lidar[(2, 3)], cam_from_lidar[(3, 3)]) = (-0.4, -0.3, 1.0);
+    let calib = KittiCalib { p2: nalgebra::Matrix3x4::identity(), cam_from_lidar };
+    let mut data = Vec::new();
+    for i in 0..400 {
+        let (x, y) = (3.0 + 0.08 * i as f32, -1.5 + 0.0075 * i as f32);
+        data.extend([x, y, -2.02, 0.5]); // road: 1.62 m below the camera = 2.02 m below the lidar
+    }
+    for i in 0..60 {
+        data.extend([10.0, -0.8 + 0.02 * i as f32, -2.0 + 0.04 * i as f32, 0.5]); // the car's back
+    }
+    let cloud = PointCloud { layout: PointLayout::Kitti, data };
+    let h = camera_height(&cloud, &calib).unwrap();
+    assert!((h - 1.62).abs() < 1e-6, "{h}");
+    // No road ahead (everything behind the camera): no height.
+    let behind = PointCloud { layout: PointLayout::Kitti, data: [-5.0, 0.0, -1.2, 0.5].repeat(100) };
+    assert_eq!(camera_height(&behind, &calib), None);
+    assert_eq!(calib_of("lidar/training/image_2/00042.jpg").unwrap(), Path::new("lidar/training/calib/00042.txt"));
+    assert_eq!(calib_of("00042.jpg"), None);
+}

@@ -125,7 +125,7 @@ pub fn conventions(per_step: &[Option<f64>; NUM_WAYPOINTS]) -> (Horizons, Horizo
 /// Evaluates predictions against ground truth (same order, same length).
 ///
 /// # Panics
-/// If the slices differ in length: joining predictions to ground truth is [`crate::join`]'s job.
+/// If the slices differ in length: joining predictions to ground truth is [`crate::predictions::join`]'s job.
 pub fn evaluate(preds: &[Prediction], gts: &[Trajectory], protocol: Protocol) -> L2Table {
     let (per_step, n_per_step) = per_step_means(preds, gts, protocol);
     let (l2_avg, l2_max) = conventions(&per_step);

@@ -31,6 +31,17 @@ impl CameraModel {
         Some(CameraModel { k: cam.intrinsic?, cam_from_ego })
     }
 
+    /// A level camera `height` m above the road and `ahead` m in front of the waypoints' origin,
+    /// looking along the ego's x axis: the zero-shot sets, whose waypoints are the camera's own
+    /// path (VoD) or the INS's (RobotCar), with no calibrated camera-to-ground pose.
+    pub fn level(k: Matrix3<f64>, height: f64, ahead: f64) -> CameraModel {
+        // Ego axes (x forward, y left, z up) -> camera axes (x right, y down, z forward).
+        let axes = Matrix3::new(0.0, -1.0, 0.0, 0.0, 0.0, -1.0, 1.0, 0.0, 0.0);
+        let rotation = nalgebra::UnitQuaternion::from_matrix(&axes);
+        let ego_from_cam = Pose::from_parts(nalgebra::Translation3::new(ahead, 0.0, height), rotation.inverse());
+        CameraModel { k, cam_from_ego: ego_from_cam.inverse() }
+    }
+
     /// Pixel of an ego-frame point on the ground, or `None` if it is less than 0.5 m in front of
     /// the camera.
     pub fn project(&self, p: [f64; 2], scale: f64) -> Option<[f64; 2]> {
@@ -231,6 +242,20 @@ mod tests {
         let back = o + d * t;
         assert!((back.x - 20.0).abs() < 1e-9 && back.y.abs() < 1e-9, "{back:?}");
         assert!(c.project([-3.0, 0.0], 1.0).is_none());
+    }
+
+    #[test]
+    fn a_level_camera_sees_the_road_where_a_pinhole_puts_it() {
+        let k = Matrix3::new(1000.0, 0.0, 640.0, 0.0, 1000.0, 360.0, 0.0, 0.0, 1.0);
+        let c = CameraModel::level(k, 1.5, 2.0);
+        // 12 m ahead of the origin is 10 m ahead of the camera and 1.5 m below it:
+        // v = 360 + 1000 * 1.5 / 10 = 510; 1 m to the left is 100 px left of the centre.
+        let p = c.project([12.0, 1.0], 1.0).unwrap();
+        assert!((p[0] - 540.0).abs() < 1e-9 && (p[1] - 510.0).abs() < 1e-9, "{p:?}");
+        let p = c.project([12.0, 0.0], 0.5).unwrap();
+        assert!((p[0] - 320.0).abs() < 1e-9 && (p[1] - 255.0).abs() < 1e-9, "{p:?}");
+        // Behind the camera (but ahead of the origin): not drawn.
+        assert!(c.project([2.2, 0.0], 1.0).is_none());
     }
 
     #[test]

@@ -1,5 +1,5 @@
-//! The nuScenes v1.0 reader: typed tables ([`tables`]), loading with token indexes ([`db`]),
-//! and scene/sample walking ([`walk`]).
+//! The nuScenes v1.0 reader: typed tables ([`tables`]), loading with token indexes
+//! ([`NuScenes`]), and scene/sample walking ([`SceneSamples`], [`KeyframeSample`]).
 
 pub mod calibration;
 mod db;
