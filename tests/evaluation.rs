@@ -1,6 +1,6 @@
 //! End-to-end: `maxv1 metrics`, `maxv1 viz` and `maxv1 plot-l2` on a small synthetic world.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use maxv1_e2e::{maxv1, synth_and_index};
 
@@ -8,30 +8,27 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
-#[test]
-fn metrics_viz_and_plot_on_the_synthetic_world() {
-    let d = tempfile::tempdir().unwrap();
-    let (root, index) = synth_and_index(d.path(), 5, 16, "128x72", 8).unwrap();
+/// A five-scene world, its index and its oracle predictions.
+fn oracle_world(d: &Path) -> (PathBuf, PathBuf, PathBuf) {
+    let (root, index) = synth_and_index(d, 5, 16, "128x72", 8).unwrap();
     let oracle = root.join("oracle.jsonl");
+    (root, index, oracle)
+}
 
-    // The oracle against the index, with collision from the world's annotations.
-    let report = d.path().join("oracle.json");
-    maxv1(&[
-        "metrics",
-        "--pred",
-        s(&oracle),
-        "--gt",
-        s(&index),
-        "--rescale",
-        "--dataroot",
-        s(&root),
-        "--out",
-        s(&report),
-        "--name",
-        "oracle",
-    ])
-    .unwrap();
-    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+/// `maxv1 metrics` of `pred` against `index` into `out` (with `extra` flags); the report.
+fn metrics(pred: &Path, index: &Path, out: &Path, extra: &[&str]) -> serde_json::Value {
+    let args = ["metrics", "--pred", s(pred), "--gt", s(index), "--out", s(out)];
+    maxv1(&[&args[..], extra].concat()).unwrap();
+    serde_json::from_str(&std::fs::read_to_string(out).unwrap()).unwrap()
+}
+
+#[test]
+fn metrics_of_the_oracle_in_both_protocols() {
+    let d = tempfile::tempdir().unwrap();
+    let (root, index, oracle) = oracle_world(d.path());
+    // With collision from the world's annotations.
+    let extra = ["--rescale", "--dataroot", s(&root), "--name", "oracle"];
+    let r = metrics(&oracle, &index, &d.path().join("oracle.json"), &extra);
     for key in [
         "protocol",
         "n_samples",
@@ -52,45 +49,53 @@ fn metrics_viz_and_plot_on_the_synthetic_world() {
     let lam = r["lambda_star"].as_f64().unwrap();
     assert!((lam - 1.0).abs() < 0.1, "the oracle drives at the right speed: {lam}");
     assert!(r["l2_avg"]["avg"].as_f64().unwrap() < 0.5);
-
-    // The uniad protocol gives a lower or equal 3 s figure (masked steps count as 0).
-    let uniad = d.path().join("uniad.json");
-    maxv1(&["metrics", "--pred", s(&oracle), "--gt", s(&index), "--protocol", "uniad", "--out", s(&uniad)]).unwrap();
-    let u: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&uniad).unwrap()).unwrap();
+    // The uniad protocol gives a lower 3 s figure (masked steps count as 0).
+    let u = metrics(&oracle, &index, &d.path().join("uniad.json"), &["--protocol", "uniad"]);
     assert_eq!(u["protocol"], "uniad");
     assert!(u["l2_max"]["3s"].as_f64().unwrap() < r["l2_max"]["3s"].as_f64().unwrap());
     assert!(u["collision"].is_null());
+}
 
-    // Predictions for another index are refused with counts, or evaluated on the intersection.
+#[test]
+fn predictions_for_another_index_are_refused_with_counts_or_intersected() {
+    let d = tempfile::tempdir().unwrap();
+    let (root, _, oracle) = oracle_world(d.path());
     let val = d.path().join("val.jsonl");
     maxv1(&["prepare", "--dataroot", s(&root), "--version", "v1.0-synth", "--split", "val", "--out", s(&val)]).unwrap();
     let e = maxv1(&["metrics", "--pred", s(&oracle), "--gt", s(&val)]).unwrap_err().to_string();
     assert!(e.contains("64 predictions without ground truth") && e.contains("--allow-missing"), "{e}");
-    maxv1(&["metrics", "--pred", s(&oracle), "--gt", s(&val), "--allow-missing"]).unwrap();
+    let r = metrics(&oracle, &val, &d.path().join("val.json"), &["--allow-missing"]);
+    assert_eq!((r["n_samples"].as_u64(), r["n_unmatched"].as_u64()), (Some(16), Some(64)), "{r}");
+}
 
-    // Pictures and the L2 plot.
+#[test]
+fn viz_and_plot_draw_what_they_are_given() {
+    let d = tempfile::tempdir().unwrap();
+    let (root, index, oracle) = oracle_world(d.path());
     let pics = d.path().join("pics");
-    maxv1(&[
-        "viz",
-        "--index",
-        s(&val),
-        "--pred",
-        s(&oracle),
-        "--dataroot",
-        s(&root),
-        "--out",
-        s(&pics),
-        "--samples",
-        "3",
-    ])
-    .unwrap();
+    let args = ["viz", "--index", s(&index), "--pred", s(&oracle), "--dataroot", s(&root), "--out", s(&pics)];
+    maxv1(&[&args[..], &["--samples", "3"]].concat()).unwrap();
     let files: Vec<_> = std::fs::read_dir(&pics).unwrap().collect();
     assert_eq!(files.len(), 3);
     let img = image::open(files[0].as_ref().unwrap().path()).unwrap().to_rgb8();
     assert!(img.width() >= 640 && img.pixels().any(|p| p.0 == [255, 150, 20]), "ground truth drawn in orange");
+    // The oracle next to the zero trajectory: two curves far apart.
+    let records = maxv1_data::index::read_index(&index).unwrap();
+    let zero_pred = d.path().join("zero.jsonl");
+    let zero: Vec<_> = records
+        .iter()
+        .map(|r| maxv1_eval::predictions::PredictionRecord::new(&r.sample_token, &maxv1_eval::baselines::zero()))
+        .collect();
+    maxv1_eval::predictions::write_predictions(&zero_pred, &zero).unwrap();
+    let (near, far) = (d.path().join("oracle.json"), d.path().join("zero.json"));
+    metrics(&oracle, &index, &near, &[]);
+    metrics(&zero_pred, &index, &far, &[]);
     let plot = d.path().join("l2.png");
-    maxv1(&["plot-l2", "--report", s(&report), "--report", s(&uniad), "--out", s(&plot)]).unwrap();
-    assert!(image::open(&plot).is_ok());
+    maxv1(&["plot-l2", "--report", s(&near), "--report", s(&far), "--out", s(&plot)]).unwrap();
+    // Both curves are drawn (the first two series colours: green, orange), not only the axes.
+    let img = image::open(&plot).unwrap().to_rgb8();
+    let count = |c: [u8; 3]| img.pixels().filter(|p| p.0 == c).count();
+    assert!(count([40, 200, 70]) > 100 && count([255, 150, 20]) > 100, "a curve is missing");
     let e = maxv1(&["plot-l2", "--report", s(&index), "--out", s(&plot)]).unwrap_err().to_string();
     assert!(e.contains("not a maxv1 metrics report"), "{e}");
 }
@@ -146,10 +151,9 @@ fn robotcar_heading_north(dir: &Path, speed: f64, secs: f64) -> std::path::PathB
 }
 
 #[test]
-fn zero_shot_vod_and_robotcar_through_the_cli() {
+fn vod_through_the_cli_is_indexed_and_rescaled() {
     let d = tempfile::tempdir().unwrap();
-    // A VoD release with one straight sequence (1 m per frame) and a RobotCar traversal heading
-    // north at 10 m/s.
+    // A VoD release with one straight sequence (1 m per frame).
     let vod = d.path().join("vod");
     for n in 0..60u32 {
         let dir = vod.join("lidar/training");
@@ -173,7 +177,7 @@ fn zero_shot_vod_and_robotcar_through_the_cli() {
     maxv1(&["prepare", "--dataset", "vod", "--root", s(&vod), "--split", "training", "--out", s(&vod_index)]).unwrap();
     let recs = maxv1_data::index::read_index(&vod_index).unwrap();
     assert_eq!(recs.len(), 60);
-    assert!((recs[0].waypoints[9][0] - 50.0).abs() < 1e-9 && recs[0].dataset == "vod");
+    assert!((recs[0].waypoints[9][0] - 50.0).abs() < 1e-9 && recs[0].dataset == maxv1_data::Dataset::Vod);
     let e = maxv1(&["prepare", "--dataset", "vod", "--root", s(&vod), "--split", "val", "--out", s(&vod_index)])
         .unwrap_err()
         .to_string();
@@ -200,7 +204,12 @@ fn zero_shot_vod_and_robotcar_through_the_cli() {
     assert!((r["lambda_star"].as_f64().unwrap() - 1.25).abs() < 1e-9);
     assert!(r["rescaled"]["l2_max"]["3s"].as_f64().unwrap() < 1e-9);
     assert!(r["l2_max"]["3s"].as_f64().unwrap() > 1.0);
+}
 
+#[test]
+fn robotcar_through_the_cli_keeps_one_image_per_half_second() {
+    let d = tempfile::tempdir().unwrap();
+    // A traversal heading north at 10 m/s, images at 16 Hz.
     let rc = robotcar_heading_north(d.path(), 10.0, 10.0);
     let mut stamps = String::new();
     for i in 0..80i64 {
@@ -225,7 +234,7 @@ fn plot_l2_takes_a_report_with_an_empty_group() {
     use maxv1_eval::predictions::PredictionRecord;
     use maxv1_eval::report::{ReportOptions, build_report};
     let record = |i: usize, category, valid| IndexRecord {
-        dataset: "nuscenes".into(),
+        dataset: maxv1_data::Dataset::Nuscenes,
         sample_token: format!("tok{i}"),
         scene: "scene-0001".into(),
         timestamp: i as i64,

@@ -1,7 +1,8 @@
-//! End-to-end: synth -> prepare -> train -> resume -> predict (whole and sharded) -> metrics ->
-//! viz -> eval, through the command line.
+//! End-to-end through the command line: synth -> prepare -> train -> resume -> predict (whole
+//! and sharded) -> metrics -> viz -> eval; LoRA and data parallelism from flags; the errors a
+//! mistyped command gets. Each scenario is its own test, on its own small world.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use maxv1_e2e::{maxv1, synth_and_index};
 
@@ -9,18 +10,22 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
-#[test]
-fn synth_prepare_train_predict_metrics_viz() {
-    let d = tempfile::tempdir().unwrap();
-    let (root, index) = synth_and_index(d.path(), 2, 12, "128x72", 16).unwrap();
-    let run = d.path().join("run");
-    let cfg = d.path().join("run.toml");
+/// A two-scene world, its index, and a configuration file (batch 2, lr 1e-3, p_ss from 0.5).
+fn world(d: &Path) -> (PathBuf, PathBuf, PathBuf) {
+    let (root, index) = synth_and_index(d, 2, 12, "128x72", 16).unwrap();
+    let cfg = d.join("run.toml");
     std::fs::write(&cfg, "batch_size = 2\nlr = 1e-3\nlog_every = 1\n[scheduled_sampling]\nstart = 0.5\n").unwrap();
-    let (i, r) = (s(&index), s(&root));
+    (root, index, cfg)
+}
+
+/// `maxv1 train` of the tiny model from the configuration file for `steps` steps into `out`,
+/// validating on 4 samples.
+fn train(root: &Path, index: &Path, cfg: &Path, steps: usize, out: &Path) {
+    let (i, r, n) = (s(index), s(root), steps.to_string());
     maxv1(&[
         "train",
         "--config",
-        s(&cfg),
+        s(cfg),
         "--model",
         "tiny",
         "--index",
@@ -32,11 +37,31 @@ fn synth_prepare_train_predict_metrics_viz() {
         "--val-limit",
         "4",
         "--max-steps",
-        "4",
+        &n,
         "--out",
-        s(&run),
+        s(out),
     ])
     .unwrap();
+}
+
+/// The waypoints of a prediction file, flattened.
+fn waypoints(text: &str) -> Vec<f64> {
+    text.lines()
+        .flat_map(|l| {
+            let rec: serde_json::Value = serde_json::from_str(l).unwrap();
+            let w = rec["waypoints"].as_array().unwrap().clone();
+            assert_eq!(w.len(), 10, "{l}");
+            w.into_iter().flat_map(|p| p.as_array().unwrap().clone()).map(|v| v.as_f64().unwrap()).collect::<Vec<_>>()
+        })
+        .collect()
+}
+
+#[test]
+fn a_run_from_a_file_and_flags_logs_every_step_and_resumes() {
+    let d = tempfile::tempdir().unwrap();
+    let (root, index, cfg) = world(d.path());
+    let run = d.path().join("run");
+    train(&root, &index, &cfg, 4, &run);
     let lines: Vec<serde_json::Value> = std::fs::read_to_string(run.join("metrics.jsonl"))
         .unwrap()
         .lines()
@@ -59,7 +84,15 @@ fn synth_prepare_train_predict_metrics_viz() {
     maxv1(&["train", "--resume", s(&run), "--max-steps", "6"]).unwrap();
     let text = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
     assert_eq!(text.lines().filter(|l| l.contains("\"loss\"")).count(), 6);
+}
 
+#[test]
+fn predictions_shard_into_the_whole_and_agree_across_backends() {
+    let d = tempfile::tempdir().unwrap();
+    let (root, index, cfg) = world(d.path());
+    let run = d.path().join("run");
+    train(&root, &index, &cfg, 2, &run);
+    let (i, r) = (s(&index), s(&root));
     // Predict the whole index, then in two shards: the shards concatenate to the whole.
     let pred = d.path().join("pred.jsonl");
     maxv1(&["predict", "--model", s(&run), "--index", i, "--dataroot", r, "--out", s(&pred)]).unwrap();
@@ -75,33 +108,13 @@ fn synth_prepare_train_predict_metrics_viz() {
         parts.push_str(&std::fs::read_to_string(&p).unwrap());
     }
     assert_eq!(parts, whole);
-    for l in whole.lines() {
-        let rec: serde_json::Value = serde_json::from_str(l).unwrap();
-        let w = rec["waypoints"].as_array().unwrap();
-        assert_eq!(w.len(), 10);
-        assert!(w.iter().flat_map(|p| p.as_array().unwrap()).all(|v| v.as_f64().unwrap().is_finite()));
-    }
-
+    let a = waypoints(&whole);
+    assert!(a.iter().all(|v| v.is_finite()));
     // The same predictions on the ndarray backend (to f32 rounding), chosen at run time.
     let p_nd = d.path().join("pred.ndarray.jsonl");
     maxv1(&["predict", "--model", s(&run), "--index", i, "--dataroot", r, "--out", s(&p_nd), "--backend", "ndarray"])
         .unwrap();
-    let waypoints = |text: &str| -> Vec<f64> {
-        text.lines()
-            .flat_map(|l| {
-                let rec: serde_json::Value = serde_json::from_str(l).unwrap();
-                let w: Vec<f64> = rec["waypoints"]
-                    .as_array()
-                    .unwrap()
-                    .iter()
-                    .flat_map(|p| p.as_array().unwrap().clone())
-                    .map(|v| v.as_f64().unwrap())
-                    .collect();
-                w
-            })
-            .collect()
-    };
-    let (a, b) = (waypoints(&whole), waypoints(&std::fs::read_to_string(&p_nd).unwrap()));
+    let b = waypoints(&std::fs::read_to_string(&p_nd).unwrap());
     assert_eq!(a.len(), b.len());
     let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
     assert!(worst < 1e-3, "ndarray and flex predictions differ by {worst} m");
@@ -110,7 +123,18 @@ fn synth_prepare_train_predict_metrics_viz() {
         maxv1(&["predict", "--model", s(&run), "--index", i, "--dataroot", r, "--out", s(&p_nd), "--backend", "cuda"])
             .unwrap_err();
     assert!(format!("{e:#}").contains("--features cuda"), "{e:#}");
+}
 
+#[test]
+fn metrics_viz_and_eval_read_what_predict_wrote() {
+    let d = tempfile::tempdir().unwrap();
+    let (root, index, cfg) = world(d.path());
+    let run = d.path().join("run");
+    train(&root, &index, &cfg, 2, &run);
+    let (i, r) = (s(&index), s(&root));
+    let pred = d.path().join("pred.jsonl");
+    maxv1(&["predict", "--model", s(&run), "--index", i, "--dataroot", r, "--out", s(&pred)]).unwrap();
+    let n_index = std::fs::read_to_string(&index).unwrap().lines().count();
     // metrics and viz read what predict wrote; eval does both in one go.
     let report = d.path().join("report.json");
     maxv1(&["metrics", "--pred", s(&pred), "--gt", i, "--dataroot", r, "--out", s(&report)]).unwrap();
@@ -126,8 +150,14 @@ fn synth_prepare_train_predict_metrics_viz() {
         serde_json::from_str(&std::fs::read_to_string(ev.join("report.json")).unwrap()).unwrap();
     assert_eq!(rep2["n_samples"], rep["n_samples"]);
     assert_eq!(std::fs::read_dir(ev.join("viz")).unwrap().count(), 1);
+}
 
-    // LoRA from the command line: the checkpoint keeps its factors and predicts like any other.
+#[test]
+fn lora_from_the_command_line_keeps_its_factors_and_predicts() {
+    let d = tempfile::tempdir().unwrap();
+    let (root, index, cfg) = world(d.path());
+    let (i, r) = (s(&index), s(&root));
+    let n_index = std::fs::read_to_string(&index).unwrap().lines().count();
     let lora = d.path().join("lora");
     let (lr, lp) = (s(&lora), d.path().join("pred.lora.jsonl"));
     maxv1(&[
@@ -152,7 +182,13 @@ fn synth_prepare_train_predict_metrics_viz() {
     assert!(ckpt.join(maxv1_train::lora::ADAPTER_FILE).is_file());
     maxv1(&["predict", "--model", lr, "--index", i, "--dataroot", r, "--out", s(&lp)]).unwrap();
     assert_eq!(std::fs::read_to_string(&lp).unwrap().lines().count(), n_index);
+}
 
+#[test]
+fn two_replicas_from_the_command_line_take_twice_the_batch() {
+    let d = tempfile::tempdir().unwrap();
+    let (root, index, cfg) = world(d.path());
+    let (i, r) = (s(&index), s(&root));
     // Two replicas (data parallelism) from the command line, the optimizer sharded: each step
     // takes twice the batch, and the run's configuration records the devices for a resume.
     let dp = d.path().join("dp");
@@ -191,7 +227,14 @@ fn synth_prepare_train_predict_metrics_viz() {
     let e = maxv1(&["train", "--index", i, "--dataroot", r, "--devices", "0,0", "--device", "0", "--out", s(&dp)])
         .unwrap_err();
     assert!(format!("{e:#}").contains("cannot be used with"), "{e:#}");
+}
 
+#[test]
+fn configuration_mistakes_are_named() {
+    let d = tempfile::tempdir().unwrap();
+    let (root, index, cfg) = world(d.path());
+    let (i, r) = (s(&index), s(&root));
+    let pred = d.path().join("pred.jsonl");
     // A run must say what it fine-tunes: no silent tiny model.
     let e =
         maxv1(&["train", "--config", s(&cfg), "--index", i, "--dataroot", r, "--out", s(&d.path().join("nomodel"))])
@@ -226,7 +269,7 @@ fn synth_prepare_train_predict_metrics_viz() {
         s(&d.path().join("y")),
     ])
     .unwrap_err();
-    assert!(format!("{e:#}").contains("unknown key 'warmup'"), "{e:#}");
+    assert!(format!("{e:#}").contains("--set warmup=3") && format!("{e:#}").contains("unknown key 'warmup'"), "{e:#}");
     // A folder that holds no model is named in the error.
     let e = maxv1(&["predict", "--model", s(d.path()), "--index", i, "--dataroot", r, "--out", s(&pred)]).unwrap_err();
     assert!(format!("{e:#}").contains("neither a run folder"), "{e:#}");

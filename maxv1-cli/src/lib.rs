@@ -10,6 +10,7 @@ use anyhow::{Context, Result};
 use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 
 mod demo;
+mod hints;
 mod inspect;
 mod metrics;
 mod placement;
@@ -92,7 +93,7 @@ where
         }
     };
     init_tracing(cli.log.as_deref());
-    match cli.command {
+    let result = match cli.command {
         Command::Demo(a) => demo::run(a),
         Command::Synth(a) => synth::run(a),
         Command::Train(a) => train::run(*a),
@@ -104,7 +105,8 @@ where
         Command::PlotL2(a) => metrics::plot(a),
         Command::ProjectLidar(a) => project_lidar::run(a),
         Command::Inspect(a) => inspect::run(a),
-    }
+    };
+    result.map_err(hints::with_hint)
 }
 
 fn init_tracing(flag: Option<&str>) {

@@ -1,13 +1,11 @@
 //! `maxv1 metrics` and `maxv1 plot-l2`.
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use maxv1_data::index::read_index;
-use maxv1_data::nuscenes::{LoadOptions, NuScenes};
-use maxv1_eval::collision::{FutureAgents, future_agents};
+use maxv1_eval::collision::load_future_agents;
 use maxv1_eval::l2::Protocol;
 use maxv1_eval::plot::plot_per_step;
 use maxv1_eval::predictions::read_predictions;
@@ -66,18 +64,6 @@ pub struct MetricsArgs {
     pub name: String,
 }
 
-/// The version folder of a dataroot (see [`maxv1_data::nuscenes::resolve_version`]).
-pub fn resolve_version(dataroot: &Path, version: Option<&str>) -> Result<String> {
-    Ok(maxv1_data::nuscenes::resolve_version(dataroot, version)?)
-}
-
-/// Future ground-truth agents of every sample, for the collision rate.
-pub fn load_agents(dataroot: &Path, version: Option<&str>) -> Result<HashMap<String, FutureAgents>> {
-    let version = resolve_version(dataroot, version)?;
-    let db = NuScenes::load(dataroot, &version, LoadOptions { annotations: true })?;
-    Ok(future_agents(&db)?)
-}
-
 /// Writes a report as pretty JSON.
 pub fn write_report(path: &Path, value: &impl serde::Serialize) -> Result<()> {
     if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
@@ -91,7 +77,7 @@ pub fn write_report(path: &Path, value: &impl serde::Serialize) -> Result<()> {
 pub fn run(a: MetricsArgs) -> Result<()> {
     let gt = read_index(&a.gt)?;
     let preds = read_predictions(&a.pred)?;
-    let agents = a.dataroot.as_deref().map(|d| load_agents(d, a.version.as_deref())).transpose()?;
+    let agents = a.dataroot.as_deref().map(|d| load_future_agents(d, a.version.as_deref())).transpose()?;
     let opts =
         ReportOptions { protocol: a.protocol.into(), horizon_s: a.horizon as usize, allow_missing: a.allow_missing };
     let report = build_report(&gt, &preds, agents.as_ref(), &opts)?;

@@ -4,26 +4,16 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
-use maxv1_data::index::{IndexOptions, IndexRecord, build_index, category_counts, write_index};
+use maxv1_data::Dataset;
+use maxv1_data::dataset::{IndexSource, prepare_index};
+use maxv1_data::index::{IndexOptions, IndexRecord, category_counts};
 use maxv1_data::instructions::Instructions;
-use maxv1_data::nuscenes::{LoadOptions, NuScenes};
-use maxv1_data::robotcar::{RobotCarOptions, robotcar_index};
+use maxv1_data::robotcar::RobotCarOptions;
 use maxv1_data::splits::Split;
-use maxv1_data::vod::{VodOptions, VodPoses, vod_index};
+use maxv1_data::vod::{VodOptions, VodPoses};
 use maxv1_data::waypoints::{CategoryRule, CategoryThresholds, HeadingCategory, TrajectoryFrame};
 
 use crate::progress::bar;
-
-/// Datasets `prepare` reads.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum Dataset {
-    /// nuScenes v1.0 (and anything in its format, e.g. `maxv1 synth` output).
-    Nuscenes,
-    /// View-of-Delft, KITTI-style release (`lidar/{training,testing}/...`).
-    Vod,
-    /// One Oxford RobotCar traversal folder (`gps/ins.csv`, `stereo.timestamps`, `stereo/centre/`).
-    Robotcar,
-}
 
 /// Frames the waypoints can be written in.
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -37,8 +27,9 @@ pub enum FrameArg {
 /// Arguments of `maxv1 prepare`.
 #[derive(Debug, Args)]
 pub struct PrepareArgs {
-    /// Dataset format.
-    #[arg(long, value_enum, default_value = "nuscenes")]
+    /// Dataset format: nuscenes (and anything in its format, e.g. `maxv1 synth` output), vod
+    /// (View-of-Delft, KITTI-style release) or robotcar (one Oxford RobotCar traversal folder).
+    #[arg(long, default_value = "nuscenes")]
     pub dataset: Dataset,
     /// Dataset root: the nuScenes dataroot (version folder, samples/, maps/), the VoD root (holds
     /// lidar/) or a RobotCar traversal folder.
@@ -92,71 +83,60 @@ pub struct PrepareArgs {
     pub heading_deg: f64,
 }
 
-fn write(a: &PrepareArgs, records: &[IndexRecord]) -> Result<()> {
-    if let Some(parent) = a.out.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
-    }
-    Ok(write_index(&a.out, records)?)
-}
-
-/// Loads, indexes and writes; returns the records.
-pub fn prepare(a: &PrepareArgs) -> Result<Vec<IndexRecord>> {
-    if a.category_step > 9 {
-        anyhow::bail!("--category-step must be 0..=9, got {}", a.category_step);
-    }
-    if !(a.heading_deg.is_finite() && a.heading_deg > 0.0 && a.heading_deg < 180.0) {
-        anyhow::bail!("--heading-deg must be in (0, 180), got {}", a.heading_deg);
-    }
-    let thresholds = CategoryThresholds {
-        step: a.category_step,
-        wait_distance: a.wait_distance,
-        lateral: a.lateral,
-        rule: a.category_rule,
-        heading_deg: a.heading_deg,
-    };
-    if a.dataset != Dataset::Nuscenes {
-        if a.version.is_some() || a.instructions.is_some() || !matches!(a.frame, FrameArg::Ego) {
+impl PrepareArgs {
+    /// What to index, from the flags.
+    pub fn source(&self) -> Result<IndexSource> {
+        let thresholds = CategoryThresholds {
+            step: self.category_step,
+            wait_distance: self.wait_distance,
+            lateral: self.lateral,
+            rule: self.category_rule,
+            heading_deg: self.heading_deg,
+        };
+        let check_files = !self.no_check_files;
+        if self.dataset != Dataset::Nuscenes
+            && (self.version.is_some() || self.instructions.is_some() || !matches!(self.frame, FrameArg::Ego))
+        {
             anyhow::bail!("--version, --instructions and --frame are nuScenes options");
         }
-        let records = match a.dataset {
-            Dataset::Vod => vod_index(
-                &a.dataroot,
-                &VodOptions {
-                    split: a.split.parse().map_err(anyhow::Error::msg)?,
-                    frame_rate: a.frame_rate,
+        Ok(match self.dataset {
+            Dataset::Vod => IndexSource::Vod(VodOptions {
+                split: self.split.parse().map_err(anyhow::Error::msg)?,
+                frame_rate: self.frame_rate,
+                thresholds,
+                check_files,
+                poses: self.vod_poses,
+                ..VodOptions::default()
+            }),
+            Dataset::Robotcar => {
+                IndexSource::RobotCar(RobotCarOptions { interval_s: self.interval, thresholds, check_files })
+            }
+            Dataset::Nuscenes => IndexSource::NuScenes {
+                version: self.version.clone().context("--version is required for nuScenes (e.g. v1.0-trainval)")?,
+                options: IndexOptions {
+                    split: self.split.parse::<Split>().map_err(anyhow::Error::msg)?,
+                    frame: match self.frame {
+                        FrameArg::Ego => TrajectoryFrame::Ego,
+                        FrameArg::Lidar => TrajectoryFrame::Lidar,
+                    },
                     thresholds,
-                    check_files: !a.no_check_files,
-                    poses: a.vod_poses,
-                    ..VodOptions::default()
+                    check_files,
+                    instructions: self.instructions.as_ref().map(|p| Instructions::from_csv(p)).transpose()?,
                 },
-            )?,
-            _ => robotcar_index(
-                &a.dataroot,
-                &RobotCarOptions { interval_s: a.interval, thresholds, check_files: !a.no_check_files },
-            )?,
-        };
-        write(a, &records)?;
-        return Ok(records);
+            },
+        })
     }
-    let version = a.version.as_deref().context("--version is required for nuScenes (e.g. v1.0-trainval)")?;
-    let split: Split = a.split.parse().map_err(anyhow::Error::msg)?;
-    let instructions = a.instructions.as_ref().map(|p| Instructions::from_csv(p)).transpose()?;
-    let opts = IndexOptions {
-        split,
-        frame: match a.frame {
-            FrameArg::Ego => TrajectoryFrame::Ego,
-            FrameArg::Lidar => TrajectoryFrame::Lidar,
-        },
-        thresholds,
-        check_files: !a.no_check_files,
-        instructions,
-    };
-    let db = NuScenes::load(&a.dataroot, version, LoadOptions { annotations: false })?;
-    let n_scenes = (0..db.scene.len()).filter(|&i| split.contains(&db.scene.rows()[i].name)).count();
-    let pb = bar(n_scenes, "scenes");
-    let records = build_index(&db, &opts, &|n| pb.set_position(n as u64))?;
+}
+
+/// Loads, indexes and writes with a progress bar; returns the records.
+pub fn prepare(a: &PrepareArgs) -> Result<Vec<IndexRecord>> {
+    let source = a.source()?;
+    let pb = bar(0, "scenes");
+    let records = prepare_index(&a.dataroot, &source, &a.out, &|done, total| {
+        pb.set_length(total as u64);
+        pb.set_position(done as u64);
+    })?;
     pb.finish_and_clear();
-    write(a, &records)?;
     Ok(records)
 }
 
@@ -172,7 +152,7 @@ pub fn run(a: PrepareArgs) -> Result<()> {
     let records = prepare(&a)?;
     let scenes = records.iter().map(|r| &r.scene).collect::<std::collections::BTreeSet<_>>().len();
     println!(
-        "indexed {} samples of {} scenes ({:?} {} {}) in {:.2} s -> {}",
+        "indexed {} samples of {} scenes ({} {} {}) in {:.2} s -> {}",
         records.len(),
         scenes,
         a.dataset,

@@ -4,14 +4,9 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Args;
-use maxv1_data::nuscenes::{LoadOptions, NuScenes};
-use maxv1_data::pointcloud::{PointLayout, read_points};
-use maxv1_data::token::Token;
-use maxv1_fusion::camera::LidarToCamera;
-use maxv1_fusion::depth::{DepthKind, DepthOptions, depth_map, project_points};
-use maxv1_fusion::io::{overlay, write_depth};
-
-use crate::metrics::resolve_version;
+use maxv1_fusion::depth::{DepthKind, DepthOptions};
+use maxv1_fusion::io::write_depth;
+use maxv1_fusion::sample::SampleSweep;
 
 /// Arguments of `maxv1 project-lidar`.
 #[derive(Debug, Args)]
@@ -47,29 +42,19 @@ pub fn run(a: ProjectArgs) -> Result<()> {
     if a.d_max.is_nan() || a.d_max <= 0.0 {
         anyhow::bail!("--d-max must be positive, got {}", a.d_max);
     }
-    let version = resolve_version(&a.dataroot, a.version.as_deref())?;
-    let db = NuScenes::load(&a.dataroot, &version, LoadOptions { annotations: false })?;
-    let token = Token::new(&a.sample);
-    let sample = db.sample.get(&token, || "--sample".into())?;
-    let scene_row = db.scene.index_of(&sample.scene_token).with_context(|| {
-        format!("sample {} refers to scene '{}', which is not in scene.json", a.sample, sample.scene_token)
-    })?;
-    let keyframes = db.keyframe_lookup()?;
-    let scene = db.scene_samples(scene_row, &keyframes)?;
-    let s = scene.samples.iter().find(|s| s.token == token).context("the sample is in its scene's chain")?;
-    let cam = LidarToCamera::from_sample(s)?;
-    let cloud = read_points(&a.dataroot.join(&s.lidar_top.filename), PointLayout::NuScenes)?;
+    let sweep = SampleSweep::load(&a.dataroot, a.version.as_deref(), &a.sample)
+        .map_err(|e| anyhow::anyhow!("--sample {}: {e}", a.sample))?;
     let opts = DepthOptions {
         min_depth: a.min_depth,
         d_max: a.d_max,
         kind: if a.camera_z { DepthKind::CameraZ } else { DepthKind::LidarRange },
     };
-    let map = depth_map(&cloud, &cam, &opts);
+    let map = sweep.depth(&opts);
     write_depth(&a.out, &map)?;
     println!(
         "{} of {} points in view, {} of {} pixels filled ({}x{}) -> {}",
-        project_points(&cloud, &cam, a.min_depth).len(),
-        cloud.len(),
+        sweep.in_view(a.min_depth).len(),
+        sweep.cloud.len(),
         map.filled(),
         map.data.len(),
         map.width,
@@ -77,20 +62,10 @@ pub fn run(a: ProjectArgs) -> Result<()> {
         a.out.display()
     );
     if let Some(path) = &a.overlay {
-        let img_path = a.dataroot.join(&s.cam_front.filename);
-        let img = image::open(&img_path).with_context(|| format!("reading {}", img_path.display()))?.to_rgb8();
-        if img.dimensions() != (cam.width, cam.height) {
-            anyhow::bail!(
-                "{} is {}x{} but sample_data says {}x{}",
-                img_path.display(),
-                img.width(),
-                img.height(),
-                cam.width,
-                cam.height
-            );
-        }
-        let points = project_points(&cloud, &cam, a.min_depth);
-        overlay(&img, &points, a.d_max as f64).save(path).with_context(|| format!("writing {}", path.display()))?;
+        sweep
+            .overlay(a.min_depth, a.d_max as f64)?
+            .save(path)
+            .with_context(|| format!("writing {}", path.display()))?;
         println!("overlay: {}", path.display());
     }
     Ok(())

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use clap::Args;
-use maxv1_data::synth::{SynthConfig, SynthSummary, generate};
+use maxv1_data::synth::{SynthConfig, generate};
 
 use crate::progress::bar;
 
@@ -65,20 +65,14 @@ impl SynthArgs {
     }
 }
 
-/// Generates with a progress bar.
-pub fn synthesize(args: &SynthArgs) -> Result<SynthSummary> {
-    let cfg = args.config();
-    crate::create_dir(&args.out)?;
-    let pb = bar(cfg.scenes, "scenes");
-    let summary = generate(&args.out, &cfg, &|n| pb.set_position(n as u64))?;
-    pb.finish_and_clear();
-    Ok(summary)
-}
-
 /// Runs `maxv1 synth`.
 pub fn run(args: SynthArgs) -> Result<()> {
     let t = std::time::Instant::now();
-    let s = synthesize(&args)?;
+    let cfg = args.config();
+    crate::create_dir(&args.out)?;
+    let pb = bar(cfg.scenes, "scenes");
+    let s = generate(&args.out, &cfg, &|n| pb.set_position(n as u64))?;
+    pb.finish_and_clear();
     println!(
         "wrote {} scenes ({} train, {} held out), {} samples, {} sample_data to {}/{} in {:.1} s",
         s.train_scenes.len() + s.val_scenes.len(),

@@ -5,21 +5,21 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use maxv1_data::index::{IndexRecord, read_index};
-use maxv1_data::prompt::{Description, PromptBuilder};
+use maxv1_data::prompt::Description;
+use maxv1_eval::pictures::Pictures;
 use maxv1_eval::predictions::write_predictions;
-use maxv1_eval::report::{ReportOptions, build_report};
+use maxv1_eval::report::{ReportOptions, report_on_dataroot};
 use maxv1_model::device::Placement;
 use maxv1_model::export::SaveDtype;
-use maxv1_model::planner::{MaxV1, Mode, Processor};
-use maxv1_train::checkpoint::resolve;
+use maxv1_model::hub::ModelSource;
+use maxv1_model::planner::Mode;
 use maxv1_train::config::TrainConfig;
-use maxv1_train::examples::{DepthSource, ExampleSource};
 use maxv1_train::gradients::MultiDeviceOptim;
-use maxv1_train::predict::{Predicted, predict};
+use maxv1_train::predict::{Predicted, Trained};
 use maxv1_train::trainer::{Observer, RunInfo, StepLog, Summary, ValLog, run_config, train};
 
 use crate::metrics::{ProtocolArg, write_report};
@@ -154,7 +154,10 @@ impl TrainArgs {
         macro_rules! set {
             ($($f:ident),*) => { $( if let Some(v) = &self.$f { c.$f = v.clone(); } )* };
         }
-        set!(model, index, dataroot, epochs, batch_size, grad_accum, lr, warmup_steps, seed, out, mode, save_dtype);
+        set!(index, dataroot, epochs, batch_size, grad_accum, lr, warmup_steps, seed, out, mode, save_dtype);
+        if let Some(m) = &self.model {
+            c.model = Some(ModelSource::parse(m));
+        }
         if self.val_index.is_some() {
             c.val_index = self.val_index.clone();
         }
@@ -184,13 +187,16 @@ impl TrainArgs {
             c.multi_device_optim = o;
         }
         if let Some(d) = &self.devices {
-            (c.devices, c.device) = (d.clone(), None);
+            c.devices = d.clone();
         }
-        let p = self.placement.over(Placement { backend: c.backend, index: c.device, precision: c.precision });
-        (c.backend, c.device, c.precision) = (p.backend, p.index, p.precision);
+        if let Some(d) = self.placement.device {
+            c.devices = vec![d];
+        }
+        let p = self.placement.over(Placement { backend: c.backend, index: None, precision: c.precision });
+        (c.backend, c.precision) = (p.backend, p.precision);
         for kv in &self.set {
             let (k, v) = kv.split_once('=').with_context(|| format!("--set {kv}: expected KEY=VALUE"))?;
-            c.set(k.trim(), v.trim())?;
+            c.set(k.trim(), v.trim()).with_context(|| format!("--set {kv}"))?;
         }
         Ok((c, resume))
     }
@@ -337,7 +343,7 @@ pub const SECOND_SIGNAL_EXIT: i32 = 130;
 /// first flag); the run then checkpoints after the step in progress and exits. A second signal
 /// exits at once: the checkpoint being written is a temporary folder, so the one before it
 /// stays intact.
-fn interrupt_flag() -> Arc<AtomicBool> {
+pub(crate) fn interrupt_flag() -> Arc<AtomicBool> {
     static FLAG: std::sync::OnceLock<Arc<AtomicBool>> = std::sync::OnceLock::new();
     FLAG.get_or_init(|| {
         let flag = Arc::new(AtomicBool::new(false));
@@ -470,45 +476,21 @@ pub struct PredictArgs {
     pub shard: Option<(usize, usize)>,
 }
 
-/// A loaded model ready for inference.
-pub(crate) struct Loaded {
-    pub model: MaxV1,
-    pub processor: Processor,
-    pub dir: PathBuf,
+/// Opens `--model` for inference on the placement's device.
+fn open(model: &Path, placement: Placement) -> Result<Trained> {
+    Ok(Trained::open(&ModelSource::parse(&model.to_string_lossy()), &placement.device()?)?)
 }
 
-pub(crate) fn load(model: &Path, max_pixels: Option<u64>, placement: Placement) -> Result<Loaded> {
-    let dir = resolve(&crate::model_dir(model)?)?;
-    let mut processor = Processor::from_dir(&dir, Mode::Regression, false)?;
-    if !dir.join(maxv1_model::planner::HEAD_FILE).is_file() && processor.settings.mode == Mode::Regression {
-        bail!(
-            "{} has no {}: it is not a Max-V1 checkpoint (train one with maxv1 train --model {0})",
-            dir.display(),
-            maxv1_model::planner::HEAD_FILE
-        );
-    }
-    if let Some(mp) = max_pixels {
-        processor.image_processor.max_pixels = mp;
-    }
-    let model = MaxV1::load(&dir, &processor, 0, &placement.device()?)?;
-    Ok(Loaded { model, processor, dir })
-}
-
-/// Predicts `records` with a loaded model, with a progress bar.
-pub(crate) fn predict_all(
-    l: &Loaded,
+/// Predicts `records` with an opened model, with a progress bar.
+fn predict_all(
+    t: &Trained,
     records: Vec<IndexRecord>,
     dataroot: &Path,
     batch: usize,
     description: Description,
 ) -> Result<Predicted> {
-    let depth = if l.processor.settings.fusion { Some(DepthSource::nuscenes(dataroot, None)?) } else { None };
-    let n = records.len();
-    let source =
-        ExampleSource { records, dataroot: dataroot.to_path_buf(), prompts: PromptBuilder { description }, depth };
-    let pb = bar(n, "predict");
-    let idx: Vec<usize> = (0..n).collect();
-    let p = predict(&l.model, &l.processor, &source, &idx, batch, &|k| pb.set_position(k as u64))?;
+    let pb = bar(records.len(), "predict");
+    let p = t.predict_index(records, dataroot, batch, description, &|k| pb.set_position(k as u64))?;
     pb.finish_and_clear();
     Ok(p)
 }
@@ -526,7 +508,7 @@ fn shard_of(records: Vec<IndexRecord>, shard: Option<(usize, usize)>) -> Vec<Ind
 /// Runs `maxv1 predict`.
 pub fn predict_cmd(a: PredictArgs) -> Result<()> {
     let i = &a.input;
-    let l = load(&i.model, None, i.placement.placement())?;
+    let l = open(&i.model, i.placement.placement())?;
     let records = shard_of(read_index(&i.index)?, a.shard);
     let t = Instant::now();
     let p = predict_all(&l, records, &i.dataroot, i.batch, i.description)?;
@@ -572,22 +554,18 @@ pub struct EvalArgs {
 pub fn eval_cmd(a: EvalArgs) -> Result<()> {
     crate::create_dir(&a.out)?;
     let i = &a.input;
-    let l = load(&i.model, None, i.placement.placement())?;
+    let l = open(&i.model, i.placement.placement())?;
     let gt = read_index(&i.index)?;
+    let rig = a.rig.rig();
     if a.viz > 0 {
-        crate::viz::check(&gt, &a.rig)?;
+        maxv1_eval::pictures::check(&gt, &rig)?;
     }
     let t = Instant::now();
     let p = predict_all(&l, gt.clone(), &i.dataroot, i.batch, i.description)?;
     let pred_path = a.out.join("pred.jsonl");
     write_predictions(&pred_path, &p.records)?;
-    let nuscenes = maxv1_data::nuscenes::resolve_version(&i.dataroot, None).ok();
-    let agents = match &nuscenes {
-        Some(v) => Some(crate::metrics::load_agents(&i.dataroot, Some(v)).context("collision rate")?),
-        None => None,
-    };
     let opts = ReportOptions { protocol: a.protocol.into(), ..Default::default() };
-    let report = build_report(&gt, &p.records, agents.as_ref(), &opts)?;
+    let (report, nuscenes_version) = report_on_dataroot(&gt, &p.records, &i.dataroot, &opts)?;
     println!("{}", report.markdown(&a.name, a.rescale));
     if a.rescale {
         println!("\n{}\n{}", report.zero_shot_markdown(&a.name), report.lambda_summary());
@@ -603,8 +581,15 @@ pub fn eval_cmd(a: EvalArgs) -> Result<()> {
     println!("report: {}", a.out.join("report.json").display());
     if a.viz > 0 {
         let out = a.out.join("viz");
-        let files = crate::viz::draw(&i.dataroot, nuscenes.as_deref(), &gt, Some(&p.records), &a.rig, &out, a.viz)?;
-        println!("{} pictures in {}", files.len(), a.out.join("viz").display());
+        let pictures = Pictures {
+            dataroot: &i.dataroot,
+            version: nuscenes_version.as_deref(),
+            index: &gt,
+            preds: Some(&p.records),
+            rig,
+        };
+        let files = maxv1_eval::pictures::draw(&pictures, &out, a.viz)?;
+        println!("{} pictures in {}", files.len(), out.display());
     }
     Ok(())
 }

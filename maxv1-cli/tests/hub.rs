@@ -42,8 +42,14 @@ fn a_hub_id_is_resolved_from_the_cache_offline() {
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         String::from_utf8_lossy(&o.stdout).into_owned()
     };
-    ok(maxv1(&cache, &["synth", "--out", r, "--scenes", "1", "--samples-per-scene", "6", "--image-size", "128x72"]));
-    ok(maxv1(&cache, &["prepare", "--dataroot", r, "--version", "v1.0-synth", "--out", i]));
+    let world = maxv1_data::synth::SynthConfig {
+        scenes: 1,
+        samples_per_scene: 6,
+        width: 128,
+        height: 72,
+        ..Default::default()
+    };
+    maxv1_data::synth::generate_indexed(&root, &world, &index).unwrap();
     let out = d.path().join("run");
     let args =
         ["train", "--model", "test-org/tiny-vl", "--index", i, "--dataroot", r, "--max-steps", "1", "--lr", "1e-3"];

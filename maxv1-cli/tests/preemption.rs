@@ -19,9 +19,14 @@ fn maxv1(args: &[&str]) -> Output {
 /// A one-scene synthetic world and its index under `dir`.
 fn world(dir: &Path) -> (PathBuf, PathBuf) {
     let (root, index) = (dir.join("w"), dir.join("all.jsonl"));
-    let (r, i) = (root.to_str().unwrap(), index.to_str().unwrap());
-    maxv1(&["synth", "--out", r, "--scenes", "1", "--samples-per-scene", "10", "--image-size", "128x72"]);
-    maxv1(&["prepare", "--dataroot", r, "--version", "v1.0-synth", "--out", i]);
+    let cfg = maxv1_data::synth::SynthConfig {
+        scenes: 1,
+        samples_per_scene: 10,
+        width: 128,
+        height: 72,
+        ..Default::default()
+    };
+    maxv1_data::synth::generate_indexed(&root, &cfg, &index).unwrap();
     (root, index)
 }
 

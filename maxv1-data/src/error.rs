@@ -113,9 +113,49 @@ pub enum DataError {
         /// What is wrong (row, column).
         reason: String,
     },
-    /// An invalid option value.
-    #[error("invalid option: {0}")]
-    InvalidOption(String),
+    /// An option's value outside what it can be.
+    #[error("{option} = {value}: {expected}")]
+    OutOfRange {
+        /// The option, as its configuration field is named (`frame_rate`, `samples_per_scene`).
+        option: &'static str,
+        /// The value given.
+        value: String,
+        /// What it must be.
+        expected: String,
+    },
+    /// Two options that need each other, one given without the other.
+    #[error("{option} needs {needs}")]
+    Conflict {
+        /// The option given.
+        option: &'static str,
+        /// The option it needs.
+        needs: &'static str,
+    },
+    /// A folder that would be overwritten while overwriting is off.
+    #[error("{path} already exists")]
+    Exists {
+        /// The folder.
+        path: PathBuf,
+    },
+    /// A dataroot whose version folder cannot be chosen alone: none or several hold a `scene.json`.
+    #[error("{} in {dataroot}", if found.is_empty() { "no version folder with a scene.json".to_string() } else { format!("several version folders ({})", found.join(", ")) })]
+    NoSingleVersion {
+        /// The dataroot.
+        dataroot: PathBuf,
+        /// The version folders found.
+        found: Vec<String>,
+    },
+    /// A View-of-Delft pose file without the pose the index reads.
+    #[error("{path}: no {} object", poses.key())]
+    MissingPose {
+        /// The pose file.
+        path: PathBuf,
+        /// The poses asked for.
+        poses: crate::vod::VodPoses,
+    },
+    /// Something this host cannot do.
+    #[error("unsupported here: {0}")]
+    Unsupported(&'static str),
     /// An I/O error on a named file.
     #[error("{path}: {source}")]
     Io {

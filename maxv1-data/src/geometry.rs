@@ -38,6 +38,15 @@ pub fn intrinsic_from_rows(rows: &[Vec<f64>]) -> Option<Matrix3<f64>> {
     Some(Matrix3::from_fn(|r, c| rows[r][c]))
 }
 
+/// The camera frame from the ego frame at another sensor's time: camera <- ego at the camera
+/// time <- global <- ego at the other sensor's time (nuscenes-devkit
+/// `NuScenesExplorer.map_pointcloud_to_image`, after its first step, sensor -> ego). Cameras and
+/// LiDAR fire at different instants, so the ego moved between them; the chain goes through the
+/// global frame to carry that motion.
+pub fn cam_from_ego_at(ego_from_cam: &Pose, global_from_ego_at_cam: &Pose, global_from_ego_at_other: &Pose) -> Pose {
+    ego_from_cam.inverse() * global_from_ego_at_cam.inverse() * global_from_ego_at_other
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

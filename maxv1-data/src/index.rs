@@ -18,8 +18,8 @@ use crate::waypoints::{
 /// One line of `index.jsonl`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct IndexRecord {
-    /// `nuscenes`, `vod`, `robotcar`.
-    pub dataset: String,
+    /// The dataset (`nuscenes`, `vod`, `robotcar` in the file).
+    pub dataset: crate::Dataset,
     /// Sample token (or frame id for datasets without tokens).
     pub sample_token: String,
     /// Scene name.
@@ -64,7 +64,7 @@ impl IndexRecord {
     /// through here.
     pub fn load_image(&self, dataroot: &Path) -> Result<image::RgbImage> {
         let path = dataroot.join(&self.image);
-        if self.dataset == "robotcar" {
+        if self.dataset == crate::Dataset::Robotcar {
             return crate::robotcar::load_image(&path, &crate::robotcar::Crop::default());
         }
         let img = image::open(&path).map_err(|e| DataError::BadImage { path: path.clone(), message: e.to_string() })?;
@@ -139,7 +139,7 @@ pub fn scene_records(scene: &SceneSamples, opts: &IndexOptions) -> Vec<IndexReco
                 f => future_waypoints(&poses[i], future, f, &s.lidar_top.ego_from_sensor),
             };
             IndexRecord {
-                dataset: "nuscenes".into(),
+                dataset: crate::Dataset::Nuscenes,
                 sample_token: s.token.to_string(),
                 scene: scene.name.clone(),
                 timestamp: s.timestamp,

@@ -7,7 +7,8 @@
 //!   ([`nuscenes::NuScenes`]), and each keyframe sample resolved to its CAM_FRONT / LIDAR_TOP
 //!   readings, poses and calibration.
 //! - [`waypoints`]: ground-truth trajectories (ego or lidar frame) and heading categories.
-//! - [`index`]: the JSON Lines sample index written by `maxv1 prepare`.
+//! - [`index`]: the JSON Lines sample index written by `maxv1 prepare`; [`dataset`]: which
+//!   dataset a record comes from, and the one dispatch from a dataset folder to its index.
 //! - [`splits`], [`instructions`] (doScenes), [`prompt`] (the paper's prompt), [`sampler`]
 //!   (balanced sampling by heading category), [`pointcloud`] (`.pcd.bin` / KITTI `.bin`).
 //! - [`vod`] (View-of-Delft) and [`robotcar`] (Oxford RobotCar): the zero-shot datasets, indexed
@@ -26,7 +27,8 @@
 //! ```
 #![deny(missing_docs)]
 
-pub mod durable;
+pub mod dataset;
+pub use maxv1_durable as durable;
 pub mod error;
 pub mod geometry;
 pub mod index;
@@ -43,4 +45,5 @@ pub mod token;
 pub mod vod;
 pub mod waypoints;
 
+pub use dataset::Dataset;
 pub use error::{DataError, Result};

@@ -90,9 +90,7 @@ impl Points for MappedPoints {
 /// use [`read_points`], which converts.
 pub fn map_points(path: &Path, layout: PointLayout) -> Result<MappedPoints> {
     if cfg!(target_endian = "big") {
-        return Err(DataError::InvalidOption(
-            "memory-mapped point clouds need a little-endian host; use read_points".into(),
-        ));
+        return Err(DataError::Unsupported("memory-mapped point clouds need a little-endian host; use read_points"));
     }
     let f = std::fs::File::open(path).map_err(|e| DataError::io(path, e))?;
     let len = f.metadata().map_err(|e| DataError::io(path, e))?.len();

@@ -227,7 +227,7 @@ pub fn robotcar_index(root: &Path, opts: &RobotCarOptions) -> Result<Vec<IndexRe
         }
         last_kept = Some(t);
         out.push(IndexRecord {
-            dataset: "robotcar".into(),
+            dataset: crate::Dataset::Robotcar,
             sample_token: t.to_string(),
             scene: traversal.clone(),
             timestamp: t,

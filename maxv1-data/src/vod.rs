@@ -211,11 +211,7 @@ pub fn read_vod_pose(path: &Path, poses: VodPoses) -> Result<Matrix4<f64>> {
             return Ok(Matrix4::from_row_slice(&vals));
         }
     }
-    let other = match poses {
-        VodPoses::Utm => " (--vod-poses odometry uses odomToCamera instead)",
-        VodPoses::Odometry => "",
-    };
-    Err(bad(path, format!("no {key} object{other}")))
+    Err(DataError::MissingPose { path: path.to_path_buf(), poses })
 }
 
 struct Frame {
@@ -277,10 +273,11 @@ fn frames(root: &Path, split: VodSplit, poses: VodPoses) -> Result<Vec<Frame>> {
 pub fn vod_index(root: &Path, opts: &VodOptions) -> Result<Vec<IndexRecord>> {
     let rate = opts.frame_rate;
     if !(rate.is_finite() && rate > 0.0 && rate <= 1000.0) || (rate * 0.5).fract().abs() > 1e-9 {
-        return Err(DataError::InvalidOption(format!(
-            "--frame-rate {} must be a multiple of 2 in 2..=1000 (waypoints are 0.5 s apart)",
-            opts.frame_rate
-        )));
+        return Err(DataError::OutOfRange {
+            option: "frame_rate",
+            value: opts.frame_rate.to_string(),
+            expected: "a multiple of 2 in 2..=1000 (waypoints are 0.5 s apart)".into(),
+        });
     }
     let step = (opts.frame_rate * 0.5).round() as usize;
     let frames = frames(root, opts.split, opts.poses)?;
@@ -324,7 +321,7 @@ pub fn vod_index(root: &Path, opts: &VodOptions) -> Result<Vec<IndexRecord>> {
             *turned = (-rel[(0, 2)]).atan2(rel[(2, 2)]);
         }
         out.push(IndexRecord {
-            dataset: "vod".into(),
+            dataset: crate::Dataset::Vod,
             sample_token: f.id.clone(),
             scene: format!("vod-{:05}", frames[seq_start[i]].number),
             timestamp: (f.number as f64 / opts.frame_rate * 1e6).round() as i64,

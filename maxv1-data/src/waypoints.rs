@@ -144,6 +144,28 @@ impl Default for CategoryThresholds {
     }
 }
 
+impl CategoryThresholds {
+    /// Whether the thresholds can classify: the step one of the ten waypoints, the distances
+    /// finite and not negative, the yaw threshold inside (0, 180) degrees.
+    pub fn check(&self) -> crate::Result<()> {
+        let out = |option: &'static str, value: String, expected: &str| {
+            Err(crate::DataError::OutOfRange { option, value, expected: expected.into() })
+        };
+        if self.step >= NUM_WAYPOINTS {
+            return out("category_step", self.step.to_string(), "0..=9 (a waypoint index; 5 = 3 s)");
+        }
+        for (option, v) in [("wait_distance", self.wait_distance), ("lateral", self.lateral)] {
+            if !(v.is_finite() && v >= 0.0) {
+                return out(option, v.to_string(), "a distance >= 0 (m)");
+            }
+        }
+        if !(self.heading_deg.is_finite() && self.heading_deg > 0.0 && self.heading_deg < 180.0) {
+            return out("heading_deg", self.heading_deg.to_string(), "inside (0, 180) degrees");
+        }
+        Ok(())
+    }
+}
+
 /// The yaw of each future pose in the frame of `now` (radians, left positive, in (-pi, pi]);
 /// poses as for [`future_waypoints`].
 pub fn future_yaws(now: &Pose, future: &[Pose]) -> [f64; NUM_WAYPOINTS] {

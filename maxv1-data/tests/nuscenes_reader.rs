@@ -253,7 +253,7 @@ fn bad_files_are_named() {
         "{e}"
     );
     // Skipping the checks is an explicit choice.
-    assert!(index(d.path(), &IndexOptions { check_files: false, ..IndexOptions::default() }).is_ok());
+    assert_eq!(index(d.path(), &IndexOptions { check_files: false, ..IndexOptions::default() }).unwrap(), recs);
 
     std::fs::write(&pcd, vec![0u8; 40]).unwrap();
     let img = d.path().join(&recs[7].image);

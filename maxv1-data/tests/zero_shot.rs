@@ -5,6 +5,7 @@ use std::f64::consts::{FRAC_PI_2, PI};
 use std::path::Path;
 
 use image::{GrayImage, Luma, RgbImage};
+use maxv1_data::DataError;
 use maxv1_data::robotcar::{self, Crop, RobotCarOptions, demosaic_gbrg, demosaic_gbrg_f32, robotcar_index};
 use maxv1_data::vod::{VodOptions, VodPoses, VodSplit, read_kitti_calib, vod_index};
 use maxv1_data::waypoints::{CategoryRule, CategoryThresholds, HeadingCategory};
@@ -70,7 +71,10 @@ fn vod_straight_drive_and_sequence_gap() {
     let recs = vod_index(d.path(), &VodOptions::default()).unwrap();
     assert_eq!(recs.len(), 70);
     let r0 = &recs[0];
-    assert_eq!((r0.dataset.as_str(), r0.sample_token.as_str(), r0.scene.as_str()), ("vod", "00000", "vod-00000"));
+    assert_eq!(
+        (r0.dataset, r0.sample_token.as_str(), r0.scene.as_str()),
+        (maxv1_data::Dataset::Vod, "00000", "vod-00000")
+    );
     assert_eq!(r0.image, "lidar/training/image_2/00000.jpg");
     assert_eq!(r0.lidar, "lidar/training/velodyne/00000.bin");
     for k in 0..10 {
@@ -170,11 +174,17 @@ fn vod_waypoints_come_from_utm_poses_and_survive_odometry_restarts() {
         recs.iter().map(|r| r.valid.iter().filter(|&&v| v).count()).sum::<usize>()
     };
     assert!(valid(&utm) > valid(&odom), "{} vs {}", valid(&utm), valid(&odom));
-    // A frame without a UTM pose is refused by name, pointing at the odometry option.
+    // A frame without a UTM pose is refused by name (the command line points at the odometry
+    // option).
     write_vod_frame_poses(d.path(), "testing", 60, &truth(60), None);
-    let e = vod_index(d.path(), &opts).unwrap_err().to_string();
-    assert!(e.contains("00060.json") && e.contains("no UTMToCamera") && e.contains("--vod-poses odometry"), "{e}");
-    assert!(vod_index(d.path(), &VodOptions { poses: VodPoses::Odometry, ..opts }).is_ok());
+    let e = vod_index(d.path(), &opts).unwrap_err();
+    assert!(matches!(&e, DataError::MissingPose { path, poses: VodPoses::Utm } if path.ends_with("00060.json")), "{e}");
+    assert!(e.to_string().contains("00060.json: no UTMToCamera object"), "{e}");
+    // The odometry index reads the new frame (its pose jumps back past the restart, so it is a
+    // sequence of its own) and leaves the others as they were.
+    let again = vod_index(d.path(), &VodOptions { poses: VodPoses::Odometry, ..opts }).unwrap();
+    assert_eq!((again.len(), &again[..odom.len()]), (odom.len() + 1, &odom[..]));
+    assert_eq!(again[odom.len()].valid, [false; 10]);
 }
 
 #[test]
@@ -210,7 +220,7 @@ fn vod_bad_input_is_named() {
         let e = vod_index(d.path(), &VodOptions { frame_rate: rate, check_files: false, ..VodOptions::default() })
             .unwrap_err()
             .to_string();
-        assert!(e.contains("frame-rate") && e.contains("2..=1000"), "{rate}: {e}");
+        assert!(e.contains("frame_rate") && e.contains("2..=1000"), "{rate}: {e}");
     }
 }
 
@@ -406,9 +416,9 @@ fn centre_camera_matrix_follows_the_crop() {
 
 // ---- What the model and the pictures see ---------------------------------------------------
 
-fn record(dataset: &str, image: &str) -> maxv1_data::index::IndexRecord {
+fn record(dataset: maxv1_data::Dataset, image: &str) -> maxv1_data::index::IndexRecord {
     maxv1_data::index::IndexRecord {
-        dataset: dataset.into(),
+        dataset,
         sample_token: "t".into(),
         scene: "s".into(),
         timestamp: 0,
@@ -435,14 +445,14 @@ fn a_robotcar_record_loads_demosaiced_and_cropped_others_as_stored() {
         }])
     });
     raw.save(d.path().join("raw.png")).unwrap();
-    let rc = record("robotcar", "raw.png").load_image(d.path()).unwrap();
+    let rc = record(maxv1_data::Dataset::Robotcar, "raw.png").load_image(d.path()).unwrap();
     assert_eq!(rc.dimensions(), (32, 18));
     assert_eq!(rc.get_pixel(7, 9).0, [200, 100, 50]);
     // The same file as a VoD or nuScenes image is taken as stored: grey.
-    let vod = record("vod", "raw.png").load_image(d.path()).unwrap();
+    let vod = record(maxv1_data::Dataset::Vod, "raw.png").load_image(d.path()).unwrap();
     assert_eq!(vod.dimensions(), (32, 24));
     assert_eq!(vod.get_pixel(1, 1).0, [100, 100, 100]);
-    let e = record("robotcar", "missing.png").load_image(d.path()).unwrap_err().to_string();
+    let e = record(maxv1_data::Dataset::Robotcar, "missing.png").load_image(d.path()).unwrap_err().to_string();
     assert!(e.contains("missing.png"), "{e}");
 }
 

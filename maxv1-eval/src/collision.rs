@@ -244,6 +244,13 @@ pub fn future_agents(db: &NuScenes) -> Result<HashMap<String, FutureAgents>> {
     Ok(out)
 }
 
+/// [`future_agents`] of a dataroot's tables (its version folder found when there is only one).
+pub fn load_future_agents(dataroot: &std::path::Path, version: Option<&str>) -> Result<HashMap<String, FutureAgents>> {
+    let version = maxv1_data::nuscenes::resolve_version(dataroot, version)?;
+    let db = NuScenes::load(dataroot, &version, maxv1_data::nuscenes::LoadOptions { annotations: true })?;
+    future_agents(&db)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

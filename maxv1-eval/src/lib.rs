@@ -13,7 +13,7 @@
 //! - [`report`]: everything above as one JSON report and a Table-1 style Markdown table.
 //! - [`baselines`]: blind predictors (zero, mean trajectory).
 //! - [`viz`] and [`plot`]: trajectory pictures on the camera image and in bird's-eye view, and
-//!   L2-versus-horizon plots.
+//!   L2-versus-horizon plots; [`pictures`]: which samples get one, through which camera.
 //!
 //! ```
 //! use maxv1_eval::l2::{evaluate, Prediction, Protocol};
@@ -30,6 +30,7 @@ pub mod collision;
 pub mod draw;
 pub mod error;
 pub mod l2;
+pub mod pictures;
 pub mod plot;
 pub mod predictions;
 pub mod report;

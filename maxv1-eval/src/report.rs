@@ -160,6 +160,19 @@ fn grouped(
         .collect()
 }
 
+/// [`build_report`] with the collision rate against the annotations when `dataroot` holds one
+/// nuScenes version folder (the zero-shot sets have none); also returns that version.
+pub fn report_on_dataroot(
+    gt: &[IndexRecord],
+    preds: &[PredictionRecord],
+    dataroot: &std::path::Path,
+    opts: &ReportOptions,
+) -> Result<(Report, Option<String>)> {
+    let version = maxv1_data::nuscenes::resolve_version(dataroot, None).ok();
+    let agents = version.as_deref().map(|v| crate::collision::load_future_agents(dataroot, Some(v))).transpose()?;
+    Ok((build_report(gt, preds, agents.as_ref(), opts)?, version))
+}
+
 /// Builds the report. `agents` (future ground-truth boxes by sample token) enables the collision
 /// rate; it needs ego-frame trajectories.
 pub fn build_report(
@@ -170,17 +183,12 @@ pub fn build_report(
 ) -> Result<Report> {
     let j = join(gt, preds, opts.allow_missing)?;
     if j.gt.is_empty() {
-        return Err(EvalError::Empty(format!(
-            "{} ground-truth samples, {} joined predictions ({} failed)",
-            gt.len(),
-            j.gt.len(),
-            j.failed.len()
-        )));
+        return Err(EvalError::Empty { gt: gt.len(), joined: j.gt.len(), failed: j.failed.len() });
     }
     let frames: Vec<TrajectoryFrame> = j.gt.iter().map(|r| r.frame).collect();
     let frame = frames[0];
     if frames.iter().any(|&f| f != frame) {
-        return Err(EvalError::Invalid("the ground truth mixes ego-frame and lidar-frame records".into()));
+        return Err(EvalError::MixedFrames);
     }
     let gts: Vec<Trajectory> = j.gt.iter().map(|r| r.trajectory()).collect();
     let table = evaluate(&j.preds, &gts, opts.protocol);
@@ -192,9 +200,7 @@ pub fn build_report(
     let collision = match agents {
         None => None,
         Some(_) if frame != TrajectoryFrame::Ego => {
-            return Err(EvalError::Invalid(
-                "the collision rate needs an ego-frame index (maxv1 prepare --frame ego)".into(),
-            ));
+            return Err(EvalError::CollisionNeedsEgoFrame { frame: format!("{frame:?}").to_lowercase() });
         }
         Some(a) => {
             let empty = FutureAgents::default();

@@ -26,9 +26,7 @@ pub struct CameraModel {
 impl CameraModel {
     /// The model of a resolved keyframe sample.
     pub fn from_sample(s: &KeyframeSample) -> Option<CameraModel> {
-        let cam = &s.cam_front;
-        let cam_from_ego = cam.ego_from_sensor.inverse() * cam.global_from_ego.inverse() * s.lidar_top.global_from_ego;
-        Some(CameraModel { k: cam.intrinsic?, cam_from_ego })
+        Some(CameraModel { k: s.cam_front.intrinsic?, cam_from_ego: s.cam_from_ego_at_lidar() })
     }
 
     /// A level camera `height` m above the road and `ahead` m in front of the waypoints' origin,

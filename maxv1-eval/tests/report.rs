@@ -9,7 +9,7 @@ use maxv1_eval::report::{ReportOptions, build_report};
 
 fn record(i: usize, category: HeadingCategory) -> IndexRecord {
     IndexRecord {
-        dataset: "nuscenes".into(),
+        dataset: maxv1_data::Dataset::Nuscenes,
         sample_token: format!("tok{i}"),
         scene: format!("scene-{:04}", i % 2),
         timestamp: i as i64,
@@ -66,13 +66,13 @@ fn join_errors_name_the_counts() {
         }
         other => panic!("{other}"),
     }
-    assert!(e.to_string().contains("--allow-missing"));
+    assert!(e.to_string().contains("2 ground-truth samples without prediction"), "{e}");
     let r =
         build_report(&gt, &preds, None, &ReportOptions { allow_missing: true, ..ReportOptions::default() }).unwrap();
     assert_eq!((r.n_samples, r.n_missing, r.n_unmatched, r.n_duplicates), (1, 2, 1, 1));
     let none =
         build_report(&gt, &[offset(9, 0.0)], None, &ReportOptions { allow_missing: true, ..ReportOptions::default() });
-    assert!(matches!(none, Err(EvalError::Empty(_))));
+    assert!(matches!(none, Err(EvalError::Empty { gt: 3, joined: 0, failed: 0 })), "{none:?}");
 }
 
 #[test]

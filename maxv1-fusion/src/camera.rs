@@ -71,10 +71,12 @@ impl LidarToCamera {
     pub fn nuscenes(chain: &NuScenesChain, k: Matrix3<f64>, width: u32, height: u32) -> Result<Self> {
         check_size(width, height, "")?;
         check_intrinsics(&k, "")?;
-        let cam_from_lidar = chain.ego_from_cam.inverse()
-            * chain.global_from_ego_at_cam.inverse()
-            * chain.global_from_ego_at_lidar
-            * chain.ego_from_lidar;
+        let cam_from_ego = maxv1_data::geometry::cam_from_ego_at(
+            &chain.ego_from_cam,
+            &chain.global_from_ego_at_cam,
+            &chain.global_from_ego_at_lidar,
+        );
+        let cam_from_lidar = cam_from_ego * chain.ego_from_lidar;
         Ok(LidarToCamera { cam_from_lidar, k, width, height })
     }
 

@@ -10,6 +10,7 @@
 //!   `d_max`, nearest point per pixel, 0 where none; camera-z depth on request.
 //! - [`rgbd::RgbdImage`]: planar `[4, H, W]` RGB-D, resized with min-pooled depth.
 //! - [`io`]: `.npy` / 16-bit KITTI PNG output and overlays.
+//! - [`sample::SampleSweep`]: one nuScenes keyframe's sweep and camera, ready to project.
 //!
 //! Point clouds are read by `maxv1_data::pointcloud`.
 //!
@@ -33,5 +34,6 @@ pub mod depth;
 pub mod error;
 pub mod io;
 pub mod rgbd;
+pub mod sample;
 
 pub use error::{FusionError, Result};

@@ -5,8 +5,7 @@
 
 use std::path::Path;
 
-use serde::Serialize;
-use serde_json::Value;
+use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result};
 
@@ -97,38 +96,80 @@ pub struct QwenVlConfig {
     pub vision_end_token_id: u32,
 }
 
-struct Reader<'a> {
-    path: &'a Path,
-    root: &'a Value,
+/// The keys of `config.json` that maxv1 reads, in either form: the language model's at the top
+/// level (hub) or under `text_config` (transformers 5.x). Every field is optional here; which
+/// are required is decided once both forms are merged, so a missing key is named.
+#[derive(Debug, Default, Deserialize)]
+struct TextKeys {
+    hidden_size: Option<u64>,
+    num_hidden_layers: Option<u64>,
+    num_attention_heads: Option<u64>,
+    num_key_value_heads: Option<u64>,
+    intermediate_size: Option<u64>,
+    vocab_size: Option<u64>,
+    rms_norm_eps: Option<f64>,
+    rope_theta: Option<f64>,
+    max_position_embeddings: Option<u64>,
+    tie_word_embeddings: Option<bool>,
+    /// RoPE settings: `rope_parameters` (5.x) or `rope_scaling` (hub).
+    rope_parameters: Option<RopeKeys>,
+    rope_scaling: Option<RopeKeys>,
 }
 
-impl Reader<'_> {
-    fn missing(&self, key: &str) -> ModelError {
-        ModelError::BadConfig { path: self.path.to_path_buf(), reason: format!("missing or invalid key '{key}'") }
+#[derive(Debug, Default, Clone, Deserialize)]
+struct RopeKeys {
+    rope_theta: Option<f64>,
+    mrope_section: Option<Vec<u64>>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+struct VisionKeys {
+    depth: Option<u64>,
+    hidden_size: Option<u64>,
+    num_heads: Option<u64>,
+    intermediate_size: Option<u64>,
+    patch_size: Option<u64>,
+    temporal_patch_size: Option<u64>,
+    spatial_merge_size: Option<u64>,
+    window_size: Option<u64>,
+    fullatt_block_indexes: Option<Vec<u64>>,
+    out_hidden_size: Option<u64>,
+    /// transformers 5.x's spelling; the hub's is `in_chans`.
+    in_channels: Option<u64>,
+    in_chans: Option<u64>,
+}
+
+#[derive(Debug, Deserialize)]
+struct ConfigKeys {
+    model_type: Option<String>,
+    text_config: Option<TextKeys>,
+    vision_config: Option<VisionKeys>,
+    image_token_id: Option<u64>,
+    video_token_id: Option<u64>,
+    vision_start_token_id: Option<u64>,
+    vision_end_token_id: Option<u64>,
+}
+
+/// Reads required keys, naming the file and the key that is missing.
+struct Required<'a> {
+    path: &'a Path,
+}
+
+impl Required<'_> {
+    fn get<T>(&self, v: Option<T>, key: &str) -> Result<T> {
+        v.ok_or_else(|| ModelError::BadConfig {
+            path: self.path.to_path_buf(),
+            reason: format!("missing or invalid key '{key}'"),
+        })
     }
 
-    /// A text key: `text_config.<key>` (transformers 5.x), else the top level (hub).
-    fn text(&self, key: &str) -> Option<&Value> {
-        self.root.get("text_config").and_then(|t| t.get(key)).or_else(|| self.root.get(key))
+    /// A size: bounded later by `validate`; one past `usize` is out of every bound anyway.
+    fn size(&self, v: Option<u64>, key: &str) -> Result<usize> {
+        self.get(v, key).map(|v| usize::try_from(v).unwrap_or(usize::MAX))
     }
 
-    fn text_usize(&self, key: &str) -> Result<usize> {
-        self.text(key).and_then(Value::as_u64).map(|v| v as usize).ok_or_else(|| self.missing(key))
-    }
-
-    fn vision(&self) -> Result<&Value> {
-        self.root.get("vision_config").ok_or_else(|| self.missing("vision_config"))
-    }
-
-    fn vision_usize(&self, key: &str, default: Option<usize>) -> Result<usize> {
-        match self.vision()?.get(key).and_then(Value::as_u64) {
-            Some(v) => Ok(v as usize),
-            None => default.ok_or_else(|| self.missing(&format!("vision_config.{key}"))),
-        }
-    }
-
-    fn token(&self, key: &str) -> Result<u32> {
-        let v = self.root.get(key).and_then(Value::as_u64).ok_or_else(|| self.missing(key))?;
+    fn token(&self, v: Option<u64>, key: &str) -> Result<u32> {
+        let v = self.get(v, key)?;
         u32::try_from(v).map_err(|_| ModelError::BadConfig {
             path: self.path.to_path_buf(),
             reason: format!("'{key}' = {v} is not a token id (at most {})", u32::MAX),
@@ -146,66 +187,71 @@ impl QwenVlConfig {
 
     /// Parses the text of a `config.json`; `path` names it in errors.
     pub fn from_json(text: &str, path: &Path) -> Result<QwenVlConfig> {
-        let root: Value = serde_json::from_str(text)
-            .map_err(|e| ModelError::BadConfig { path: path.to_path_buf(), reason: e.to_string() })?;
-        let r = Reader { path, root: &root };
-        // RoPE: `rope_parameters` (5.x) or `rope_scaling` + `rope_theta` (hub).
-        let rope = r.text("rope_parameters").or_else(|| r.text("rope_scaling"));
-        let rope_theta = rope
-            .and_then(|p| p.get("rope_theta"))
-            .or_else(|| r.text("rope_theta"))
-            .and_then(Value::as_f64)
-            .ok_or_else(|| r.missing("rope_theta"))?;
-        let mrope: Vec<usize> = rope
-            .and_then(|p| p.get("mrope_section"))
-            .and_then(|v| serde_json::from_value(v.clone()).ok())
-            .ok_or_else(|| r.missing("rope_scaling.mrope_section"))?;
-        let mrope_section: [usize; 3] =
-            mrope.try_into().map_err(|_| r.missing("rope_scaling.mrope_section (3 values)"))?;
-        let tie = root
-            .get("tie_word_embeddings")
-            .or_else(|| r.text("tie_word_embeddings"))
-            .and_then(Value::as_bool)
-            .unwrap_or(false);
+        // Read twice, for the top-level text keys and for the rest, so that serde's error for a
+        // value of the wrong type points at its line and column.
+        let bad = |e: serde_json::Error| ModelError::BadConfig { path: path.to_path_buf(), reason: e.to_string() };
+        let keys: ConfigKeys = serde_json::from_str(text).map_err(bad)?;
+        let top: TextKeys = serde_json::from_str(text).map_err(bad)?;
+        let r = Required { path };
+        let nested = keys.text_config.unwrap_or_default();
+        // A text key: `text_config.<key>` (transformers 5.x), else the top level (hub).
+        macro_rules! text {
+            ($k:ident) => {
+                nested.$k.clone().or(top.$k.clone())
+            };
+        }
+        let rope = text!(rope_parameters).or(text!(rope_scaling)).unwrap_or_default();
+        let rope_theta = r.get(rope.rope_theta.or(text!(rope_theta)), "rope_theta")?;
+        let mrope = r.get(rope.mrope_section, "rope_scaling.mrope_section")?;
+        let mrope_section: [usize; 3] = <[u64; 3]>::try_from(mrope.as_slice())
+            .map(|m| m.map(|v| usize::try_from(v).unwrap_or(usize::MAX)))
+            .map_err(|_| r.get(None::<()>, "rope_scaling.mrope_section (3 values)").unwrap_err())?;
         let text = TextConfig {
-            hidden_size: r.text_usize("hidden_size")?,
-            num_hidden_layers: r.text_usize("num_hidden_layers")?,
-            num_attention_heads: r.text_usize("num_attention_heads")?,
-            num_key_value_heads: r.text_usize("num_key_value_heads")?,
-            intermediate_size: r.text_usize("intermediate_size")?,
-            vocab_size: r.text_usize("vocab_size")?,
-            rms_norm_eps: r.text("rms_norm_eps").and_then(Value::as_f64).ok_or_else(|| r.missing("rms_norm_eps"))?,
+            hidden_size: r.size(text!(hidden_size), "hidden_size")?,
+            num_hidden_layers: r.size(text!(num_hidden_layers), "num_hidden_layers")?,
+            num_attention_heads: r.size(text!(num_attention_heads), "num_attention_heads")?,
+            num_key_value_heads: r.size(text!(num_key_value_heads), "num_key_value_heads")?,
+            intermediate_size: r.size(text!(intermediate_size), "intermediate_size")?,
+            vocab_size: r.size(text!(vocab_size), "vocab_size")?,
+            rms_norm_eps: r.get(text!(rms_norm_eps), "rms_norm_eps")?,
             rope_theta,
             mrope_section,
-            max_position_embeddings: r.text_usize("max_position_embeddings")?,
-            tie_word_embeddings: tie,
+            max_position_embeddings: r.size(text!(max_position_embeddings), "max_position_embeddings")?,
+            // The hub writes it at the top level even in the nested form.
+            tie_word_embeddings: top.tie_word_embeddings.or(nested.tie_word_embeddings).unwrap_or(false),
         };
-        let v = r.vision()?;
+        let v = r.get(keys.vision_config, "vision_config")?;
+        let vision_size = |value: Option<u64>, key: &str, default: Option<usize>| -> Result<usize> {
+            match value {
+                Some(x) => Ok(usize::try_from(x).unwrap_or(usize::MAX)),
+                None => r.get(default, &format!("vision_config.{key}")),
+            }
+        };
         let vision = VisionConfig {
-            depth: r.vision_usize("depth", None)?,
-            hidden_size: r.vision_usize("hidden_size", None)?,
-            num_heads: r.vision_usize("num_heads", None)?,
-            intermediate_size: r.vision_usize("intermediate_size", None)?,
-            patch_size: r.vision_usize("patch_size", Some(14))?,
-            temporal_patch_size: r.vision_usize("temporal_patch_size", Some(2))?,
-            spatial_merge_size: r.vision_usize("spatial_merge_size", Some(2))?,
-            window_size: r.vision_usize("window_size", Some(112))?,
-            fullatt_block_indexes: v
-                .get("fullatt_block_indexes")
-                .and_then(|x| serde_json::from_value(x.clone()).ok())
-                .ok_or_else(|| r.missing("vision_config.fullatt_block_indexes"))?,
-            out_hidden_size: r.vision_usize("out_hidden_size", Some(text.hidden_size))?,
-            // The hub spells it `in_chans`, transformers 5.x `in_channels`.
-            in_channels: r.vision_usize("in_channels", None).or_else(|_| r.vision_usize("in_chans", Some(3)))?,
+            depth: vision_size(v.depth, "depth", None)?,
+            hidden_size: vision_size(v.hidden_size, "hidden_size", None)?,
+            num_heads: vision_size(v.num_heads, "num_heads", None)?,
+            intermediate_size: vision_size(v.intermediate_size, "intermediate_size", None)?,
+            patch_size: vision_size(v.patch_size, "patch_size", Some(14))?,
+            temporal_patch_size: vision_size(v.temporal_patch_size, "temporal_patch_size", Some(2))?,
+            spatial_merge_size: vision_size(v.spatial_merge_size, "spatial_merge_size", Some(2))?,
+            window_size: vision_size(v.window_size, "window_size", Some(112))?,
+            fullatt_block_indexes: r
+                .get(v.fullatt_block_indexes, "vision_config.fullatt_block_indexes")?
+                .into_iter()
+                .map(|b| usize::try_from(b).unwrap_or(usize::MAX))
+                .collect(),
+            out_hidden_size: vision_size(v.out_hidden_size, "out_hidden_size", Some(text.hidden_size))?,
+            in_channels: vision_size(v.in_channels.or(v.in_chans), "in_channels", Some(3))?,
         };
         let cfg = QwenVlConfig {
-            model_type: root.get("model_type").and_then(Value::as_str).unwrap_or("qwen2_5_vl").to_string(),
+            model_type: keys.model_type.unwrap_or_else(|| "qwen2_5_vl".into()),
             text,
             vision,
-            image_token_id: r.token("image_token_id")?,
-            video_token_id: r.token("video_token_id")?,
-            vision_start_token_id: r.token("vision_start_token_id")?,
-            vision_end_token_id: r.token("vision_end_token_id")?,
+            image_token_id: r.token(keys.image_token_id, "image_token_id")?,
+            video_token_id: r.token(keys.video_token_id, "video_token_id")?,
+            vision_start_token_id: r.token(keys.vision_start_token_id, "vision_start_token_id")?,
+            vision_end_token_id: r.token(keys.vision_end_token_id, "vision_end_token_id")?,
         };
         cfg.validate(path)?;
         Ok(cfg)
@@ -312,6 +358,11 @@ mod tests {
         assert!(e.contains("config.json") && e.contains("'image_token_id'"), "{e}");
         let broken = good.replace("[7, 15, 23, 31]", "[7, 15, 23, 32]");
         assert!(QwenVlConfig::from_json(&broken, p).unwrap_err().to_string().contains("block 32"));
+        // A value of the wrong type is placed in the file.
+        let broken = good.replace("\"num_key_value_heads\": 2,", "\"num_key_value_heads\": \"two\",");
+        let line = broken.lines().position(|l| l.contains("\"two\"")).unwrap() + 1;
+        let e = QwenVlConfig::from_json(&broken, p).unwrap_err().to_string();
+        assert!(e.contains("config.json") && e.contains("\"two\"") && e.contains(&format!("line {line}")), "{e}");
     }
 
     #[test]

@@ -54,6 +54,21 @@ pub enum ModelError {
         /// The shape the configuration implies, when known.
         expected: Option<Vec<usize>>,
     },
+    /// Checkpoint tensors the architecture of `config.json` does not have.
+    #[error(
+        "{}: {} checkpoint tensor(s) that the architecture of config.json does not have, first '{}' ({}{})",
+        .origin.display(),
+        .keys.len(),
+        .keys[0],
+        .keys.iter().take(8).cloned().collect::<Vec<_>>().join(", "),
+        if .keys.len() > 8 { ", ..." } else { "" }
+    )]
+    UnusedTensors {
+        /// The checkpoint folder.
+        origin: PathBuf,
+        /// Every unused key (at least one).
+        keys: Vec<String>,
+    },
     /// A tensor of another shape than the configuration implies.
     #[error("{}: tensor '{key}' has shape {found:?}, expected {expected:?}", .file.display())]
     ShapeMismatch {

@@ -108,10 +108,10 @@ pub fn save_safetensors(path: &Path, tensors: &[NamedTensor], dtype: SaveDtype) 
     }
     let mut meta = std::collections::HashMap::new();
     meta.insert("format".to_string(), "pt".to_string());
-    let tmp = path.with_extension("safetensors.tmp");
-    safetensors::serialize_to_file(views, Some(meta), &tmp)
-        .map_err(|e| ModelError::BadConfig { path: tmp.clone(), reason: e.to_string() })?;
-    std::fs::rename(&tmp, path).map_err(io)
+    maxv1_durable::write_via(path, |tmp| {
+        safetensors::serialize_to_file(views, Some(meta), tmp).map_err(std::io::Error::other)
+    })
+    .map_err(io)
 }
 
 /// Writes `tensors` as HuggingFace shards of at most about `shard_bytes` each:
@@ -150,10 +150,8 @@ pub fn save_sharded(
     let total = dtype.bytes_of(tensors);
     let index = serde_json::json!({ "metadata": { "total_size": total }, "weight_map": weight_map });
     let path = dir.join("model.safetensors.index.json");
-    let tmp = path.with_extension("json.tmp");
     let io = |e: std::io::Error| ModelError::BadConfig { path: path.clone(), reason: e.to_string() };
-    std::fs::write(&tmp, serde_json::to_string_pretty(&index).expect("json")).map_err(io)?;
-    std::fs::rename(&tmp, &path).map_err(io)?;
+    maxv1_durable::write(&path, serde_json::to_string_pretty(&index).expect("json").as_bytes()).map_err(io)?;
     Ok(paths)
 }
 

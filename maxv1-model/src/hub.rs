@@ -56,6 +56,37 @@ impl ModelSource {
     }
 }
 
+impl std::fmt::Display for ModelSource {
+    /// The argument that [`ModelSource::parse`] reads back: `tiny`, the folder, `org/name` (with
+    /// `@revision` unless it is `main`).
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ModelSource::Tiny => f.write_str("tiny"),
+            ModelSource::Dir(d) => write!(f, "{}", d.display()),
+            ModelSource::Hub { id, revision } if revision == "main" => f.write_str(id),
+            ModelSource::Hub { id, revision } => write!(f, "{id}@{revision}"),
+        }
+    }
+}
+
+/// Written as its argument string, so a configuration file says `model = "tiny"` or
+/// `model = "Qwen/Qwen2.5-VL-3B-Instruct"`.
+impl serde::Serialize for ModelSource {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        s.collect_str(self)
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for ModelSource {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        if s.trim().is_empty() {
+            return Err(serde::de::Error::custom("an empty model: name a folder, a hub id or tiny"));
+        }
+        Ok(ModelSource::parse(&s))
+    }
+}
+
 /// The hub settings of this process, from the environment (tests build their own).
 #[derive(Debug, Clone)]
 pub struct HubEnv {
@@ -223,6 +254,20 @@ mod tests {
         std::fs::create_dir_all(&local).unwrap();
         let s = local.to_str().unwrap();
         assert_eq!(ModelSource::parse(s), ModelSource::Dir(s.into()));
+    }
+
+    #[test]
+    fn a_model_source_is_written_as_the_argument_it_was_read_from() {
+        for arg in ["tiny", "Qwen/Qwen2.5-VL-3B-Instruct", "XiaomiMiMo/MiMo-VL-7B-RL@v1.0", "/models/qwen"] {
+            let m = ModelSource::parse(arg);
+            assert_eq!(m.to_string(), arg);
+            let json = serde_json::to_string(&m).unwrap();
+            assert_eq!(json, format!("\"{arg}\""));
+            assert_eq!(serde_json::from_str::<ModelSource>(&json).unwrap(), m);
+        }
+        assert_eq!(ModelSource::parse("org/name@main").to_string(), "org/name");
+        let e = serde_json::from_str::<ModelSource>("\" \"").unwrap_err().to_string();
+        assert!(e.contains("empty model"), "{e}");
     }
 
     #[test]

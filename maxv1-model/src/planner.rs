@@ -257,11 +257,17 @@ impl Processor {
         if settings.coord_scale != COORD_SCALE {
             return Err(io_err(&settings_path, format!("coord_scale {} is not {COORD_SCALE}", settings.coord_scale)));
         }
+        let mut config = QwenVlConfig::from_json(&text, &cfg_path)?;
         if settings.fusion {
-            // The RGB-D model's patch embedding has 4 input channels; written back on save.
-            config_json["vision_config"]["in_channels"] = 4.into();
+            // The RGB-D model's patch embedding has 4 input channels. `config.json` is kept as
+            // read (keys maxv1 does not use go back to transformers untouched) but for this one.
+            config.vision.in_channels = 4;
+            config_json
+                .get_mut("vision_config")
+                .and_then(serde_json::Value::as_object_mut)
+                .ok_or_else(|| io_err(&cfg_path, "vision_config is not an object"))?
+                .insert("in_channels".into(), 4.into());
         }
-        let config = QwenVlConfig::from_json(&config_json.to_string(), &cfg_path)?;
         let mut tokenizer = ChatTokenizer::from_dir(dir)?;
         let waypoint_id = tokenizer.add_waypoint_token();
         if waypoint_id as usize >= config.text.vocab_size {
@@ -356,7 +362,7 @@ impl Processor {
     pub fn save(&self, dir: &Path) -> Result<()> {
         let write = |name: &str, text: &str| {
             let p = dir.join(name);
-            std::fs::write(&p, text).map_err(|e| io_err(&p, e))
+            maxv1_durable::write(&p, text.as_bytes()).map_err(|e| io_err(&p, e))
         };
         let json = |v: &serde_json::Value| serde_json::to_string_pretty(v).expect("json");
         write("config.json", &json(&self.config_json))?;

@@ -294,17 +294,8 @@ impl Weights {
     pub fn check_unused(&self, dir: &Path, tied: bool) -> Result<Vec<String>> {
         let (skipped, refused): (Vec<String>, Vec<String>) =
             self.unused("").into_iter().partition(|k| tied && k == "lm_head.weight");
-        if let Some(first) = refused.first() {
-            let shown: Vec<&str> = refused.iter().take(8).map(String::as_str).collect();
-            return Err(ModelError::BadConfig {
-                path: dir.to_path_buf(),
-                reason: format!(
-                    "{} checkpoint tensor(s) that the architecture of config.json does not have, first '{first}' ({}{})",
-                    refused.len(),
-                    shown.join(", "),
-                    if refused.len() > shown.len() { ", ..." } else { "" }
-                ),
-            });
+        if !refused.is_empty() {
+            return Err(ModelError::UnusedTensors { origin: dir.to_path_buf(), keys: refused });
         }
         Ok(skipped)
     }
@@ -389,7 +380,12 @@ mod tests {
         safetensors::serialize_to_file(t, None, &d.path().join("model.safetensors")).unwrap();
         let mut w = Weights::open(d.path()).unwrap();
         w.take::<1>("model.norm.weight", [2], &Device::flex()).unwrap();
-        let e = w.check_unused(d.path(), true).unwrap_err().to_string();
+        let e = w.check_unused(d.path(), true).unwrap_err();
+        assert!(
+            matches!(&e, ModelError::UnusedTensors { keys, .. } if keys == &["model.mtp_layers.0.norm.weight"]),
+            "{e}"
+        );
+        let e = e.to_string();
         assert!(e.contains("1 checkpoint tensor(s)") && e.contains("'model.mtp_layers.0.norm.weight'"), "{e}");
         assert!(e.contains(&d.path().display().to_string()), "{e}");
     }

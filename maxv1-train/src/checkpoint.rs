@@ -17,6 +17,7 @@ use burn::optim::ModuleOptimizer;
 use burn::tensor::Tensor;
 use maxv1_data::durable;
 use maxv1_model::export::{SaveDtype, save_safetensors};
+use maxv1_model::hub::ModelSource;
 use maxv1_model::planner::{MaxV1, Processor};
 use serde::{Deserialize, Serialize};
 
@@ -73,8 +74,10 @@ pub fn save_to(
     if let (false, Some(lora)) = (factors.is_empty(), &run.lora) {
         save_safetensors(&tmp.join(crate::lora::ADAPTER_FILE), &factors, SaveDtype::F32)?;
         // PEFT loads the base by this name: the hub id or folder, or the tiny model's folder.
-        let base =
-            if run.model == "tiny" { run.out.join(TINY_INIT_DIR).display().to_string() } else { run.model.clone() };
+        let base = match run.model_source()? {
+            ModelSource::Tiny => run.out.join(TINY_INIT_DIR).display().to_string(),
+            other => other.to_string(),
+        };
         crate::lora::export_peft(model, lora, &base, &tmp.join(crate::lora::PEFT_DIR))?;
     }
     if let Some(o) = optim {

@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use maxv1_data::prompt::Description;
 use maxv1_model::device::{Backend, Precision};
 use maxv1_model::export::SaveDtype;
+use maxv1_model::hub::ModelSource;
 use maxv1_model::planner::Mode;
 use serde::{Deserialize, Serialize};
 
@@ -32,7 +33,6 @@ pub const RESUMABLE_KEYS: &[&str] = &[
     "val_index",
     "val_limit",
     "val_every",
-    "device",
     "skip_bad_samples",
     "save_dtype",
     // The same run and data moved to another place.
@@ -84,9 +84,9 @@ impl ScheduledSamplingConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct TrainConfig {
     /// A checkpoint folder (Qwen2.5-VL / MiMo-VL, or one written by `maxv1 train`), a hub id
-    /// (`org/name[@revision]`, from the HuggingFace cache), or `tiny`. No default: a run must
-    /// say what it fine-tunes.
-    pub model: String,
+    /// (`org/name[@revision]`, from the HuggingFace cache), or `tiny`, written as that string.
+    /// No default: a run must say what it fine-tunes.
+    pub model: Option<ModelSource>,
     /// Training index (`maxv1 prepare`).
     pub index: PathBuf,
     /// Dataroot the index's image paths are relative to.
@@ -145,13 +145,12 @@ pub struct TrainConfig {
     /// Backend: `flex` (CPU), `ndarray` (CPU), `wgpu` or `cuda` (each of the last three only in a
     /// build with the Cargo feature of the same name).
     pub backend: Backend,
-    /// Device index on the backend (none: its default device).
-    pub device: Option<usize>,
-    /// Data parallelism: one model replica per entry, on that device index of `backend` (Burn's
+    /// The device indices of `backend` the run uses: empty, the backend's default device; one,
+    /// that device; several, data parallelism with one model replica per entry (Burn's
     /// multi-device train step, the optimizer on the first). Each replica takes its own
     /// micro-batches, so a step is `batch_size x grad_accum x replicas` samples. An index may
     /// repeat: the CPU backends have one device (0), and `[0, 0]` runs two replicas side by
-    /// side. Empty: one device, `device`.
+    /// side.
     pub devices: Vec<usize>,
     /// With several devices, where the gradients are summed and AdamW runs: `main` (the first
     /// device holds every sum and moment) or `sharded` (each parameter's on one device, picked
@@ -189,7 +188,7 @@ pub struct TrainConfig {
 impl Default for TrainConfig {
     fn default() -> Self {
         TrainConfig {
-            model: String::new(),
+            model: None,
             index: PathBuf::from("train.jsonl"),
             dataroot: PathBuf::from("."),
             val_index: None,
@@ -216,7 +215,6 @@ impl Default for TrainConfig {
             gradient_checkpointing: false,
             seed: 0,
             backend: Backend::Flex,
-            device: None,
             devices: Vec::new(),
             multi_device_optim: MultiDeviceOptim::Main,
             precision: Precision::F32,
@@ -294,28 +292,18 @@ impl TrainConfig {
             }
         }
         self.backend.require()?;
-        if let (Some(d), Some(&first)) = (self.device, self.devices.first())
-            && d != first
-        {
-            return bad("device and devices disagree: give devices alone (its first entry is the main device)");
-        }
         if self.precision == Precision::Bf16 && !self.backend.supports_bf16() {
             return bad("bf16 needs a backend with bf16 (flex, wgpu, cuda), not ndarray");
         }
-        if self.model.trim().is_empty() {
-            return bad(
-                "no model to train: set model (a checkpoint folder, a hub id such as Qwen/Qwen2.5-VL-3B-Instruct, or tiny)",
-            );
-        }
-        Ok(())
+        self.model_source().map(|_| ())
     }
 
-    /// Sets one key from the command line (`--set key=value`): `key` is a field, or a table's
+    /// Sets one key, as the command line's `--set key=value` does: `key` is a field, or a table's
     /// field with a dot (`scheduled_sampling.cap`, `lora.rank`); `value` is read as a TOML value
     /// (`2e-5`, `true`, `[0, 1]`, `"cuda"`), or as a string when it is not one (`cuda`). An
     /// unknown key or a value of the wrong type is an error naming both.
     pub fn set(&mut self, key: &str, value: &str) -> Result<()> {
-        let bad = |reason: String| TrainError::Config { path: None, reason: format!("--set {key}={value}: {reason}") };
+        let bad = |reason: String| TrainError::Config { path: None, reason: format!("{key} = {value}: {reason}") };
         let parsed: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
             .ok()
             .and_then(|mut t| t.remove("v"))
@@ -349,15 +337,27 @@ impl TrainConfig {
     pub fn changes_breaking_resume(&self, saved: &TrainConfig) -> Vec<String> {
         let (now, was) = (serde_json::to_value(self).expect("json"), serde_json::to_value(saved).expect("json"));
         let (Some(now), Some(was)) = (now.as_object(), was.as_object()) else { return Vec::new() };
+        // The run may move to other devices, as long as it keeps its number of replicas.
+        let same_replicas = self.device_indices().len() == saved.device_indices().len();
         now.iter()
-            .filter(|(k, v)| !RESUMABLE_KEYS.contains(&k.as_str()) && was.get(*k) != Some(*v))
+            .filter(|(k, _)| !(RESUMABLE_KEYS.contains(&k.as_str()) || same_replicas && k.as_str() == "devices"))
+            .filter(|(k, v)| was.get(*k) != Some(*v))
             .map(|(k, v)| format!("{k}: {} -> {v}", was.get(k).unwrap_or(&serde_json::Value::Null)))
             .collect()
     }
 
+    /// What the run fine-tunes (an error when the configuration does not say).
+    pub fn model_source(&self) -> Result<&ModelSource> {
+        self.model.as_ref().ok_or_else(|| TrainError::Config {
+            path: None,
+            reason: "no model to train: set model (a checkpoint folder, a hub id such as Qwen/Qwen2.5-VL-3B-Instruct, or tiny)"
+                .into(),
+        })
+    }
+
     /// The device index of each replica (one entry without data parallelism).
     pub fn device_indices(&self) -> Vec<Option<usize>> {
-        if self.devices.is_empty() { vec![self.device] } else { self.devices.iter().map(|&i| Some(i)).collect() }
+        if self.devices.is_empty() { vec![None] } else { self.devices.iter().map(|&i| Some(i)).collect() }
     }
 
     /// Samples of one optimizer step: `batch_size x grad_accum x replicas`.
@@ -420,7 +420,7 @@ mod tests {
         );
         assert_eq!(c.lora.as_ref().unwrap().alpha, LoraConfig::default().alpha, "the rest of [lora] from its defaults");
         let e = c.set("learning_rate", "1").unwrap_err().to_string();
-        assert!(e.contains("--set learning_rate=1") && e.contains("unknown key 'learning_rate'"), "{e}");
+        assert!(e.contains("learning_rate = 1") && e.contains("unknown key 'learning_rate'"), "{e}");
         let e = c.set("scheduled_sampling.capp", "1").unwrap_err().to_string();
         assert!(e.contains("unknown key 'scheduled_sampling.capp'"), "{e}");
         let e = c.set("batch_size", "eight").unwrap_err().to_string();

@@ -119,6 +119,36 @@ pub enum TrainError {
         /// What the worker reported.
         reason: String,
     },
+    /// A fresh run asked in a folder that holds another run's files.
+    #[error("{} {}", dir.display(), if earlier.is_empty() { "already holds a training run".to_string() } else { format!("holds {} of an earlier run that wrote no checkpoint", earlier.join(", ")) })]
+    RunExists {
+        /// The output folder.
+        dir: PathBuf,
+        /// What an earlier run that wrote no checkpoint left (empty: a run with checkpoints).
+        earlier: Vec<String>,
+    },
+    /// A model folder that is not a Max-V1 checkpoint (no waypoint head).
+    #[error("{} has no {file}: it is not a Max-V1 checkpoint (fine-tune it first)", dir.display())]
+    NotAPlanner {
+        /// The folder.
+        dir: PathBuf,
+        /// The head file it lacks.
+        file: &'static str,
+    },
+    /// A demo asked to run in a folder it did not make.
+    #[error(
+        "{} is not empty and was not made by maxv1 demo (no {marker} in it): the demo replaces its model/, text-baseline/ and world/ folders, so it runs only in a new folder or one it made",
+        dir.display()
+    )]
+    NotTheDemosFolder {
+        /// The folder.
+        dir: PathBuf,
+        /// The file that marks a demo's folder.
+        marker: &'static str,
+    },
+    /// The tiny preset asked where a trained model is needed.
+    #[error("`tiny` is a preset to train from scratch, not a model to load")]
+    TinyIsNotAModel,
     /// From the model crate.
     #[error(transparent)]
     Model(#[from] maxv1_model::ModelError),

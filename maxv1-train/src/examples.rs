@@ -47,17 +47,14 @@ impl DepthSource {
     pub fn nuscenes(dataroot: &Path, version: Option<&str>) -> Result<DepthSource> {
         let version = resolve_version(dataroot, version)?;
         let db = NuScenes::load(dataroot, &version, LoadOptions { annotations: false })?;
-        let lookup = db.keyframe_lookup()?;
         let mut cams = HashMap::new();
-        for scene in 0..db.scene.len() {
-            for s in db.scene_samples(scene, &lookup)?.samples {
-                let cam = LidarToCamera::from_sample(&s).map_err(|e| TrainError::Sample {
-                    token: s.token.to_string(),
-                    path: dataroot.join(&version),
-                    reason: e.to_string(),
-                })?;
-                cams.insert(s.token.to_string(), cam);
-            }
+        for (token, s) in db.keyframe_samples(|_| true)? {
+            let cam = LidarToCamera::from_sample(&s).map_err(|e| TrainError::Sample {
+                token: token.clone(),
+                path: dataroot.join(&version),
+                reason: e.to_string(),
+            })?;
+            cams.insert(token, cam);
         }
         Ok(DepthSource { cams })
     }

@@ -16,12 +16,15 @@
 //! - [`lora`]: LoRA adapters (Burn's own) with ids and initialisation that resume exactly;
 //! - [`checkpoint`]: durable checkpoints that resume exactly;
 //! - [`run_lock`]: one trainer per run folder;
-//! - [`predict`]: batched inference into maxv1-eval's prediction records;
+//! - [`predict`]: a trained model opened for inference, batched into maxv1-eval's prediction
+//!   records;
+//! - [`demo`]: the main job on the synthetic world, end to end (`maxv1 demo`);
 //! - [`tensorboard`]: the run's curves as TensorBoard event files.
 #![deny(missing_docs)]
 
 pub mod checkpoint;
 pub mod config;
+pub mod demo;
 pub mod error;
 pub mod examples;
 pub mod gradients;

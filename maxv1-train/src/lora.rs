@@ -327,7 +327,8 @@ pub fn export_peft(model: &MaxV1, cfg: &LoraConfig, base_model: &str, dir: &Path
         "inference_mode": true,
     });
     let p = dir.join("adapter_config.json");
-    std::fs::write(&p, serde_json::to_string_pretty(&config).expect("json")).map_err(|e| TrainError::io(&p, e))
+    maxv1_data::durable::write(&p, serde_json::to_string_pretty(&config).expect("json").as_bytes())
+        .map_err(|e| TrainError::io(&p, e))
 }
 
 /// Trainable parameters (the factors and the head under LoRA).

@@ -2,14 +2,21 @@
 //! text baseline's greedy answer parsed by maxv1-eval (failures kept and classified, never
 //! replaced by zeros). Samples are predicted in parallel; the output keeps the index order.
 
+use std::path::{Path, PathBuf};
+
+use burn::tensor::Device;
+use maxv1_data::index::IndexRecord;
+use maxv1_data::prompt::{Description, PromptBuilder};
 use maxv1_eval::l2::Prediction;
 use maxv1_eval::predictions::PredictionRecord;
-use maxv1_model::planner::{MaxV1, Mode, NUM_WAYPOINTS, Processor};
+use maxv1_model::hub::{HubEnv, ModelSource};
+use maxv1_model::planner::{HEAD_FILE, MaxV1, Mode, NUM_WAYPOINTS, Processor};
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::error::Result;
-use crate::examples::ExampleSource;
+use crate::checkpoint::resolve;
+use crate::error::{Result, TrainError};
+use crate::examples::{DepthSource, ExampleSource};
 
 /// Longest text answer: 10 waypoints in the prompt's format take ~60-110 tokens with Qwen's
 /// tokenizer; a longer answer is cut and fails to parse (counted as such).
@@ -65,6 +72,51 @@ pub fn predict(
     }
     let tokens_per_trajectory = if records.is_empty() { 0.0 } else { tokens as f64 / records.len() as f64 };
     Ok(Predicted { records, tokens_per_trajectory })
+}
+
+/// A trained model opened for inference, with the processor it was trained with.
+pub struct Trained {
+    /// The model.
+    pub model: MaxV1,
+    /// Its processor (mode, RGB-D, image budget, prompt template).
+    pub processor: Processor,
+    /// The checkpoint folder it came from.
+    pub dir: PathBuf,
+}
+
+impl Trained {
+    /// Opens a trained model: a run folder of [`crate::trainer::train`] (its newest
+    /// checkpoint), a checkpoint, `best/`, or a hub id of such a checkpoint (found in the
+    /// HuggingFace cache, downloaded there when missing and `HF_HUB_OFFLINE` is unset).
+    pub fn open(source: &ModelSource, device: &Device) -> Result<Trained> {
+        let folder = HubEnv::from_env().resolve(source)?.ok_or(TrainError::TinyIsNotAModel)?;
+        let dir = resolve(&folder)?;
+        let processor = Processor::from_dir(&dir, Mode::Regression, false)?;
+        if processor.settings.mode == Mode::Regression && !dir.join(HEAD_FILE).is_file() {
+            return Err(TrainError::NotAPlanner { dir, file: HEAD_FILE });
+        }
+        let model = MaxV1::load(&dir, &processor, 0, device)?;
+        Ok(Trained { model, processor, dir })
+    }
+
+    /// Predicts every record of an index whose images are under `dataroot`, `batch` samples at a
+    /// time (each on its own thread), with the prompt's description as the model was trained;
+    /// RGB-D models read their depth from the dataroot's tables.
+    pub fn predict_index(
+        &self,
+        records: Vec<IndexRecord>,
+        dataroot: &Path,
+        batch: usize,
+        description: Description,
+        progress: &(dyn Fn(usize) + Sync),
+    ) -> Result<Predicted> {
+        let depth = if self.processor.settings.fusion { Some(DepthSource::nuscenes(dataroot, None)?) } else { None };
+        let n = records.len();
+        let prompts = PromptBuilder { description };
+        let source = ExampleSource { records, dataroot: dataroot.to_path_buf(), prompts, depth };
+        let idx: Vec<usize> = (0..n).collect();
+        predict(&self.model, &self.processor, &source, &idx, batch, progress)
+    }
 }
 
 /// `n` evenly spaced indices out of `len` (all when `n >= len`): a validation subset that

@@ -225,8 +225,7 @@ fn loss_curve(path: &Path, mode: Mode, steps: &[StepLog], vals: &[ValLog]) -> Re
 /// cache), or for the `tiny` preset the folder it is written to in the run (kept: a LoRA run
 /// resumes from it).
 fn base_model_dir(cfg: &TrainConfig) -> Result<PathBuf> {
-    let source = ModelSource::parse(&cfg.model);
-    Ok(HubEnv::from_env().resolve(&source)?.unwrap_or_else(|| cfg.out.join(TINY_INIT_DIR)))
+    Ok(HubEnv::from_env().resolve(cfg.model_source()?)?.unwrap_or_else(|| cfg.out.join(TINY_INIT_DIR)))
 }
 
 /// Runs (or with `resume`, continues) the training described by `cfg`. Writes into `cfg.out`:
@@ -285,7 +284,7 @@ fn prepare_run(cfg: &TrainConfig, resume: bool) -> Result<RunStart> {
     } else {
         check_fresh(out)?;
         let dir = base_model_dir(cfg)?;
-        if cfg.model == "tiny" {
+        if cfg.model == Some(ModelSource::Tiny) {
             maxv1_model::presets::write_tiny(&dir, cfg.seed)?;
         }
         (dir, TrainState::default())
@@ -740,23 +739,17 @@ impl<'a> Run<'a> {
 /// configuration of a run that stopped before its first checkpoint (a fresh start would
 /// overwrite them).
 fn check_fresh(out: &Path) -> Result<()> {
-    let refuse = |reason: String| Err(TrainError::Config { path: None, reason });
+    let exists = |earlier: Vec<String>| Err(TrainError::RunExists { dir: out.to_path_buf(), earlier });
     if out.join(crate::checkpoint::LATEST).exists() {
-        return refuse(format!(
-            "{} already holds a training run: resume it with --resume {0}, or choose another --out",
-            out.display()
-        ));
+        return exists(Vec::new());
     }
-    let earlier: Vec<&str> = ["metrics.jsonl", "train_config.json", "checkpoints", TENSORBOARD_DIR]
+    let earlier: Vec<String> = ["metrics.jsonl", "train_config.json", "checkpoints", TENSORBOARD_DIR]
         .into_iter()
         .filter(|f| out.join(f).exists())
+        .map(String::from)
         .collect();
     if !earlier.is_empty() {
-        return refuse(format!(
-            "{} holds {} of an earlier run that wrote no checkpoint: choose another --out, or remove them",
-            out.display(),
-            earlier.join(", ")
-        ));
+        return exists(earlier);
     }
     Ok(())
 }

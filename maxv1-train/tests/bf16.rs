@@ -38,8 +38,18 @@ fn bf16_training_learns_and_checkpoints() {
     let raw = std::fs::read(ckpt.join("model.safetensors")).unwrap();
     let st = safetensors::SafeTensors::deserialize(&raw).unwrap();
     assert!(st.tensors().iter().all(|(_, t)| t.dtype() == safetensors::Dtype::BF16));
-    let w = maxv1_model::weights::Weights::open(&ckpt).unwrap();
-    assert!(w.shape("model.embed_tokens.weight").is_some());
+    // Read back as f32, each value is its bf16 bits widened (bf16 is f32's top half).
+    let key = "model.embed_tokens.weight";
+    let stored: Vec<f32> = st
+        .tensor(key)
+        .unwrap()
+        .data()
+        .chunks_exact(2)
+        .map(|b| f32::from_bits((u16::from_le_bytes([b[0], b[1]]) as u32) << 16))
+        .collect();
+    let (shape, read) = maxv1_model::weights::Weights::open(&ckpt).unwrap().take_values(key).unwrap();
+    assert_eq!(shape.iter().product::<usize>(), stored.len());
+    assert!(read == stored && stored.iter().any(|&v| v != 0.0), "{key} does not read back as stored");
 }
 
 #[test]

@@ -65,7 +65,12 @@ fn the_paper_configurations_say_what_the_paper_says() {
         ("8-gpu.toml", "Qwen2.5-VL-3B-Instruct"),
     ] {
         let c = load(name);
-        assert!(c.model.ends_with(model), "{name}: {}", c.model);
+        // The checkpoint folder, named for the model.
+        assert!(
+            matches!(&c.model, Some(maxv1_model::hub::ModelSource::Dir(d)) if d.ends_with(model)),
+            "{name}: {:?}",
+            c.model
+        );
         assert_eq!((c.mode, c.lr, c.epochs), (Mode::Regression, 1e-5, 8), "{name}");
         let ss = c.scheduled_sampling;
         assert_eq!((ss.enabled, ss.start, ss.per_epoch, ss.cap), (true, 0.4, 0.1, 0.6), "{name}");

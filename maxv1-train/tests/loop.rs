@@ -131,8 +131,9 @@ fn stop_flag_checkpoints_and_an_existing_run_is_not_overwritten() {
     assert!(s.interrupted);
     assert_eq!(s.steps, 1);
     assert!(resolve(&cfg.out).unwrap().ends_with("step-0000001"));
-    let e = train(&cfg, false, &mut Quiet, &AtomicBool::new(false)).unwrap_err().to_string();
-    assert!(e.contains("already holds a training run") && e.contains("--resume"), "{e}");
+    let e = train(&cfg, false, &mut Quiet, &AtomicBool::new(false)).unwrap_err();
+    assert!(matches!(&e, TrainError::RunExists { dir, earlier } if dir == &cfg.out && earlier.is_empty()), "{e}");
+    assert!(e.to_string().contains("already holds a training run"), "{e}");
 }
 
 #[test]
@@ -198,7 +199,7 @@ fn fusion_trains_and_predicts_on_rgbd() {
     // A run that asks for RGB from an RGB-D checkpoint is refused by name.
     let e = train(
         &TrainConfig {
-            model: ckpt.display().to_string(),
+            model: Some(maxv1_model::hub::ModelSource::Dir(ckpt.clone())),
             out: tmp.path().join("g"),
             ..common::tiny_run(&root, &index, &tmp.path().join("g"))
         },
@@ -278,7 +279,7 @@ fn robotcar_frames_reach_the_model_demosaiced_and_cropped() {
     std::fs::create_dir_all(tmp.path().join("stereo/centre")).unwrap();
     raw.save(tmp.path().join("stereo/centre/1.png")).unwrap();
     let record = maxv1_data::index::IndexRecord {
-        dataset: "robotcar".into(),
+        dataset: maxv1_data::Dataset::Robotcar,
         sample_token: "1".into(),
         scene: "traversal".into(),
         timestamp: 1,

@@ -151,8 +151,7 @@ fn device_lists_the_backend_cannot_have_are_refused() {
     let e =
         train(&TrainConfig { devices: vec![0, 1], ..base.clone() }, false, &mut Quiet, &no).unwrap_err().to_string();
     assert!(e.contains("flex has one device (0), not device 1"), "{e}");
-    let e = train(&TrainConfig { device: Some(1), devices: vec![0, 0], ..base }, false, &mut Quiet, &no)
-        .unwrap_err()
-        .to_string();
-    assert!(e.contains("device and devices disagree"), "{e}");
+    // One entry is the single-device run on that device, checked the same way.
+    let e = train(&TrainConfig { devices: vec![1], ..base }, false, &mut Quiet, &no).unwrap_err().to_string();
+    assert!(e.contains("flex has one device (0), not device 1"), "{e}");
 }

@@ -7,8 +7,10 @@ pub fn maxv1(args: &[&str]) -> anyhow::Result<()> {
     maxv1_cli::run_from(full)
 }
 
-/// `maxv1 synth` into `dir/w` (scenes, samples per scene, image size `WxH`, lidar azimuth steps),
-/// then `maxv1 prepare` of every scene into `dir/all.jsonl`; returns (dataroot, index).
+/// A synthetic world in `dir/w` (scenes, samples per scene, image size `WxH`, lidar azimuth
+/// steps; seed 0), every scene indexed into `dir/all.jsonl`, as `maxv1 synth` then
+/// `maxv1 prepare` write them (tests/cli.rs runs those two commands themselves); returns
+/// (dataroot, index).
 pub fn synth_and_index(
     dir: &std::path::Path,
     scenes: usize,
@@ -16,23 +18,16 @@ pub fn synth_and_index(
     image_size: &str,
     azimuth_steps: usize,
 ) -> anyhow::Result<(std::path::PathBuf, std::path::PathBuf)> {
-    let root = dir.join("w");
-    let index = dir.join("all.jsonl");
-    let (root_s, index_s) = (root.to_string_lossy().into_owned(), index.to_string_lossy().into_owned());
-    let (sc, sa, az) = (scenes.to_string(), samples.to_string(), azimuth_steps.to_string());
-    maxv1(&[
-        "synth",
-        "--out",
-        &root_s,
-        "--scenes",
-        &sc,
-        "--samples-per-scene",
-        &sa,
-        "--image-size",
-        image_size,
-        "--lidar-azimuth-steps",
-        &az,
-    ])?;
-    maxv1(&["prepare", "--dataroot", &root_s, "--version", "v1.0-synth", "--out", &index_s])?;
+    let (root, index) = (dir.join("w"), dir.join("all.jsonl"));
+    let (w, h) = image_size.split_once('x').ok_or_else(|| anyhow::anyhow!("image size {image_size}: expected WxH"))?;
+    let cfg = maxv1_data::synth::SynthConfig {
+        scenes,
+        samples_per_scene: samples,
+        width: w.parse()?,
+        height: h.parse()?,
+        lidar_azimuth_steps: azimuth_steps,
+        ..Default::default()
+    };
+    maxv1_data::synth::generate_indexed(&root, &cfg, &index)?;
     Ok((root, index))
 }

@@ -229,16 +229,14 @@ pub fn resolve_version(dataroot: &Path, version: Option<&str>) -> Result<String>
     if let Some(v) = version {
         return Ok(v.to_string());
     }
-    let bad = |reason: String| DataError::BadFile { path: dataroot.to_path_buf(), reason };
     let found: Vec<String> = std::fs::read_dir(dataroot)
-        .map_err(|e| bad(e.to_string()))?
+        .map_err(|e| DataError::io(dataroot, e))?
         .filter_map(|e| e.ok())
         .filter(|e| e.path().join("scene.json").is_file())
         .filter_map(|e| e.file_name().into_string().ok())
         .collect();
     match found.as_slice() {
         [one] => Ok(one.clone()),
-        [] => Err(bad("no version folder with a scene.json: pass --version".into())),
-        many => Err(bad(format!("several version folders ({}): pass --version", many.join(", ")))),
+        _ => Err(DataError::NoSingleVersion { dataroot: dataroot.to_path_buf(), found }),
     }
 }

@@ -4,6 +4,8 @@
 //! Reference: the devkit's `NuScenes.__make_reverse_index__` (keyframe `sample.data` per channel)
 //! and `map_pointcloud_to_image` (which ego pose belongs to which reading).
 
+use std::collections::HashMap;
+
 use nalgebra::Matrix3;
 use rustc_hash::FxHashMap;
 
@@ -50,6 +52,16 @@ pub struct KeyframeSample {
     pub cam_front: SensorFrame,
     /// The LIDAR_TOP keyframe.
     pub lidar_top: SensorFrame,
+}
+
+impl KeyframeSample {
+    /// The CAM_FRONT frame from the ego frame at the LIDAR_TOP time, the frame the waypoints are
+    /// in ([`crate::geometry::cam_from_ego_at`]). Pictures project waypoints through it; depth
+    /// maps put the LiDAR's own calibration (lidar -> ego) in front of it.
+    pub fn cam_from_ego_at_lidar(&self) -> Pose {
+        let cam = &self.cam_front;
+        crate::geometry::cam_from_ego_at(&cam.ego_from_sensor, &cam.global_from_ego, &self.lidar_top.global_from_ego)
+    }
 }
 
 /// A scene and its samples in time order.
@@ -237,6 +249,33 @@ impl NuScenes {
             location: log.location.clone(),
             logfile: log.logfile.clone(),
             samples,
+        })
+    }
+
+    /// The keyframe samples of every scene whose name `keep` accepts, by sample token: the one
+    /// way pictures, depth maps and tools find a sample's calibration and poses.
+    pub fn keyframe_samples(&self, keep: impl Fn(&str) -> bool) -> Result<HashMap<String, KeyframeSample>> {
+        let keyframes = self.keyframe_lookup()?;
+        let mut by_token = HashMap::new();
+        for (si, scene) in self.scene.rows().iter().enumerate() {
+            if keep(&scene.name) {
+                for s in self.scene_samples(si, &keyframes)?.samples {
+                    by_token.insert(s.token.to_string(), s);
+                }
+            }
+        }
+        Ok(by_token)
+    }
+
+    /// One sample, resolved through its scene's chain.
+    pub fn keyframe_sample(&self, token: &Token) -> Result<KeyframeSample> {
+        let sample = self.sample.get(token, || "the requested sample".into())?;
+        let scene = self.scene.get(&sample.scene_token, || format!("sample '{token}'.scene_token"))?;
+        let mut found = self.keyframe_samples(|name| name == scene.name)?;
+        found.remove(&token.to_string()).ok_or_else(|| DataError::BrokenChain {
+            scene: scene.name.clone(),
+            token: token.to_string(),
+            reason: "the sample is not in its scene's chain of samples".into(),
         })
     }
 }

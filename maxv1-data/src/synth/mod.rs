@@ -14,3 +14,21 @@ mod tables;
 pub mod world;
 
 pub use tables::{SynthConfig, SynthSummary, generate};
+
+use std::path::Path;
+
+use crate::dataset::{IndexSource, prepare_index};
+use crate::index::{IndexOptions, IndexRecord};
+
+/// [`generate`] into `root`, then every scene indexed (ego frame, default categories) into
+/// `index`: a world ready to train on, as `maxv1 synth` followed by `maxv1 prepare` makes it.
+pub fn generate_indexed(
+    root: &Path,
+    cfg: &SynthConfig,
+    index: &Path,
+) -> crate::Result<(SynthSummary, Vec<IndexRecord>)> {
+    let summary = generate(root, cfg, &|_| {})?;
+    let source = IndexSource::NuScenes { version: cfg.version.clone(), options: IndexOptions::default() };
+    let records = prepare_index(root, &source, index, &|_, _| {})?;
+    Ok((summary, records))
+}

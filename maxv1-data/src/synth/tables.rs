@@ -1,6 +1,6 @@
 //! Writing a synthetic world as a nuScenes version folder.
 
-use std::io::{BufWriter, Write};
+use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
@@ -460,27 +460,35 @@ fn finish_instances(rows: &mut SceneRows) {
 
 fn write_table<T: Serialize>(dir: &Path, name: &str, rows: &[T]) -> Result<()> {
     let path = dir.join(format!("{name}.json"));
-    let f = std::fs::File::create(&path).map_err(|e| DataError::io(&path, e))?;
-    let mut w = BufWriter::new(f);
-    // One key per line, no indentation: the layout of the real files (json.dump(indent=0)).
-    let mut ser = serde_json::Serializer::with_formatter(&mut w, serde_json::ser::PrettyFormatter::with_indent(b""));
-    rows.serialize(&mut ser).map_err(|e| DataError::io(&path, e.into()))?;
-    w.write_all(b"\n").and_then(|_| w.flush()).map_err(|e| DataError::io(&path, e))
+    crate::durable::write_with(&path, |w| {
+        // One key per line, no indentation: the layout of the real files (json.dump(indent=0)).
+        let mut ser =
+            serde_json::Serializer::with_formatter(&mut *w, serde_json::ser::PrettyFormatter::with_indent(b""));
+        rows.serialize(&mut ser).map_err(std::io::Error::from)?;
+        w.write_all(b"\n")
+    })
+    .map_err(|e| DataError::io(&path, e))
 }
 
 /// Generates the world into `root`; `progress(done_scenes)` is called as scenes finish.
 pub fn generate(root: &Path, cfg: &SynthConfig, progress: &(dyn Fn(usize) + Sync)) -> Result<SynthSummary> {
     if cfg.full_rig && !cfg.tables_only {
-        return Err(DataError::InvalidOption("--full-rig writes only tables: add --tables-only".into()));
+        return Err(DataError::Conflict { option: "full_rig", needs: "tables_only" });
     }
-    if cfg.samples_per_scene < 2 || cfg.scenes == 0 || cfg.width < 16 || cfg.height < 16 || cfg.lidar_azimuth_steps == 0
-    {
-        return Err(DataError::InvalidOption(
-            "need scenes >= 1, samples per scene >= 2, images of at least 16x16, lidar azimuth steps >= 1".into(),
-        ));
+    let out_of_range = |option: &'static str, value: String, expected: &str| {
+        Err(DataError::OutOfRange { option, value, expected: expected.into() })
+    };
+    if cfg.scenes == 0 {
+        return out_of_range("scenes", "0".into(), "at least 1");
     }
-    if cfg.samples_per_scene > 4000 {
-        return Err(DataError::InvalidOption("at most 4000 samples per scene".into()));
+    if !(2..=4000).contains(&cfg.samples_per_scene) {
+        return out_of_range("samples_per_scene", cfg.samples_per_scene.to_string(), "2..=4000");
+    }
+    if cfg.width < 16 || cfg.height < 16 {
+        return out_of_range("image_size", format!("{}x{}", cfg.width, cfg.height), "at least 16x16");
+    }
+    if cfg.lidar_azimuth_steps == 0 {
+        return out_of_range("lidar_azimuth_steps", "0".into(), "at least 1");
     }
     let n_val = if cfg.scenes < 2 {
         0
@@ -492,16 +500,15 @@ pub fn generate(root: &Path, cfg: &SynthConfig, progress: &(dyn Fn(usize) + Sync
         Split::Train.scene_names().into_iter().flatten().take(n_train).map(String::from).collect();
     let val_names: Vec<String> = Split::Val.scene_names().into_iter().flatten().take(n_val).map(String::from).collect();
     if train_names.len() < n_train || val_names.len() < n_val {
-        return Err(DataError::InvalidOption(format!(
-            "scenes are named from the official lists: at most 700 train and 150 held-out scenes (asked {n_train} + {n_val})"
-        )));
+        return out_of_range(
+            "scenes",
+            format!("{} ({n_train} train + {n_val} held out)", cfg.scenes),
+            "scenes are named from the official lists: at most 700 train and 150 held-out scenes",
+        );
     }
     let dir = root.join(&cfg.version);
     if dir.exists() && !cfg.overwrite {
-        return Err(DataError::InvalidOption(format!(
-            "{} already exists: choose another --out or --version, or pass --overwrite",
-            dir.display()
-        )));
+        return Err(DataError::Exists { path: dir });
     }
     let channels = rig(cfg.full_rig);
     let mut folders = vec![dir.clone(), root.join("maps")];
@@ -594,7 +601,7 @@ pub fn generate(root: &Path, cfg: &SynthConfig, progress: &(dyn Fn(usize) + Sync
     write_table(&dir, "attribute", &attributes)?;
     write_table(&dir, "visibility", &visibility)?;
     let oracle = root.join("oracle.jsonl");
-    std::fs::write(&oracle, all.oracle.join("\n") + "\n").map_err(|e| DataError::io(&oracle, e))?;
+    crate::durable::write(&oracle, (all.oracle.join("\n") + "\n").as_bytes()).map_err(|e| DataError::io(&oracle, e))?;
     Ok(SynthSummary {
         dataroot: root.to_path_buf(),
         version: cfg.version.clone(),

@@ -2,17 +2,14 @@
 
 use std::path::{Path, PathBuf};
 
-use maxv1_data::index::{IndexOptions, IndexRecord, build_index, write_index};
-use maxv1_data::nuscenes::{LoadOptions, NuScenes};
-use maxv1_data::splits::Split;
-use maxv1_data::synth::{SynthConfig, generate};
-use maxv1_data::waypoints::{CategoryThresholds, TrajectoryFrame};
+use maxv1_data::index::IndexRecord;
+use maxv1_data::synth::{SynthConfig, generate_indexed};
 use maxv1_train::config::TrainConfig;
 
 /// `scenes x samples` synthetic keyframes at 128x72 under `dir/world`, indexed into
 /// `dir/index.jsonl`; returns the dataroot, the index path and its records.
 pub fn world(dir: &Path, scenes: usize, samples: usize, seed: u64) -> (PathBuf, PathBuf, Vec<IndexRecord>) {
-    let root = dir.join("world");
+    let (root, index) = (dir.join("world"), dir.join("index.jsonl"));
     let cfg = SynthConfig {
         scenes,
         samples_per_scene: samples,
@@ -23,25 +20,14 @@ pub fn world(dir: &Path, scenes: usize, samples: usize, seed: u64) -> (PathBuf, 
         val_fraction: 0.0,
         ..Default::default()
     };
-    generate(&root, &cfg, &|_| {}).unwrap();
-    let db = NuScenes::load(&root, "v1.0-synth", LoadOptions { annotations: false }).unwrap();
-    let opts = IndexOptions {
-        split: Split::All,
-        frame: TrajectoryFrame::Ego,
-        thresholds: CategoryThresholds::default(),
-        check_files: true,
-        instructions: None,
-    };
-    let records = build_index(&db, &opts, &|_| {}).unwrap();
-    let index = dir.join("index.jsonl");
-    write_index(&index, &records).unwrap();
+    let (_, records) = generate_indexed(&root, &cfg, &index).unwrap();
     (root, index, records)
 }
 
 /// A fast configuration on the tiny preset.
 pub fn tiny_run(root: &Path, index: &Path, out: &Path) -> TrainConfig {
     TrainConfig {
-        model: "tiny".into(),
+        model: Some(maxv1_model::hub::ModelSource::Tiny),
         index: index.to_path_buf(),
         dataroot: root.to_path_buf(),
         out: out.to_path_buf(),

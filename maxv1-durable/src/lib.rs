@@ -1,10 +1,14 @@
+//! # maxv1-durable
+//!
 //! Writes that survive a crash or a power loss: the new content goes to a temporary file beside
 //! the target, is flushed to the disk (`fsync`), renamed over the target, and the folder's entry
 //! is flushed too. A reader sees the old file or the new one, never a mix, and once a function
 //! here returns, the new one is on the disk.
 //!
 //! The errors are plain `std::io::Error`s carrying the path that failed in their message, so each
-//! crate wraps them in its own error type.
+//! crate wraps them in its own error type. Every maxv1 crate that writes a file the user keeps
+//! (indexes, tables, configurations, checkpoints, reports) writes it through here.
+#![deny(missing_docs)]
 
 use std::fs::File;
 use std::io::{BufWriter, Write};
@@ -61,12 +65,19 @@ pub fn sync_tree(dir: &Path) -> std::io::Result<()> {
 /// Replaces `path` with what `write` produces, durably (see the module documentation). On an
 /// error the target is untouched and the temporary file removed.
 pub fn write_with(path: &Path, write: impl FnOnce(&mut dyn Write) -> std::io::Result<()>) -> std::io::Result<()> {
-    let tmp = temp_path(path);
-    let result = (|| {
-        let mut w = BufWriter::new(File::create(&tmp)?);
+    write_via(path, |tmp| {
+        let mut w = BufWriter::new(File::create(tmp)?);
         write(&mut w)?;
         w.into_inner().map_err(|e| e.into_error())?.sync_all()
-    })();
+    })
+}
+
+/// Replaces `path` with the file `write` creates at the temporary path it is given (for
+/// writers that open their own file, such as safetensors'), durably. On an error the target is
+/// untouched and the temporary file removed.
+pub fn write_via(path: &Path, write: impl FnOnce(&Path) -> std::io::Result<()>) -> std::io::Result<()> {
+    let tmp = temp_path(path);
+    let result = write(&tmp).and_then(|()| File::open(&tmp)?.sync_all());
     if let Err(e) = result {
         let _ = std::fs::remove_file(&tmp);
         return Err(with_path(&tmp, e));
