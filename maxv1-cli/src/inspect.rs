@@ -1,14 +1,12 @@
 //! `maxv1 inspect`: load a Qwen2.5-VL checkpoint, run one image + prompt, show what came out.
 
-use std::collections::HashMap;
 use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::Args;
-use maxv1_model::backbone::Backbone;
+use maxv1_model::backbone::{Backbone, PrefillReadout};
 use maxv1_model::text::KvCache;
-use safetensors::tensor::{Dtype, TensorView};
 
 use crate::placement::DeviceArgs;
 
@@ -83,44 +81,20 @@ pub fn run(a: InspectArgs) -> Result<()> {
     let t = Instant::now();
     let mut cache = KvCache::default();
     let out = bb.prefill(&p, &mut cache, &device)?;
-    let logits: Vec<f32> = out.logits.clone().into_data().try_to_vec().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    let vocab = c.vocab_size;
-    let last = &logits[(p.ids.len() - 1) * vocab..];
-    let mut top: Vec<(usize, f32)> = last.iter().copied().enumerate().collect();
-    top.sort_by(|x, y| y.1.total_cmp(&x.1));
+    let read = PrefillReadout::read(&p, &out, &bb.config)?;
     println!("prefill {:.2} s; top tokens of the last position:", t.elapsed().as_secs_f64());
-    for (id, l) in top.iter().take(5) {
-        let s = bb.tokenizer.tokenizer.decode(&[*id as u32], false).unwrap_or_default();
+    for (id, l) in read.top(5) {
+        let s = bb.tokenizer.tokenizer.decode(&[id], false).unwrap_or_default();
         println!("  {id:>7}  {l:>9.4}  {s:?}");
     }
     if a.generate > 0 {
         let t = Instant::now();
-        let ids = bb.greedy(&p, last, a.generate, &mut cache)?;
+        let ids = bb.greedy(&p, read.last_logits(), a.generate, &mut cache)?;
         let text = bb.tokenizer.tokenizer.decode(&ids, false).unwrap_or_default();
         println!("greedy {} tokens in {:.2} s: {ids:?} {text:?}", ids.len(), t.elapsed().as_secs_f64());
     }
     if let Some(path) = &a.dump {
-        let ids: Vec<i64> = p.ids.iter().map(|&i| i as i64).collect();
-        let hidden: Vec<f32> = out
-            .hidden_states
-            .last()
-            .context("hidden states")?
-            .clone()
-            .into_data()
-            .try_to_vec()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        let (l, d) = (p.ids.len(), c.hidden_size);
-        let bytes = |v: &[u8]| v.to_vec();
-        let (b_ids, b_logits, b_hidden) = (
-            bytes(bytemuck::cast_slice(&ids)),
-            bytes(bytemuck::cast_slice(&logits)),
-            bytes(bytemuck::cast_slice(&hidden)),
-        );
-        let mut tensors = HashMap::new();
-        tensors.insert("input_ids".to_string(), TensorView::new(Dtype::I64, vec![l], &b_ids)?);
-        tensors.insert("logits".to_string(), TensorView::new(Dtype::F32, vec![l, vocab], &b_logits)?);
-        tensors.insert("last_hidden_state".to_string(), TensorView::new(Dtype::F32, vec![l, d], &b_hidden)?);
-        safetensors::serialize_to_file(tensors, None, path).with_context(|| format!("writing {}", path.display()))?;
+        read.save(path)?;
         println!("dump: {}", path.display());
     }
     Ok(())

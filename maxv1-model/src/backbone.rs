@@ -127,3 +127,79 @@ impl Backbone {
         Ok(out)
     }
 }
+
+/// A prefill's logits and last hidden state read back to the host, for `maxv1 inspect`'s report
+/// and its dump (the tensors `tools/` compares with transformers').
+#[derive(Debug, Clone)]
+pub struct PrefillReadout {
+    /// The prompt's token ids.
+    pub ids: Vec<u32>,
+    /// `[L, vocab rows]`, row-major.
+    pub logits: Vec<f32>,
+    /// The final normalised hidden state, `[L, D]`, row-major.
+    pub last_hidden: Vec<f32>,
+    /// Vocabulary rows.
+    pub vocab: usize,
+    /// Model width D.
+    pub width: usize,
+}
+
+fn host(t: &Tensor<2>, what: &str) -> Result<Vec<f32>> {
+    t.clone()
+        .into_data()
+        .convert::<f32>()
+        .try_to_vec::<f32>()
+        .map_err(|e| ModelError::Readback { what: what.into(), reason: format!("{e:?}") })
+}
+
+impl PrefillReadout {
+    /// Reads back the output of [`Backbone::prefill`] of `p`.
+    pub fn read(p: &Prepared, out: &TextOutput, config: &QwenVlConfig) -> Result<PrefillReadout> {
+        let last = out
+            .hidden_states
+            .last()
+            .ok_or_else(|| ModelError::Readback { what: "hidden states".into(), reason: "none".into() })?;
+        Ok(PrefillReadout {
+            ids: p.ids.clone(),
+            logits: host(&out.logits, "logits")?,
+            last_hidden: host(last, "the last hidden state")?,
+            vocab: config.text.vocab_size,
+            width: config.text.hidden_size,
+        })
+    }
+
+    /// The logits of the last position (the next token's).
+    pub fn last_logits(&self) -> &[f32] {
+        &self.logits[self.logits.len() - self.vocab..]
+    }
+
+    /// The `k` most likely next tokens with their logits, most likely first.
+    pub fn top(&self, k: usize) -> Vec<(u32, f32)> {
+        let mut top: Vec<(u32, f32)> = self.last_logits().iter().enumerate().map(|(i, &l)| (i as u32, l)).collect();
+        top.sort_by(|x, y| y.1.total_cmp(&x.1));
+        top.truncate(k);
+        top
+    }
+
+    /// Writes `input_ids` (i64 `[L]`), `logits` (f32 `[L, V]`) and `last_hidden_state` (f32
+    /// `[L, D]`) as one safetensors file, durably.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        use safetensors::tensor::{Dtype, TensorView};
+        let ids: Vec<i64> = self.ids.iter().map(|&i| i as i64).collect();
+        let l = self.ids.len();
+        let parts: [(&str, Dtype, Vec<usize>, &[u8]); 3] = [
+            ("input_ids", Dtype::I64, vec![l], bytemuck::cast_slice(&ids)),
+            ("logits", Dtype::F32, vec![l, self.vocab], bytemuck::cast_slice(&self.logits)),
+            ("last_hidden_state", Dtype::F32, vec![l, self.width], bytemuck::cast_slice(&self.last_hidden)),
+        ];
+        let bad = |e: String| ModelError::BadConfig { path: path.to_path_buf(), reason: e };
+        let mut views = Vec::with_capacity(parts.len());
+        for (key, dtype, shape, bytes) in parts {
+            views.push((key, TensorView::new(dtype, shape, bytes).map_err(|e| bad(format!("tensor '{key}': {e}")))?));
+        }
+        maxv1_durable::write_via(path, |tmp| {
+            safetensors::serialize_to_file(views, None, tmp).map_err(std::io::Error::other)
+        })
+        .map_err(|e| bad(e.to_string()))
+    }
+}

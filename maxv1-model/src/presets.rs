@@ -73,7 +73,9 @@ pub fn write_tiny(dir: &Path, seed: u64) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
     let text = serde_json::to_string_pretty(&tiny_config_json()).expect("json");
     let cfg = QwenVlConfig::from_json(&text, &dir.join("config.json"))?;
-    let write = |name: &str, text: &str| std::fs::write(dir.join(name), text).map_err(|e| io(&dir.join(name), e));
+    let write = |name: &str, text: &str| {
+        maxv1_durable::write(&dir.join(name), text.as_bytes()).map_err(|e| io(&dir.join(name), e))
+    };
     write("config.json", &text)?;
     write("tokenizer.json", TOKENIZER)?;
     write("tokenizer_config.json", TOKENIZER_CONFIG)?;
@@ -117,10 +119,10 @@ pub fn write_mid(dir: &Path, seed: u64) -> Result<()> {
     let io = |p: &Path, e: std::io::Error| ModelError::BadConfig { path: p.to_path_buf(), reason: e.to_string() };
     let text = serde_json::to_string_pretty(&mid_config_json()).expect("json");
     let cfg = QwenVlConfig::from_json(&text, &dir.join("config.json"))?;
-    std::fs::write(dir.join("config.json"), &text).map_err(|e| io(&dir.join("config.json"), e))?;
+    maxv1_durable::write(&dir.join("config.json"), text.as_bytes()).map_err(|e| io(&dir.join("config.json"), e))?;
     let pp = dir.join("preprocessor_config.json");
-    std::fs::write(&pp, serde_json::json!({"min_pixels": 3136, "max_pixels": MID_MAX_PIXELS}).to_string())
-        .map_err(|e| io(&pp, e))?;
+    let budget = serde_json::json!({"min_pixels": 3136, "max_pixels": MID_MAX_PIXELS}).to_string();
+    maxv1_durable::write(&pp, budget.as_bytes()).map_err(|e| io(&pp, e))?;
     save_safetensors(&dir.join("model.safetensors"), &random_weights(&cfg, seed), SaveDtype::F32)
 }
 
