@@ -44,6 +44,17 @@ fn train(root: &Path, index: &Path, cfg: &Path, steps: usize, out: &Path) {
     .unwrap();
 }
 
+/// A world, a run of the tiny model trained 2 steps on it, and that run's predictions of the
+/// whole index: (dataroot, index, run, predictions).
+fn predicted(d: &Path) -> (PathBuf, PathBuf, PathBuf, PathBuf) {
+    let (root, index, cfg) = world(d);
+    let run = d.join("run");
+    train(&root, &index, &cfg, 2, &run);
+    let pred = d.join("pred.jsonl");
+    maxv1(&["predict", "--model", s(&run), "--index", s(&index), "--dataroot", s(&root), "--out", s(&pred)]).unwrap();
+    (root, index, run, pred)
+}
+
 /// The waypoints of a prediction file, flattened.
 fn waypoints(text: &str) -> Vec<f64> {
     text.lines()
@@ -89,13 +100,9 @@ fn a_run_from_a_file_and_flags_logs_every_step_and_resumes() {
 #[test]
 fn predictions_shard_into_the_whole_and_agree_across_backends() {
     let d = tempfile::tempdir().unwrap();
-    let (root, index, cfg) = world(d.path());
-    let run = d.path().join("run");
-    train(&root, &index, &cfg, 2, &run);
+    let (root, index, run, pred) = predicted(d.path());
     let (i, r) = (s(&index), s(&root));
-    // Predict the whole index, then in two shards: the shards concatenate to the whole.
-    let pred = d.path().join("pred.jsonl");
-    maxv1(&["predict", "--model", s(&run), "--index", i, "--dataroot", r, "--out", s(&pred)]).unwrap();
+    // The whole index, then in two shards: the shards concatenate to the whole.
     let whole = std::fs::read_to_string(&pred).unwrap();
     let n_index = std::fs::read_to_string(&index).unwrap().lines().count();
     assert_eq!(whole.lines().count(), n_index);
@@ -128,12 +135,8 @@ fn predictions_shard_into_the_whole_and_agree_across_backends() {
 #[test]
 fn metrics_viz_and_eval_read_what_predict_wrote() {
     let d = tempfile::tempdir().unwrap();
-    let (root, index, cfg) = world(d.path());
-    let run = d.path().join("run");
-    train(&root, &index, &cfg, 2, &run);
+    let (root, index, run, pred) = predicted(d.path());
     let (i, r) = (s(&index), s(&root));
-    let pred = d.path().join("pred.jsonl");
-    maxv1(&["predict", "--model", s(&run), "--index", i, "--dataroot", r, "--out", s(&pred)]).unwrap();
     let n_index = std::fs::read_to_string(&index).unwrap().lines().count();
     // metrics and viz read what predict wrote; eval does both in one go.
     let report = d.path().join("report.json");

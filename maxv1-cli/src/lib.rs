@@ -14,6 +14,7 @@ mod hints;
 mod inspect;
 mod metrics;
 mod placement;
+mod predict;
 mod prepare;
 mod progress;
 mod project_lidar;
@@ -46,9 +47,9 @@ enum Command {
     /// Fine-tune a model (Max-V1 regression or the text baseline) on an index; resumable.
     Train(Box<train::TrainArgs>),
     /// Predict trajectories of an index with a trained model (JSON Lines for `maxv1 metrics`).
-    Predict(train::PredictArgs),
+    Predict(predict::PredictArgs),
     /// Predict and score in one go: the paper-style table, report.json, optional pictures.
-    Eval(train::EvalArgs),
+    Eval(predict::EvalArgs),
     /// Generate the synthetic driving world in the nuScenes on-disk format.
     Synth(synth::SynthArgs),
     /// Build the sample index (one JSON line per keyframe sample with ground-truth waypoints).
@@ -97,8 +98,8 @@ where
         Command::Demo(a) => demo::run(a),
         Command::Synth(a) => synth::run(a),
         Command::Train(a) => train::run(*a),
-        Command::Predict(a) => train::predict_cmd(a),
-        Command::Eval(a) => train::eval_cmd(a),
+        Command::Predict(a) => predict::predict_cmd(a),
+        Command::Eval(a) => predict::eval_cmd(a),
         Command::Prepare(a) => prepare::run(a),
         Command::Metrics(a) => metrics::run(a),
         Command::Viz(a) => viz::run(a),

@@ -3,6 +3,8 @@
 //! cache is a clear error.
 #![cfg(unix)]
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -36,20 +38,12 @@ fn fake_hub_cache(dir: &Path) -> PathBuf {
 fn a_hub_id_is_resolved_from_the_cache_offline() {
     let d = tempfile::tempdir().unwrap();
     let cache = fake_hub_cache(d.path());
-    let (root, index) = (d.path().join("w"), d.path().join("all.jsonl"));
+    let (root, index) = common::world(d.path(), 6);
     let (r, i) = (root.to_str().unwrap(), index.to_str().unwrap());
     let ok = |o: Output| {
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         String::from_utf8_lossy(&o.stdout).into_owned()
     };
-    let world = maxv1_data::synth::SynthConfig {
-        scenes: 1,
-        samples_per_scene: 6,
-        width: 128,
-        height: 72,
-        ..Default::default()
-    };
-    maxv1_data::synth::generate_indexed(&root, &world, &index).unwrap();
     let out = d.path().join("run");
     let args =
         ["train", "--model", "test-org/tiny-vl", "--index", i, "--dataroot", r, "--max-steps", "1", "--lr", "1e-3"];

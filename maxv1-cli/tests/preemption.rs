@@ -3,6 +3,8 @@
 //! refused while the first runs. These run the real binary and send it real signals.
 #![cfg(unix)]
 
+mod common;
+
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
@@ -14,20 +16,6 @@ fn maxv1(args: &[&str]) -> Output {
     let out = Command::new(BIN).args(args).output().unwrap();
     assert!(out.status.success(), "maxv1 {args:?}: {}", String::from_utf8_lossy(&out.stderr));
     out
-}
-
-/// A one-scene synthetic world and its index under `dir`.
-fn world(dir: &Path) -> (PathBuf, PathBuf) {
-    let (root, index) = (dir.join("w"), dir.join("all.jsonl"));
-    let cfg = maxv1_data::synth::SynthConfig {
-        scenes: 1,
-        samples_per_scene: 10,
-        width: 128,
-        height: 72,
-        ..Default::default()
-    };
-    maxv1_data::synth::generate_indexed(&root, &cfg, &index).unwrap();
-    (root, index)
 }
 
 /// Starts a long tiny-model training into `out`, `batch` samples a step.
@@ -83,7 +71,7 @@ fn checkpoint_step(out: &Path) -> usize {
 /// A training of `batch` samples a step into `dir/run`, past its first step: the trainer, the
 /// world's dataroot and index, and the run folder.
 fn training_under_way(dir: &Path, batch: usize) -> (Child, PathBuf, PathBuf, PathBuf) {
-    let (root, index) = world(dir);
+    let (root, index) = common::world(dir, 10);
     let out = dir.join("run");
     let mut child = start_training(&root, &index, &out, batch);
     wait_for_a_step(&mut child, &out);

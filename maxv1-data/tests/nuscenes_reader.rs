@@ -139,8 +139,13 @@ fn splits_filter_by_scene_name() {
     assert_eq!(train.len(), 4 * 14);
     let e = index(d.path(), &IndexOptions { split: Split::MiniVal, ..IndexOptions::default() }).unwrap_err();
     assert!(matches!(e, DataError::EmptySplit { present: 5, .. }), "{e}");
-    let cats: std::collections::HashSet<HeadingCategory> = train.iter().chain(&val).map(|r| r.category).collect();
-    assert!(!cats.is_empty());
+    // Every record is of its split's scenes: one held-out scene, the four others in train.
+    let scenes = |recs: &[maxv1_data::index::IndexRecord], split: Split| {
+        assert!(recs.iter().all(|r| split.contains(&r.scene)), "{split:?}");
+        recs.iter().map(|r| r.scene.clone()).collect::<std::collections::BTreeSet<_>>()
+    };
+    let (v, t) = (scenes(&val, Split::Val), scenes(&train, Split::Train));
+    assert_eq!((v.len(), t.len(), v.intersection(&t).count()), (1, 4, 0));
 }
 
 #[test]

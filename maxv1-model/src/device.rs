@@ -221,7 +221,8 @@ mod tests {
             assert_eq!(b.name().parse::<Backend>().unwrap(), b);
         }
         assert!("tpu".parse::<Backend>().unwrap_err().to_string().contains("unknown backend 'tpu'"));
-        assert!(Backend::Flex.device(None).is_ok());
+        // The CPU backend's default device is its one device.
+        assert_eq!(Backend::Flex.device(None).unwrap(), Backend::Flex.device(Some(0)).unwrap());
         assert!(Backend::Flex.device(Some(1)).unwrap_err().to_string().contains("not device 1"));
         for b in ALL_BACKENDS.into_iter().filter(|b| !b.compiled()) {
             let e = b.device(None).unwrap_err().to_string();
