@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 use burn::module::{Param, ParamId};
 use burn::nn::Linear;
 use burn::tensor::{Device, Tensor, TensorData};
+use rayon::prelude::*;
 use safetensors::{Dtype, SafeTensors};
 
 use crate::error::{ModelError, Result};
@@ -75,21 +76,37 @@ fn transpose(v: &[f32], r: usize, c: usize) -> Vec<f32> {
     convert(r * c, Some((r, c)), |i| v[i])
 }
 
-/// Elements `0..n` read by `at`, as they are or (with `rows_cols`) transposed; monomorphised per
-/// reader so each loop compiles to straight-line code.
-fn convert(n: usize, rows_cols: Option<(usize, usize)>, at: impl Fn(usize) -> f32) -> Vec<f32> {
+/// Side of the square tiles of a transpose: 32 x 32 f32 read and written (4 KiB each) stay in
+/// the L1 cache, where an element-by-element transpose misses it on every write.
+const TILE: usize = 32;
+/// Elements per task of a straight conversion (large enough to amortise the scheduling).
+const CHUNK: usize = 1 << 16;
+
+/// Elements `0..n` read by `at`, as they are or (with `rows_cols`) transposed, on every core;
+/// monomorphised per reader so each loop compiles to straight-line code.
+fn convert(n: usize, rows_cols: Option<(usize, usize)>, at: impl Fn(usize) -> f32 + Sync) -> Vec<f32> {
+    let mut out = vec![0.0f32; n];
     match rows_cols {
-        None => (0..n).map(at).collect(),
-        Some((r, c)) => {
-            let mut out = vec![0.0f32; n];
-            for i in 0..r {
-                for j in 0..c {
-                    out[j * r + i] = at(i * c + j);
+        None => out.par_chunks_mut(CHUNK).enumerate().for_each(|(k, o)| {
+            for (j, v) in o.iter_mut().enumerate() {
+                *v = at(k * CHUNK + j);
+            }
+        }),
+        // `out` is `c x r`: each task writes a band of TILE of its rows (TILE columns of the
+        // input), tile by tile along the input's rows.
+        Some((r, c)) if r > 0 => out.par_chunks_mut(TILE * r).enumerate().for_each(|(band, o)| {
+            let (j0, rows) = (band * TILE, o.len() / r);
+            for i0 in (0..r).step_by(TILE) {
+                for j in 0..rows {
+                    for i in i0..(i0 + TILE).min(r) {
+                        o[j * r + i] = at(i * c + j0 + j);
+                    }
                 }
             }
-            out
-        }
+        }),
+        Some(_) => {}
     }
+    out
 }
 
 /// FNV-1a: stable across runs, platforms and Rust versions (unlike `DefaultHasher`).
@@ -235,6 +252,10 @@ impl Weights {
             (true, other) => return Err(bad_tensor(format!("of shape {other:?} is not 2-D"))),
             (false, _) => None,
         };
+        // The tensor's pages in one call instead of a fault per page (Linux 5.14+; elsewhere
+        // the reads below fault them in).
+        #[cfg(target_os = "linux")]
+        let _ = self.files[e.file].1.advise_range(memmap2::Advice::PopulateRead, e.bytes.start, e.bytes.len());
         let values = match e.dtype {
             Dtype::F32 => convert(n, rows_cols, |i| {
                 f32::from_le_bytes([data[4 * i], data[4 * i + 1], data[4 * i + 2], data[4 * i + 3]])
@@ -367,6 +388,22 @@ mod tests {
         let e = w.check_unused(&d, false).unwrap_err().to_string();
         assert!(e.contains("1 checkpoint tensor(s)") && e.contains("'lm_head.weight'"), "{e}");
         std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn tiled_transpose_matches_the_definition_at_ragged_sizes() {
+        for (r, c) in [(1, 1), (1, 70), (31, 33), (32, 32), (64, 5), (70, 97), (0, 4)] {
+            let v: Vec<f32> = (0..r * c).map(|i| i as f32).collect();
+            let t = transpose(&v, r, c);
+            assert_eq!(t.len(), r * c);
+            for i in 0..r {
+                for j in 0..c {
+                    assert_eq!(t[j * r + i], v[i * c + j], "{r}x{c} at ({i}, {j})");
+                }
+            }
+        }
+        let straight = convert(CHUNK + 3, None, |i| i as f32);
+        assert!(straight.iter().enumerate().all(|(i, &x)| x == i as f32));
     }
 
     #[test]
