@@ -242,7 +242,7 @@ fn configuration_mistakes_are_named() {
     let e =
         maxv1(&["train", "--config", s(&cfg), "--index", i, "--dataroot", r, "--out", s(&d.path().join("nomodel"))])
             .unwrap_err();
-    assert!(format!("{e:#}").contains("no model to train"), "{e:#}");
+    assert!(format!("{e:#}").contains("no model to train") && format!("{e:#}").contains("give --model"), "{e:#}");
     assert!(!d.path().join("nomodel").exists(), "nothing was written");
     // Any key from the command line, recorded for the resume.
     let set = d.path().join("set");

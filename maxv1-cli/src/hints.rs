@@ -42,6 +42,7 @@ fn train_hint(e: &TrainError) -> Option<String> {
         TrainError::NotAPlanner { dir, .. } => format!("train one with maxv1 train --model {}", dir.display()),
         TrainError::NotTheDemosFolder { .. } => "choose another --out".into(),
         TrainError::TinyIsNotAModel => "train it first: maxv1 train --model tiny".into(),
+        TrainError::NoModel => "give --model, or model = \"...\" in the --config file".into(),
         TrainError::Data(d) => return data_hint(d),
         TrainError::Eval(e) => return eval_hint(e),
         TrainError::Stopped { source, .. } => return train_hint(source),

@@ -348,11 +348,7 @@ impl TrainConfig {
 
     /// What the run fine-tunes (an error when the configuration does not say).
     pub fn model_source(&self) -> Result<&ModelSource> {
-        self.model.as_ref().ok_or_else(|| TrainError::Config {
-            path: None,
-            reason: "no model to train: set model (a checkpoint folder, a hub id such as Qwen/Qwen2.5-VL-3B-Instruct, or tiny)"
-                .into(),
-        })
+        self.model.as_ref().ok_or(TrainError::NoModel)
     }
 
     /// The device index of each replica (one entry without data parallelism).

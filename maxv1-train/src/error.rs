@@ -146,6 +146,11 @@ pub enum TrainError {
         /// The file that marks a demo's folder.
         marker: &'static str,
     },
+    /// A run that does not say what it fine-tunes (no silent default model).
+    #[error(
+        "no model to train: the configuration's model is unset (a checkpoint folder, a hub id such as Qwen/Qwen2.5-VL-3B-Instruct, or tiny)"
+    )]
+    NoModel,
     /// The tiny preset asked where a trained model is needed.
     #[error("`tiny` is a preset to train from scratch, not a model to load")]
     TinyIsNotAModel,
