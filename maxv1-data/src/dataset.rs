@@ -60,7 +60,7 @@ impl std::str::FromStr for Dataset {
     fn from_str(s: &str) -> std::result::Result<Self, String> {
         Dataset::ALL
             .into_iter()
-            .find(|d| d.name() == s.to_ascii_lowercase())
+            .find(|d| d.name().eq_ignore_ascii_case(s))
             .ok_or_else(|| format!("unknown dataset '{s}' (expected {})", Dataset::ALL.map(Dataset::name).join(", ")))
     }
 }

@@ -156,11 +156,12 @@ struct Required<'a> {
 }
 
 impl Required<'_> {
+    fn missing(&self, key: &str) -> ModelError {
+        ModelError::BadConfig { path: self.path.to_path_buf(), reason: format!("missing or invalid key '{key}'") }
+    }
+
     fn get<T>(&self, v: Option<T>, key: &str) -> Result<T> {
-        v.ok_or_else(|| ModelError::BadConfig {
-            path: self.path.to_path_buf(),
-            reason: format!("missing or invalid key '{key}'"),
-        })
+        v.ok_or_else(|| self.missing(key))
     }
 
     /// A size: bounded later by `validate`; one past `usize` is out of every bound anyway.
@@ -205,7 +206,7 @@ impl QwenVlConfig {
         let mrope = r.get(rope.mrope_section, "rope_scaling.mrope_section")?;
         let mrope_section: [usize; 3] = <[u64; 3]>::try_from(mrope.as_slice())
             .map(|m| m.map(|v| usize::try_from(v).unwrap_or(usize::MAX)))
-            .map_err(|_| r.get(None::<()>, "rope_scaling.mrope_section (3 values)").unwrap_err())?;
+            .map_err(|_| r.missing("rope_scaling.mrope_section (3 values)"))?;
         let text = TextConfig {
             hidden_size: r.size(text!(hidden_size), "hidden_size")?,
             num_hidden_layers: r.size(text!(num_hidden_layers), "num_hidden_layers")?,
