@@ -7,11 +7,11 @@ use burn::tensor::{Device, Tensor, TensorData};
 use image::RgbImage;
 
 use crate::chat::{ChatTokenizer, Message};
-use crate::config::QwenVlConfig;
+use crate::config::{QwenVlConfig, TextConfig, VisionConfig};
 use crate::error::{ModelError, Result};
 use crate::positions::rope_index;
 use crate::preprocess::{ImageProcessorConfig, PixelValues, preprocess};
-use crate::text::{KvCache, TextModel, TextOutput, argmax};
+use crate::text::{KvCache, TextModel, TextOutput};
 use crate::vision::VisionTower;
 use crate::weights::Weights;
 
@@ -69,6 +69,39 @@ pub fn positions_of(ids: &[u32], config: &QwenVlConfig, pixels: &PixelValues) ->
     Ok(((0..ids.len()).map(|i| [0, 1, 2].map(|a| rope.positions[a][i])).collect(), rope.rope_delta))
 }
 
+/// The two towers of a checkpoint from its open weights: the vision tower by `vision` and the
+/// language model by `text`; tensors beyond the architecture follow [`Weights::check_unused`].
+/// The one loader of both the backbone and the planner.
+pub fn load_towers(
+    w: &mut Weights,
+    dir: &Path,
+    vision: &VisionConfig,
+    text: &TextConfig,
+    device: &Device,
+) -> Result<(VisionTower, TextModel)> {
+    let v = VisionTower::load(w, vision, device)?;
+    let t = TextModel::load(w, text, device)?;
+    for k in w.check_unused(dir, text.tie_word_embeddings)? {
+        tracing::warn!("{}: '{k}' skipped: the head is tied to the embedding", dir.display());
+    }
+    Ok((v, t))
+}
+
+/// The token embeddings of `ids` with the image's vision features in the rows of its image
+/// tokens: the one path from pixels to the language model's input.
+pub fn embed_with_image(
+    vision: &VisionTower,
+    text: &TextModel,
+    pixels: &PixelValues,
+    ids: &[u32],
+    image_token_id: u32,
+    device: &Device,
+) -> Result<Tensor<2>> {
+    let x = Tensor::<2>::from_data(TensorData::new(pixels.data.clone(), [pixels.patches(), pixels.row_len]), device);
+    let features = vision.forward(x, &[pixels.grid_thw]);
+    text.embed(ids, image_token_id, Some(features))
+}
+
 impl Backbone {
     /// Loads `config.json`, the tokenizer, `preprocessor_config.json` (defaults if absent) and
     /// the weights; tensors beyond the architecture follow [`Weights::check_unused`].
@@ -77,11 +110,7 @@ impl Backbone {
         let tokenizer = ChatTokenizer::from_dir(dir)?;
         let image_processor = ImageProcessorConfig::for_model(dir, &config)?;
         let mut w = Weights::open(dir)?;
-        let vision = VisionTower::load(&mut w, &config.vision, device)?;
-        let text = TextModel::load(&mut w, &config.text, device)?;
-        for k in w.check_unused(dir, config.text.tie_word_embeddings)? {
-            tracing::warn!("{}: '{k}' skipped: the head is tied to the embedding", dir.display());
-        }
+        let (vision, text) = load_towers(&mut w, dir, &config.vision, &config.text, device)?;
         Ok(Backbone { dir: dir.to_path_buf(), config, tokenizer, image_processor, vision, text })
     }
 
@@ -96,35 +125,14 @@ impl Backbone {
 
     /// Prefill: vision tower, embedding merge and the decoder over the whole prompt.
     pub fn prefill(&self, p: &Prepared, cache: &mut KvCache, device: &Device) -> Result<TextOutput> {
-        let x = Tensor::<2>::from_data(
-            TensorData::new(p.pixels.data.clone(), [p.pixels.patches(), p.pixels.row_len]),
-            device,
-        );
-        let vision = self.vision.forward(x, &[p.pixels.grid_thw]);
-        let emb = self.text.embed(&p.ids, self.config.image_token_id, Some(vision))?;
+        let emb = embed_with_image(&self.vision, &self.text, &p.pixels, &p.ids, self.config.image_token_id, device)?;
         Ok(self.text.forward(emb, &p.positions, cache))
     }
 
     /// Greedy decoding of `n` text tokens after a prefill whose last logits are `last`.
     pub fn greedy(&self, p: &Prepared, last: &[f32], n: usize, cache: &mut KvCache) -> Result<Vec<u32>> {
-        let mut out = Vec::with_capacity(n);
-        let mut next = argmax(last);
-        for step in 0..n {
-            out.push(next);
-            if step + 1 == n {
-                break;
-            }
-            let pos = (p.ids.len() + step) as i64 + p.rope_delta;
-            let o = self.text.forward(self.text.embed(&[next], self.config.image_token_id, None)?, &[[pos; 3]], cache);
-            next = argmax(
-                &o.logits
-                    .into_data()
-                    .convert::<f32>()
-                    .try_to_vec::<f32>()
-                    .map_err(|e| ModelError::Readback { what: "logits".into(), reason: format!("{e:?}") })?,
-            );
-        }
-        Ok(out)
+        let first_pos = p.ids.len() as i64 + p.rope_delta;
+        self.text.greedy(last, first_pos, n, &[], self.config.image_token_id, cache)
     }
 }
 

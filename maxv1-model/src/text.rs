@@ -189,6 +189,35 @@ impl TextModel {
         self.run(x, positions, cache, false).pop().expect("the final state")
     }
 
+    /// Greedy decoding with the KV cache after a prefill whose last logits are `last`: the
+    /// tokens after the prompt, the first at M-RoPE position `first_pos` (all three axes, as
+    /// every text token after the image), until a token of `stop` (not included) or `max_new`
+    /// tokens. The last token kept is never fed back: nothing reads what would follow it.
+    pub fn greedy(
+        &self,
+        last: &[f32],
+        first_pos: i64,
+        max_new: usize,
+        stop: &[u32],
+        image_token_id: u32,
+        cache: &mut KvCache,
+    ) -> Result<Vec<u32>> {
+        let mut out = Vec::with_capacity(max_new);
+        let mut next = argmax(last);
+        while !stop.contains(&next) && out.len() < max_new {
+            out.push(next);
+            if out.len() == max_new {
+                break;
+            }
+            let pos = first_pos + out.len() as i64 - 1;
+            let h = self.hidden(self.embed(&[next], image_token_id, None)?, &[[pos; 3]], cache);
+            let logits = self.logits(h).into_data().convert::<f32>().try_to_vec::<f32>();
+            next =
+                argmax(&logits.map_err(|e| ModelError::Readback { what: "logits".into(), reason: format!("{e:?}") })?);
+        }
+        Ok(out)
+    }
+
     /// The LM head (the tied embedding when there is no `lm_head`): `[L, D] -> [L, vocab rows]`.
     pub fn logits(&self, h: Tensor<2>) -> Tensor<2> {
         match &self.lm_head {

@@ -1,0 +1,199 @@
+//! Max-V1's next waypoint prediction (paper section "Next Waypoint Prediction"): the backbone
+//! plus a waypoint head, driving as a sequence of 10 waypoint tokens.
+//!
+//! - The assistant turn is the prompt followed by 10 `<|waypoint|>` placeholders.
+//! - Input side: placeholder t is embedded as the token's embedding **plus** a small MLP of the
+//!   previous waypoint `w_{t-1}` (`w_0 = (0, 0)`), so token t is conditioned on the trajectory so
+//!   far: `p(w_t | w_0 .. w_{t-1}, image, prompt)`.
+//! - Output side: a small MLP maps the final hidden state at placeholder t to `w_t = (x_t, y_t)`.
+//! - Training ([`MaxV1::forward_waypoints`]): the whole sequence in one pass (teacher forcing, or
+//!   any mixture of inputs for scheduled sampling). Inference ([`MaxV1::decode_waypoints`]):
+//!   prefill once, then 10 cached steps, each fed the waypoint just predicted. Always exactly 10
+//!   finite waypoints: there is nothing to parse and nothing to fail.
+//! - The text baseline ([`MaxV1::answer_logits`], [`MaxV1::generate_text`]): the same backbone
+//!   answers the trajectory as text through the LM head.
+//!
+//! Split by concept: [`processor`] (image and prompt to a [`Sample`]), [`waypoint_head`] (the
+//! head's two MLPs) and, here, the planner itself.
+
+pub mod processor;
+pub mod waypoint_head;
+
+use std::path::Path;
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor};
+
+use self::processor::io_err;
+pub use self::processor::{Answer, CARRIED_FILES, Mode, Processor, SETTINGS_FILE, Sample, Settings};
+pub use self::waypoint_head::{COORD_SCALE, HEAD_FILE, WaypointHead};
+use crate::backbone::{embed_with_image, load_towers};
+use crate::error::{ModelError, Result};
+use crate::export::{SaveDtype, save_safetensors, save_sharded};
+use crate::text::{KvCache, TextModel};
+use crate::vision::VisionTower;
+use crate::weights::Weights;
+
+/// Waypoints per trajectory (5 s at 2 Hz).
+pub const NUM_WAYPOINTS: usize = 10;
+
+/// The trainable Max-V1 model: vision tower, language model and waypoint head.
+#[derive(Module, Debug)]
+pub struct MaxV1 {
+    /// Vision tower.
+    pub vision: VisionTower,
+    /// Language model.
+    pub text: TextModel,
+    /// Waypoint head.
+    pub head: WaypointHead,
+    image_token_id: usize,
+    waypoint_token_id: usize,
+}
+
+/// Largest shard of a saved checkpoint (transformers' default `max_shard_size`, 5 GB).
+const SHARD_BYTES: u64 = 5_000_000_000;
+
+fn to_vec<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .map_err(|e| ModelError::Readback { what: "waypoints".into(), reason: format!("{e:?}") })
+}
+
+impl MaxV1 {
+    /// Loads the backbone of checkpoint `dir`, then the head from `waypoint_head.safetensors`
+    /// when the folder has one (a Max-V1 checkpoint) or a fresh one from `seed` (a plain
+    /// Qwen2.5-VL checkpoint). Under fusion, a 3-channel checkpoint gets its depth channel here.
+    /// Tensors beyond the architecture follow [`Weights::check_unused`].
+    pub fn load(dir: &Path, processor: &Processor, seed: u64, device: &Device) -> Result<MaxV1> {
+        let mut w = Weights::open(dir)?;
+        let mut vcfg = processor.config.vision.clone();
+        let stored_channels = w.shape("visual.patch_embed.proj.weight").map(|s| s.get(1).copied().unwrap_or(0));
+        let add_depth = processor.settings.fusion && stored_channels == Some(3);
+        if add_depth {
+            vcfg.in_channels = 3;
+        }
+        let (mut vision, text) = load_towers(&mut w, dir, &vcfg, &processor.config.text, device)?;
+        if add_depth {
+            vision = vision.with_depth_channel(seed ^ 0xde97);
+        }
+        let d = processor.config.text.hidden_size;
+        let head_path = dir.join(HEAD_FILE);
+        let head = if head_path.is_file() {
+            WaypointHead::from_file(&head_path, d, device)?
+        } else {
+            WaypointHead::init(d, seed, device)
+        };
+        Ok(MaxV1 {
+            vision,
+            text,
+            head,
+            image_token_id: processor.config.image_token_id as usize,
+            waypoint_token_id: processor.waypoint_id as usize,
+        })
+    }
+
+    /// Saves the model into `dir` (created): the backbone in the HF layout (`model.safetensors`,
+    /// or above 5 GB shards with `model.safetensors.index.json`, as transformers writes them),
+    /// the head in `waypoint_head.safetensors`, and the processor's files.
+    pub fn save(&self, processor: &Processor, dir: &Path, dtype: SaveDtype) -> Result<()> {
+        std::fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
+        let mut backbone = Vec::new();
+        self.vision.export(&mut backbone);
+        self.text.export(&mut backbone);
+        if dtype.bytes_of(&backbone) > SHARD_BYTES {
+            save_sharded(dir, &backbone, dtype, SHARD_BYTES)?;
+        } else {
+            save_safetensors(&dir.join("model.safetensors"), &backbone, dtype)?;
+        }
+        let mut head = Vec::new();
+        self.head.export(&mut head);
+        save_safetensors(&dir.join(HEAD_FILE), &head, SaveDtype::F32)?;
+        processor.save(dir)
+    }
+
+    /// Vision features merged into the token embeddings of `ids`.
+    fn embed(&self, s: &Sample, ids: &[u32], device: &Device) -> Result<Tensor<2>> {
+        embed_with_image(&self.vision, &self.text, &s.pixels, ids, self.image_token_id as u32, device)
+    }
+
+    /// The device of the model's parameters.
+    pub fn device(&self) -> Device {
+        self.head.device()
+    }
+
+    /// Teacher-forced (or mixed-input) pass over a regression sample: `prev[t]` is the waypoint
+    /// fed to placeholder t (`prev[0] = (0, 0)`); returns the 10 predicted waypoints in metres.
+    ///
+    /// # Shapes
+    /// `prev`: `[10, 2]` -> `[10, 2]`
+    pub fn forward_waypoints(&self, s: &Sample, prev: Tensor<2>) -> Result<Tensor<2>> {
+        let device = self.device();
+        let n = s.ids.len() - s.prompt_len;
+        if n != NUM_WAYPOINTS || s.ids[s.prompt_len..].iter().any(|&t| t as usize != self.waypoint_token_id) {
+            return Err(ModelError::NotWaypointSample { answer_tokens: n });
+        }
+        let emb = self.embed(s, &s.ids, &device)?;
+        let answer = emb.clone().narrow(0, s.prompt_len, n) + self.head.encode(prev);
+        let emb = Tensor::cat(vec![emb.narrow(0, 0, s.prompt_len), answer], 0);
+        let h = self.text.hidden(emb, &s.positions, &mut KvCache::default());
+        Ok(self.head.decode(h.narrow(0, s.prompt_len, n)))
+    }
+
+    /// Prefills the prompt of `s` into `cache`; returns the final hidden state of its last token.
+    fn prefill(&self, s: &Sample, cache: &mut KvCache) -> Result<Tensor<2>> {
+        let device = self.device();
+        let ids = &s.ids[..s.prompt_len];
+        let emb = self.embed(s, ids, &device)?;
+        let h = self.text.hidden(emb, &s.positions[..s.prompt_len], cache);
+        Ok(h.narrow(0, s.prompt_len - 1, 1))
+    }
+
+    /// Next waypoint prediction at inference: prefill the image and prompt once, then 10 cached
+    /// steps, each fed the waypoint it predicted before. Always 10 finite waypoints (metres); a
+    /// non-finite value (a diverged model) is an error, never a silent zero.
+    pub fn decode_waypoints(&self, s: &Sample) -> Result<[[f32; 2]; NUM_WAYPOINTS]> {
+        let device = self.device();
+        let mut cache = KvCache::default();
+        self.prefill(s, &mut cache)?;
+        let token = self.text.embed(&[self.waypoint_token_id as u32], self.image_token_id as u32, None)?;
+        let mut prev = Tensor::<2>::zeros([1, 2], &device);
+        let mut out = [[0.0f32; 2]; NUM_WAYPOINTS];
+        for (t, slot) in out.iter_mut().enumerate() {
+            let pos = (s.prompt_len + t) as i64 + s.rope_delta;
+            let h = self.text.hidden(token.clone() + self.head.encode(prev), &[[pos; 3]], &mut cache);
+            let w = self.head.decode(h);
+            let v = to_vec(w.clone())?;
+            if !v.iter().all(|x| x.is_finite()) {
+                return Err(ModelError::NonFinite { step: t + 1, value: v });
+            }
+            *slot = [v[0], v[1]];
+            prev = w;
+        }
+        Ok(out)
+    }
+
+    /// Text baseline, training: logits at the positions that predict the answer tokens
+    /// (`prompt_len - 1 ..= L - 2`), i.e. `[L - prompt_len, vocab rows]`, row r predicting
+    /// `ids[prompt_len + r]`. Only these rows go through the LM head.
+    pub fn answer_logits(&self, s: &Sample) -> Result<Tensor<2>> {
+        let device = self.device();
+        let n = s.ids.len() - s.prompt_len;
+        if n == 0 {
+            return Err(ModelError::MissingAnswer);
+        }
+        let emb = self.embed(s, &s.ids, &device)?;
+        let h = self.text.hidden(emb, &s.positions, &mut KvCache::default());
+        Ok(self.text.logits(h.narrow(0, s.prompt_len - 1, n)))
+    }
+
+    /// Text baseline, inference: greedy decoding with the KV cache until a token of `stop` or
+    /// `max_new` tokens; returns the generated ids (without the stop token).
+    pub fn generate_text(&self, s: &Sample, max_new: usize, stop: &[u32]) -> Result<Vec<u32>> {
+        let mut cache = KvCache::default();
+        let h = self.prefill(s, &mut cache)?;
+        let last = to_vec(self.text.logits(h))?;
+        let first_pos = s.prompt_len as i64 + s.rope_delta;
+        self.text.greedy(&last, first_pos, max_new, stop, self.image_token_id as u32, &mut cache)
+    }
+}

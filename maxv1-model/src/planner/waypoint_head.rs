@@ -1,0 +1,106 @@
+//! The waypoint head (paper section "Next Waypoint Prediction"): the previous waypoint into the
+//! placeholder's embedding on the input side, a hidden state to the next waypoint on the output
+//! side.
+//!
+//! Coordinates are divided by [`COORD_SCALE`] inside the head (metres in the API): waypoints
+//! reach ~50 m, and unit-scale inputs and outputs keep the MLPs' activations in range.
+
+use std::path::Path;
+
+use burn::module::Module;
+use burn::nn::Linear;
+use burn::tensor::activation::gelu;
+use burn::tensor::{Device, Tensor, TensorData};
+use rand::SeedableRng;
+
+use crate::error::{ModelError, Result};
+use crate::export::{NamedTensor, normal, push_linear};
+use crate::weights::{Weights, contiguous_transpose, param};
+
+/// Metres per unit inside the waypoint head.
+pub const COORD_SCALE: f32 = 10.0;
+
+/// File of the head (and the RGB-D patch embedding is in the backbone's own file).
+pub const HEAD_FILE: &str = "waypoint_head.safetensors";
+
+/// Maps the previous waypoint into the embedding (input side) and a hidden state to a waypoint
+/// (output side); both two-layer GELU MLPs of the LLM's width.
+#[derive(Module, Debug)]
+pub struct WaypointHead {
+    enc1: Linear,
+    enc2: Linear,
+    dec1: Linear,
+    dec2: Linear,
+}
+
+fn linear(key: &str, d_in: usize, d_out: usize, rng: &mut impl rand::Rng, device: &Device) -> Linear {
+    // Xavier-normal weights, zero bias: unit-variance activations through both layers. Drawn in
+    // PyTorch's [out, in] layout and transposed as a loaded head is, so a saved and reloaded
+    // head holds the same values in the same layout and computes bit for bit the same.
+    let std = (2.0 / (d_in + d_out) as f32).sqrt();
+    let w = contiguous_transpose(Tensor::<2>::from_data(
+        TensorData::new(normal(rng, d_in * d_out, std), [d_out, d_in]),
+        device,
+    ));
+    let b = Tensor::<1>::zeros([d_out], device);
+    Linear { weight: param(&format!("{key}.weight"), w), bias: Some(param(&format!("{key}.bias"), b)) }
+}
+
+const HEAD_LAYERS: [&str; 4] = ["waypoint_head.enc1", "waypoint_head.enc2", "waypoint_head.dec1", "waypoint_head.dec2"];
+
+impl WaypointHead {
+    /// A fresh head for an LLM of width `d`, from `seed`.
+    pub fn init(d: usize, seed: u64, device: &Device) -> Self {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let [e1, e2, d1, d2] = HEAD_LAYERS;
+        WaypointHead {
+            enc1: linear(e1, 2, d, &mut rng, device),
+            enc2: linear(e2, d, d, &mut rng, device),
+            dec1: linear(d1, d, d, &mut rng, device),
+            dec2: linear(d2, d, 2, &mut rng, device),
+        }
+    }
+
+    /// Loads a head saved by [`WaypointHead::export`].
+    pub fn load(w: &mut Weights, d: usize, device: &Device) -> Result<Self> {
+        let [e1, e2, d1, d2] = HEAD_LAYERS;
+        Ok(WaypointHead {
+            enc1: w.linear(e1, 2, d, true, device)?,
+            enc2: w.linear(e2, d, d, true, device)?,
+            dec1: w.linear(d1, d, d, true, device)?,
+            dec2: w.linear(d2, d, 2, true, device)?,
+        })
+    }
+
+    /// Loads the head file of a Max-V1 checkpoint ([`HEAD_FILE`]); every tensor must be used.
+    pub fn from_file(path: &Path, d: usize, device: &Device) -> Result<Self> {
+        let mut hw = Weights::open_file(path)?;
+        let head = WaypointHead::load(&mut hw, d, device)?;
+        if let Some(k) = hw.unused("").first() {
+            return Err(ModelError::BadConfig { path: path.to_path_buf(), reason: format!("unexpected tensor '{k}'") });
+        }
+        Ok(head)
+    }
+
+    /// The head's tensors (PyTorch layout).
+    pub fn export(&self, out: &mut Vec<NamedTensor>) {
+        for (k, l) in HEAD_LAYERS.iter().zip([&self.enc1, &self.enc2, &self.dec1, &self.dec2]) {
+            push_linear(out, k, l);
+        }
+    }
+
+    /// The device of the head's parameters.
+    pub fn device(&self) -> Device {
+        self.enc1.weight.val().device()
+    }
+
+    /// Previous waypoints (metres) -> embedding offsets. `[T, 2] -> [T, D]`
+    pub fn encode(&self, prev: Tensor<2>) -> Tensor<2> {
+        self.enc2.forward(gelu(self.enc1.forward(prev.div_scalar(COORD_SCALE))))
+    }
+
+    /// Hidden states -> waypoints (metres). `[T, D] -> [T, 2]`
+    pub fn decode(&self, h: Tensor<2>) -> Tensor<2> {
+        self.dec2.forward(gelu(self.dec1.forward(h))).mul_scalar(COORD_SCALE)
+    }
+}
