@@ -79,6 +79,15 @@ impl ScheduledSamplingConfig {
     }
 }
 
+/// Augmentation of the training draws (see [`crate::augment`]); none by default, as the paper.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AugmentConfig {
+    /// Probability that a draw is mirrored left-right (image, waypoints' y, the words left and
+    /// right of the prompt).
+    pub mirror: f64,
+}
+
 /// Every setting of a training run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -132,6 +141,8 @@ pub struct TrainConfig {
     pub scheduled_sampling: ScheduledSamplingConfig,
     /// Balanced sampling by heading category (p = 1 / n_i); off: uniform shuffle.
     pub balanced_sampling: bool,
+    /// Augmentation of the training draws (`[augment]` table); none by default.
+    pub augment: AugmentConfig,
     /// Train only the language model and head (vision tower frozen).
     pub freeze_vision: bool,
     /// LoRA instead of full fine-tuning (`[lora]` table: rank, alpha, targets, vision); none:
@@ -210,6 +221,7 @@ impl Default for TrainConfig {
             grad_clip: Some(1.0),
             scheduled_sampling: ScheduledSamplingConfig::default(),
             balanced_sampling: true,
+            augment: AugmentConfig::default(),
             freeze_vision: false,
             lora: None,
             gradient_checkpointing: false,
@@ -282,6 +294,9 @@ impl TrainConfig {
         let ss = &self.scheduled_sampling;
         if !(0.0..=1.0).contains(&ss.start) || !(0.0..=1.0).contains(&ss.cap) {
             return bad("scheduled_sampling.start and .cap are probabilities in [0, 1]");
+        }
+        if !(0.0..=1.0).contains(&self.augment.mirror) {
+            return bad("augment.mirror is a probability in [0, 1]");
         }
         if let Some(l) = &self.lora {
             l.validate()?;

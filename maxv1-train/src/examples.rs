@@ -19,6 +19,7 @@ use maxv1_model::planner::{Answer, Mode, Processor, Sample};
 use maxv1_model::preprocess::{preprocess, preprocess_rgbd, resized_size};
 use rayon::prelude::*;
 
+use crate::augment::{Draw, View, mirror_category, mirror_image, mirror_rows, mirror_text};
 use crate::error::{Result, TrainError};
 
 /// One sample ready for the model.
@@ -96,23 +97,42 @@ impl ExampleSource {
     /// Loads record `i`; with `answer`, the assistant's answer of `processor`'s mode is appended
     /// (10 placeholders, or the ground truth as text).
     pub fn load(&self, processor: &Processor, i: usize, answer: bool) -> Result<Example> {
-        let r = &self.records[i];
+        self.load_view(processor, Draw::recorded(i), answer)
+    }
+
+    /// Loads the record of `draw` as its view shows it (see [`crate::augment`]).
+    pub fn load_view(&self, processor: &Processor, draw: Draw, answer: bool) -> Result<Example> {
+        let r = &self.records[draw.index];
+        let mirrored = draw.view == View::Mirrored;
         let path = self.dataroot.join(&r.image);
         let fail = |reason: String| TrainError::Sample { token: r.sample_token.clone(), path: path.clone(), reason };
-        let image = r.load_image(&self.dataroot).map_err(|e| match e {
+        let mut image = r.load_image(&self.dataroot).map_err(|e| match e {
             // The path is already in the message.
             maxv1_data::DataError::BadImage { message, .. } => fail(message),
             e => fail(e.to_string()),
         })?;
+        if mirrored {
+            image = mirror_image(&image);
+        }
         let pixels = match &self.depth {
             None => preprocess(&image, &processor.image_processor),
             Some(d) => {
                 let (w, h) = resized_size(image.width(), image.height(), &processor.image_processor)?;
-                preprocess_rgbd(&image, &d.depth(r, &self.dataroot, w, h)?, &processor.image_processor)
+                let mut depth = d.depth(r, &self.dataroot, w, h)?;
+                if mirrored {
+                    mirror_rows(&mut depth, w as usize);
+                }
+                preprocess_rgbd(&image, &depth, &processor.image_processor)
             }
         }
         .map_err(|e| fail(e.to_string()))?;
-        let prompt = self.prompts.build(&r.description, &r.instruction);
+        let side = if mirrored { -1.0 } else { 1.0 };
+        let waypoints = r.waypoints.map(|[x, y]| [x, side * y]);
+        let prompt = if mirrored {
+            self.prompts.build(&mirror_text(&r.description), &mirror_text(&r.instruction))
+        } else {
+            self.prompts.build(&r.description, &r.instruction)
+        };
         let text;
         let answer = match (answer, processor.settings.mode) {
             (false, _) => Answer::None,
@@ -121,16 +141,16 @@ impl ExampleSource {
                 // The valid waypoints (a scene's end masks the rest): the baseline trains on the
                 // samples Max-V1 trains on, and learns to stop where the data stops.
                 let n = r.valid.iter().take_while(|&&v| v).count();
-                text = format_waypoints(&r.waypoints[..n]);
+                text = format_waypoints(&waypoints[..n]);
                 Answer::Text(&text)
             }
         };
         let sample = processor.encode_pixels(pixels, &prompt, answer).map_err(|e| fail(e.to_string()))?;
         Ok(Example {
             token: r.sample_token.clone(),
-            category: r.category,
+            category: if mirrored { mirror_category(r.category) } else { r.category },
             sample,
-            target: r.waypoints.map(|[x, y]| [x as f32, y as f32]),
+            target: waypoints.map(|[x, y]| [x as f32, y as f32]),
             valid: r.valid,
         })
     }
@@ -163,11 +183,11 @@ impl Iterator for Prefetch {
 fn load_batch(
     source: &ExampleSource,
     processor: &Processor,
-    batch: &[usize],
+    batch: &[Draw],
     answer: bool,
     skip: bool,
 ) -> Result<Loaded> {
-    let loaded: Vec<Result<Example>> = batch.par_iter().map(|&i| source.load(processor, i, answer)).collect();
+    let loaded: Vec<Result<Example>> = batch.par_iter().map(|&d| source.load_view(processor, d, answer)).collect();
     if !skip {
         return Ok(Loaded { examples: loaded.into_iter().collect::<Result<_>>()?, skipped: 0 });
     }
@@ -184,14 +204,14 @@ fn load_batch(
     Ok(Loaded { examples, skipped })
 }
 
-/// Starts a thread that loads `batches` (record indices) with up to `ahead` batches waiting.
+/// Starts a thread that loads `batches` (draws of records) with up to `ahead` batches waiting.
 /// Each batch's samples are loaded in parallel; the order of batches and samples is kept, so
 /// the stream is the same whatever the thread timing. With `skip`, records that cannot be
 /// loaded are left out of their batch (see [`Loaded`]). Dropping the iterator stops the thread.
 pub fn prefetch(
     source: Arc<ExampleSource>,
     processor: Arc<Processor>,
-    batches: Vec<Vec<usize>>,
+    batches: Vec<Vec<Draw>>,
     answer: bool,
     ahead: usize,
     skip: bool,

@@ -7,6 +7,7 @@
 //! - [`examples`]: index records to model inputs (RGB or RGB-D), loaded in parallel ahead of
 //!   the training thread;
 //! - [`scheduled_sampling`]: the two-pass input mixing with probability p_ss;
+//! - [`augment`]: left-right mirroring of training draws (off by default);
 //! - [`micro_batch`]: one micro-batch's loss and its forward and backward pass (used by the
 //!   single-device step and the parallel workers alike);
 //! - [`trainer`]: the loop (balanced sampling, L2 distance loss or cross-entropy, AdamW,
@@ -22,6 +23,7 @@
 //! - [`tensorboard`]: the run's curves as TensorBoard event files.
 #![deny(missing_docs)]
 
+pub mod augment;
 pub mod checkpoint;
 pub mod config;
 pub mod demo;

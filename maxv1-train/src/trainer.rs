@@ -26,6 +26,7 @@ use maxv1_model::hub::{HubEnv, ModelSource};
 use maxv1_model::planner::{HEAD_FILE, MaxV1, Mode, NUM_WAYPOINTS, Processor, WaypointHead};
 use serde::{Deserialize, Serialize};
 
+use crate::augment::{Draw, view_of};
 use crate::checkpoint::{
     OPTIMIZER_FILE, TINY_INIT_DIR, TrainState, first_non_finite, read_state, resolve, save_step, save_to, update_state,
 };
@@ -524,8 +525,12 @@ impl<'a> Run<'a> {
             let first_step = self.state.step % self.steps_per_epoch;
             let last_step = self.steps_per_epoch.min(first_step + (self.total_steps - self.state.step));
             // Micro-batches of this epoch from the current step on; indices wrap so every batch is full.
-            let batches: Vec<Vec<usize>> = (first_step * self.micro_per_step..last_step * self.micro_per_step)
-                .map(|m| (0..cfg.batch_size).map(|j| order[(m * cfg.batch_size + j) % order.len()]).collect())
+            let draw = |position: usize| Draw {
+                index: order[position % order.len()],
+                view: view_of(cfg.seed, epoch, position, cfg.augment.mirror),
+            };
+            let batches: Vec<Vec<Draw>> = (first_step * self.micro_per_step..last_step * self.micro_per_step)
+                .map(|m| (0..cfg.batch_size).map(|j| draw(m * cfg.batch_size + j)).collect())
                 .collect();
             let mut loader = prefetch(
                 self.data.source.clone(),
