@@ -155,6 +155,12 @@ mod tests {
         (a - b).abs().max().into_scalar::<f32>()
     }
 
+    /// A device of every backend of this build (flex; ndarray by default; wgpu, cuda by feature):
+    /// the attention is one code path over Burn's ops, checked on each.
+    fn devices() -> Vec<Device> {
+        crate::device::Backend::available().into_iter().map(|b| b.device(None).expect("a built backend")).collect()
+    }
+
     fn random(shape: [usize; 3], seed: u64, device: &Device) -> Tensor<3> {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let n = shape.iter().product();
@@ -163,24 +169,32 @@ mod tests {
 
     #[test]
     fn segments_of_ragged_lengths_match_the_masked_dense_attention() {
-        let device = Device::flex();
-        // Windows of 16 and 9 and 6 and 16 and 1 and an empty one, as an image's edge windows are.
-        let cu = [0, 16, 25, 31, 47, 48, 48];
-        let seg = |i: usize| cu.windows(2).position(|w| (w[0]..w[1]).contains(&i)).unwrap();
-        let [q, k, v] = [1, 2, 3].map(|s| random([3, 48, 8], s, &device));
-        let want = dense(q.clone(), k.clone(), v.clone(), |i, j| seg(i) == seg(j), 0.35);
-        let got = segment_attention(q, k, v, &cu, 0.35);
-        assert!(max_diff(got, want) < 1e-6);
+        for device in devices() {
+            // Windows of 16 and 9 and 6 and 16 and 1 and an empty one, as an image's edge windows are.
+            let cu = [0, 16, 25, 31, 47, 48, 48];
+            let seg = |i: usize| cu.windows(2).position(|w| (w[0]..w[1]).contains(&i)).unwrap();
+            let [q, k, v] = [1, 2, 3].map(|s| random([3, 48, 8], s, &device));
+            let want = dense(q.clone(), k.clone(), v.clone(), |i, j| seg(i) == seg(j), 0.35);
+            let got = segment_attention(q, k, v, &cu, 0.35);
+            let d = max_diff(got, want);
+            assert!(d < 1e-6, "{device:?}: {d}");
+        }
     }
 
     #[test]
     fn causal_blocks_match_the_dense_causal_attention_with_a_cache() {
-        let device = Device::flex();
+        for device in devices() {
+            causal_blocks_on(&device);
+        }
+    }
+
+    fn causal_blocks_on(device: &Device) {
         let (past, l) = (5, 37);
-        let q = random([2, l, 4], 4, &device);
-        let [k, v] = [5, 6].map(|s| random([2, past + l, 4], s, &device));
+        let q = random([2, l, 4], 4, device);
+        let [k, v] = [5, 6].map(|s| random([2, past + l, 4], s, device));
         let want = dense(q.clone(), k.clone(), v.clone(), |i, j| j <= past + i, 0.5);
-        assert!(max_diff(causal_attention(q.clone(), k.clone(), v.clone(), past, 0.5), want.clone()) < 1e-6);
+        let d = max_diff(causal_attention(q.clone(), k.clone(), v.clone(), past, 0.5), want.clone());
+        assert!(d < 1e-6, "{device:?}: {d}");
         // Blocks of one query: the budget at its smallest.
         let mut outs = Vec::new();
         for c0 in 0..l {
@@ -193,17 +207,23 @@ mod tests {
                 0.5,
             ));
         }
-        assert!(max_diff(Tensor::cat(outs, 1), want) < 1e-6);
+        let d = max_diff(Tensor::cat(outs, 1), want);
+        assert!(d < 1e-6, "{device:?}: {d}");
     }
 
     #[test]
     fn gradients_match_the_dense_computation() {
-        let device = Device::flex().autodiff();
+        for device in devices() {
+            gradients_on(&device.autodiff());
+        }
+    }
+
+    fn gradients_on(device: &Device) {
         let cu = [0, 7, 12, 19];
         let seg = |i: usize| cu.windows(2).position(|w| (w[0]..w[1]).contains(&i)).unwrap();
-        let leaves = |seed: u64| [0, 1, 2].map(|s| random([2, 19, 4], seed + s, &device).require_grad());
+        let leaves = |seed: u64| [0, 1, 2].map(|s| random([2, 19, 4], seed + s, device).require_grad());
         let [q, k, v] = leaves(7);
-        let w = random([2, 19, 4], 10, &device);
+        let w = random([2, 19, 4], 10, device);
         let grads_of = |out: Tensor<3>, q: &Tensor<3>, k: &Tensor<3>, v: &Tensor<3>| {
             let g = (out * w.clone()).sum().backward();
             [q, k, v].map(|t| t.grad(&g).unwrap())
@@ -212,14 +232,14 @@ mod tests {
         let b = grads_of(dense(q.clone(), k.clone(), v.clone(), |i, j| seg(i) == seg(j), 0.4), &q, &k, &v);
         for (x, y) in a.into_iter().zip(b) {
             let diff = (x - y).abs().max().into_scalar::<f32>();
-            assert!(diff < 1e-5, "{diff}");
+            assert!(diff < 1e-5, "{device:?}: {diff}");
         }
         let [q, k, v] = leaves(11);
         let a = grads_of(causal_attention(q.clone(), k.clone(), v.clone(), 0, 0.4), &q, &k, &v);
         let b = grads_of(dense(q.clone(), k.clone(), v.clone(), |i, j| j <= i, 0.4), &q, &k, &v);
         for (x, y) in a.into_iter().zip(b) {
             let diff = (x - y).abs().max().into_scalar::<f32>();
-            assert!(diff < 1e-5, "{diff}");
+            assert!(diff < 1e-5, "{device:?}: {diff}");
         }
     }
 
