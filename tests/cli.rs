@@ -131,8 +131,9 @@ fn demo_quick_trains_a_model_that_beats_the_mean_trajectory() {
     let l2 = |r: &serde_json::Value| r["l2_avg"]["avg"].as_f64().unwrap();
     let (model, mean, zero) =
         (l2(&report["model"]), l2(&report["baselines"]["mean"]), l2(&report["baselines"]["zero"]));
-    // The tiny model learned to look: a clear margin over the blind baselines on held-out scenes.
-    assert!(model < 0.9 * mean, "model {model} vs mean trajectory {mean}");
+    // The tiny model learned to look: more than 25 % better than the mean trajectory on
+    // held-out scenes (the bar for `--quick`; it measures -43 %, docs/synthetic-world.md).
+    assert!(model < 0.75 * mean, "model {model} vs mean trajectory {mean}");
     assert!(mean < zero && l2(&report["baselines"]["oracle_world"]) < 0.5 * mean, "{report}");
     assert_eq!(report["model"]["n_samples"], report["baselines"]["mean"]["n_samples"]);
     assert!(report["model"]["collision"]["3s"].is_number());

@@ -29,7 +29,7 @@ pub struct DemoArgs {
     /// Also train and evaluate the text baseline (waypoints as text, cross-entropy).
     #[arg(long)]
     pub with_text_baseline: bool,
-    /// Training epochs (default 1).
+    /// Training epochs (default 2).
     #[arg(long)]
     pub epochs: Option<usize>,
     #[command(flatten)]

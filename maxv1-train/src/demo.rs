@@ -43,7 +43,7 @@ pub struct DemoConfig {
     pub seed: u64,
     /// Also train and evaluate the text baseline.
     pub with_text_baseline: bool,
-    /// Training epochs (default 1).
+    /// Training epochs (default [`DEMO_EPOCHS`]).
     pub epochs: Option<usize>,
     /// Where the model runs.
     pub placement: Placement,
@@ -55,6 +55,12 @@ pub const DEMO_VERSION: &str = "v1.0-synth";
 pub const DEMO_MARKER: &str = ".maxv1-demo";
 /// Pictures drawn of the held-out scenes.
 pub const DEMO_PICTURES: usize = 6;
+/// Frame size of the demo's world (px).
+pub const DEMO_FRAME: (u32, u32) = (256, 144);
+/// Epochs of the demo's training run: at the tiny preset's image budget the second one takes
+/// the held-out L2 from -19 % to -39 % against the mean trajectory, a third adds nothing
+/// (docs/synthetic-world.md).
+pub const DEMO_EPOCHS: usize = 2;
 
 /// `report.json`: every row of the held-out table, the training run, the category counts and
 /// the time each stage took.
@@ -161,8 +167,12 @@ pub fn demo_train_config(c: &DemoConfig, mode: Mode, name: &str) -> TrainConfig 
         dataroot: c.out.join("world"),
         out: c.out.join(name),
         mode,
-        // One epoch: the tiny model overfits the training scenes after that (docs/synthetic-world.md).
-        epochs: c.epochs.unwrap_or(1),
+        epochs: c.epochs.unwrap_or(DEMO_EPOCHS),
+        // The full demo sees the frames as rendered (256x144 -> 252x140, 45 image tokens), where
+        // the far lamp and the lane width are a few pixels wide; `--quick`, with half the data
+        // and half the steps, keeps the tiny preset's 25,088-pixel budget (196x112, 28 tokens):
+        // more tokens need more training than it has (docs/synthetic-world.md).
+        max_pixels: (!c.quick).then_some(u64::from(DEMO_FRAME.0 * DEMO_FRAME.1)),
         batch_size: 8 / replicas,
         devices: if replicas > 1 { vec![p.index.unwrap_or(0); replicas] } else { p.index.into_iter().collect() },
         lr: if mode == Mode::Text { 2e-3 } else { 1e-3 },
@@ -201,8 +211,8 @@ fn world_config(c: &DemoConfig) -> SynthConfig {
     SynthConfig {
         scenes: if c.quick { 40 } else { 80 },
         samples_per_scene: 40,
-        width: 256,
-        height: 144,
+        width: DEMO_FRAME.0,
+        height: DEMO_FRAME.1,
         seed: c.seed,
         version: DEMO_VERSION.into(),
         val_fraction: 0.2,

@@ -41,8 +41,11 @@ fn ten_plus_resume_plus_ten_equals_twenty() {
     assert!(weights(&base.out) == weights(&b_cfg.out), "final weights differ");
     let head = |run: &std::path::Path| std::fs::read(resolve(run).unwrap().join("waypoint_head.safetensors")).unwrap();
     assert!(head(&base.out) == head(&b_cfg.out));
-    // The loss went down, and a loss curve was drawn.
-    assert!(la[19].loss < la[0].loss, "{} -> {}", la[0].loss, la[19].loss);
+    // The loss went down (over five steps at either end: one step's loss is one batch's, which
+    // moves by 100x from batch to batch here), and a loss curve was drawn.
+    let mean = |l: &[maxv1_train::trainer::StepLog]| l.iter().map(|x| x.loss).sum::<f64>() / l.len() as f64;
+    let (first, last) = (mean(&la[..5]), mean(&la[15..]));
+    assert!(last < 0.1 * first, "{first} -> {last}");
     assert!(base.out.join("loss_curve.png").is_file());
 }
 
@@ -308,4 +311,57 @@ fn robotcar_frames_reach_the_model_demosaiced_and_cropped() {
     assert_eq!(ex.sample.pixels.grid_thw, expected.grid_thw);
     assert_ne!(ex.sample.pixels.grid_thw, grey.grid_thw);
     assert!(ex.sample.pixels.data == expected.data, "the model's pixels are not the demosaiced frame's");
+}
+
+#[test]
+fn a_mirrored_draw_is_the_sample_seen_in_a_mirror() {
+    use maxv1_data::prompt::PromptBuilder;
+    use maxv1_data::waypoints::HeadingCategory;
+    use maxv1_model::planner::{Answer, Mode, Processor};
+    use maxv1_model::preprocess::preprocess;
+    use maxv1_train::augment::{Draw, View};
+    use maxv1_train::examples::ExampleSource;
+
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("tiny");
+    maxv1_model::presets::write_tiny(&dir, 0).unwrap();
+    let proc = Processor::from_dir(&dir, Mode::Regression, false).unwrap();
+    // Red on the left third, blue elsewhere: the two views differ in every patch row.
+    let img = image::RgbImage::from_fn(256, 144, |x, _| image::Rgb(if x < 85 { [220, 20, 20] } else { [20, 20, 220] }));
+    img.save(tmp.path().join("f.png")).unwrap();
+    let record = maxv1_data::index::IndexRecord {
+        dataset: maxv1_data::Dataset::Nuscenes,
+        sample_token: "s".into(),
+        scene: "scene".into(),
+        timestamp: 1,
+        image: "f.png".into(),
+        lidar: String::new(),
+        waypoints: std::array::from_fn(|t| [2.0 * (t + 1) as f64, 0.1 * ((t + 1) * (t + 1)) as f64]),
+        valid: [true; 10],
+        category: HeadingCategory::Left,
+        description: "Intersection, turn left".into(),
+        instruction: String::new(),
+        frame: Default::default(),
+    };
+    let src = ExampleSource {
+        records: vec![record.clone()],
+        dataroot: tmp.path().to_path_buf(),
+        prompts: PromptBuilder::default(),
+        depth: None,
+    };
+    let plain = src.load(&proc, 0, true).unwrap();
+    let m = src.load_view(&proc, Draw { index: 0, view: View::Mirrored }, true).unwrap();
+    assert_eq!(m.category, HeadingCategory::Right);
+    for t in 0..10 {
+        assert_eq!(m.target[t], [plain.target[t][0], -plain.target[t][1]]);
+    }
+    assert!(plain.target[9][1] > 1.0);
+    let flipped = preprocess(&image::imageops::flip_horizontal(&img), &proc.image_processor).unwrap();
+    assert!(m.sample.pixels.data == flipped.data, "the mirrored pixels are not the flipped frame's");
+    assert!(m.sample.pixels.data != plain.sample.pixels.data);
+    // The prompt describes the mirrored scene: a right turn.
+    let prompt = PromptBuilder::default().build("Intersection, turn right", "");
+    let expected = proc.encode_pixels(flipped, &prompt, Answer::Waypoints).unwrap();
+    assert_eq!(m.sample.ids, expected.ids);
+    assert_ne!(m.sample.ids, plain.sample.ids);
 }

@@ -90,6 +90,18 @@ pub struct Light {
     pub s_stop: f64,
     /// Time (s) it turns green (may be past the scene's end).
     pub t_green: f64,
+    /// The far-side signal head: a line and an arc length on it past the junction or 14 m down
+    /// the road. The near head, 1 m past the stop line, leaves the camera's view as the ego
+    /// comes to the line (its lamp is 3.7 m above the camera, 21 deg is the top of the
+    /// view), so only the far head shows a waiting ego why it waits, as at a real crossing.
+    pub far: (usize, f64),
+}
+
+impl Light {
+    /// Where the two signal heads stand: (line, arc length) of the near and the far one.
+    pub fn heads(&self) -> [(usize, f64); 2] {
+        [(0, self.s_stop + 1.0), self.far]
+    }
 }
 
 /// One scene of the world.
@@ -178,7 +190,9 @@ impl SceneWorld {
                 let back = [exit[0] - (2.0 * r + 40.0) * h_out.cos(), exit[1] - (2.0 * r + 40.0) * h_out.sin()];
                 let cross = RoadLine::from_pieces(back, h_out, &[Piece::Straight(2.0 * r + 40.0)]);
                 if rng.random_bool(0.5) {
-                    light = Some(Light { s_stop: l_in - 2.0, t_green: uniform(&mut rng, 0.0, duration + 6.0) });
+                    // The far head stands past the cross road, on the straight road through.
+                    let far = (1, r + lane_w + 3.0);
+                    light = Some(Light { s_stop: l_in - 2.0, t_green: uniform(&mut rng, 0.0, duration + 6.0), far });
                 }
                 lines.push(ego);
                 lines.push(stub);
@@ -210,7 +224,8 @@ impl SceneWorld {
                     } else {
                         v_cruise * v_cruise / 3.0 + uniform(&mut rng, 5.0, 50.0)
                     };
-                    light = Some(Light { s_stop, t_green: uniform(&mut rng, 0.0, duration + 8.0) });
+                    let t_green = uniform(&mut rng, 0.0, duration + 8.0);
+                    light = Some(Light { s_stop, t_green, far: (0, s_stop + 14.0) });
                 }
             }
         }
@@ -300,16 +315,20 @@ impl SceneWorld {
             }
         }
         if let Some(l) = &light {
-            // Pole on the right kerb, an arm over the ego lane, a housing above the lane centre.
-            let (pole, h) = lines[0].frenet_to_xy(l.s_stop + 1.0, -lane_w / 2.0 - 0.8);
-            let (over, _) = lines[0].frenet_to_xy(l.s_stop + 1.0, 0.0);
-            let (arm, _) = lines[0].frenet_to_xy(l.s_stop + 1.0, -lane_w / 4.0 - 0.4);
-            let dark = [0.12, 0.12, 0.12];
-            let part =
-                |center, size| BoxObj { center, size, yaw: h, color: dark, material: Material::Pole, agent: None };
-            statics.push(part([pole[0], pole[1], 2.75], [0.2, 0.2, 5.5]));
-            statics.push(part([arm[0], arm[1], 5.45], [lane_w / 2.0 + 0.8, 0.15, 0.15]));
-            statics.push(part([over[0], over[1], 4.9], [0.5, 0.35, 1.1]));
+            // Each head: a pole on the right kerb, an arm over the ego lane, a housing above the
+            // lane centre.
+            for (line, s) in l.heads() {
+                let line = &lines[line];
+                let (pole, h) = line.frenet_to_xy(s, -lane_w / 2.0 - 0.8);
+                let (over, _) = line.frenet_to_xy(s, 0.0);
+                let (arm, _) = line.frenet_to_xy(s, -lane_w / 4.0 - 0.4);
+                let dark = [0.12, 0.12, 0.12];
+                let part =
+                    |center, size| BoxObj { center, size, yaw: h, color: dark, material: Material::Pole, agent: None };
+                statics.push(part([pole[0], pole[1], 2.75], [0.2, 0.2, 5.5]));
+                statics.push(part([arm[0], arm[1], 5.45], [lane_w / 2.0 + 0.8, 0.15, 0.15]));
+                statics.push(part([over[0], over[1], 4.9], [0.5, 0.35, 1.1]));
+            }
         }
 
         let description = describe(kind, &agents, lead.is_some(), light.is_some());
@@ -431,15 +450,18 @@ impl SceneWorld {
         }
         if let Some(l) = &self.light {
             let red = self.light_red(t);
-            let (c, h) = self.lines[0].frenet_to_xy(l.s_stop + 0.8, 0.0);
-            out.push(BoxObj {
-                center: [c[0], c[1], if red { 5.25 } else { 4.55 }],
-                size: [0.4, 0.1, 0.35],
-                yaw: h,
-                color: if red { [1.0, 0.05, 0.02] } else { [0.05, 1.0, 0.2] },
-                material: Material::Lamp,
-                agent: None,
-            });
+            for (line, s) in l.heads() {
+                // On the housing's face towards the ego.
+                let (c, h) = self.lines[line].frenet_to_xy(s - 0.2, 0.0);
+                out.push(BoxObj {
+                    center: [c[0], c[1], if red { 5.25 } else { 4.55 }],
+                    size: [0.4, 0.1, 0.35],
+                    yaw: h,
+                    color: if red { [1.0, 0.05, 0.02] } else { [0.05, 1.0, 0.2] },
+                    material: Material::Lamp,
+                    agent: None,
+                });
+            }
         }
         out
     }
