@@ -7,10 +7,12 @@ use std::collections::BTreeMap;
 use std::sync::atomic::AtomicBool;
 
 use common::steps;
+use maxv1_data::prompt::PromptBuilder;
 use maxv1_data::sampler::{BalancedSampler, SamplingMode};
 use maxv1_train::TrainError;
 use maxv1_train::checkpoint::resolve;
 use maxv1_train::config::TrainConfig;
+use maxv1_train::examples::ExampleSource;
 use maxv1_train::trainer::{Quiet, run_config, train};
 
 #[test]
@@ -155,10 +157,9 @@ fn gradient_checkpointing_gives_the_same_losses() {
 
 #[test]
 fn fusion_trains_and_predicts_on_rgbd() {
-    use maxv1_data::prompt::PromptBuilder;
     use maxv1_model::planner::{MaxV1, Mode, Processor};
     use maxv1_model::preprocess::resized_size;
-    use maxv1_train::examples::{DepthSource, ExampleSource};
+    use maxv1_train::examples::DepthSource;
 
     let tmp = tempfile::tempdir().unwrap();
     let (root, index, records) = common::world(tmp.path(), 1, 12, 8);
@@ -260,12 +261,44 @@ fn samples_with_no_valid_future_are_left_out_of_training() {
     assert!(steps(&cfg.out).iter().all(|l| l.loss > 0.0));
 }
 
+/// An index record of one image with every step valid.
+fn one_record(
+    dataset: maxv1_data::Dataset,
+    image: &str,
+    waypoints: [[f64; 2]; 10],
+    category: maxv1_data::waypoints::HeadingCategory,
+    description: &str,
+) -> maxv1_data::index::IndexRecord {
+    maxv1_data::index::IndexRecord {
+        dataset,
+        sample_token: "s".into(),
+        scene: "scene".into(),
+        timestamp: 1,
+        image: image.into(),
+        lidar: String::new(),
+        waypoints,
+        valid: [true; 10],
+        category,
+        description: description.into(),
+        instruction: String::new(),
+        frame: Default::default(),
+    }
+}
+
+/// The example source of that one record, images under `dataroot`, the paper's prompt.
+fn one_record_source(record: maxv1_data::index::IndexRecord, dataroot: &std::path::Path) -> ExampleSource {
+    ExampleSource {
+        records: vec![record],
+        dataroot: dataroot.to_path_buf(),
+        prompts: PromptBuilder::default(),
+        depth: None,
+    }
+}
+
 #[test]
 fn robotcar_frames_reach_the_model_demosaiced_and_cropped() {
-    use maxv1_data::prompt::PromptBuilder;
     use maxv1_model::planner::{Mode, Processor};
     use maxv1_model::preprocess::preprocess;
-    use maxv1_train::examples::ExampleSource;
 
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("tiny");
@@ -281,26 +314,14 @@ fn robotcar_frames_reach_the_model_demosaiced_and_cropped() {
     });
     std::fs::create_dir_all(tmp.path().join("stereo/centre")).unwrap();
     raw.save(tmp.path().join("stereo/centre/1.png")).unwrap();
-    let record = maxv1_data::index::IndexRecord {
-        dataset: maxv1_data::Dataset::Robotcar,
-        sample_token: "1".into(),
-        scene: "traversal".into(),
-        timestamp: 1,
-        image: "stereo/centre/1.png".into(),
-        lidar: String::new(),
-        waypoints: [[1.0, 0.0]; 10],
-        valid: [true; 10],
-        category: maxv1_data::waypoints::HeadingCategory::Straight,
-        description: String::new(),
-        instruction: String::new(),
-        frame: Default::default(),
-    };
-    let src = ExampleSource {
-        records: vec![record],
-        dataroot: tmp.path().to_path_buf(),
-        prompts: PromptBuilder::default(),
-        depth: None,
-    };
+    let record = one_record(
+        maxv1_data::Dataset::Robotcar,
+        "stereo/centre/1.png",
+        [[1.0, 0.0]; 10],
+        maxv1_data::waypoints::HeadingCategory::Straight,
+        "",
+    );
+    let src = one_record_source(record, tmp.path());
     let ex = src.load(&proc, 0, false).unwrap();
     // What the model sees is the demosaiced 16:9 colour image (1280x720, R 200, G 100, B 50
     // inside), not the 4:3 mosaic read as grey.
@@ -315,12 +336,10 @@ fn robotcar_frames_reach_the_model_demosaiced_and_cropped() {
 
 #[test]
 fn a_mirrored_draw_is_the_sample_seen_in_a_mirror() {
-    use maxv1_data::prompt::PromptBuilder;
     use maxv1_data::waypoints::HeadingCategory;
     use maxv1_model::planner::{Answer, Mode, Processor};
     use maxv1_model::preprocess::preprocess;
     use maxv1_train::augment::{Draw, View};
-    use maxv1_train::examples::ExampleSource;
 
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("tiny");
@@ -329,26 +348,10 @@ fn a_mirrored_draw_is_the_sample_seen_in_a_mirror() {
     // Red on the left third, blue elsewhere: the two views differ in every patch row.
     let img = image::RgbImage::from_fn(256, 144, |x, _| image::Rgb(if x < 85 { [220, 20, 20] } else { [20, 20, 220] }));
     img.save(tmp.path().join("f.png")).unwrap();
-    let record = maxv1_data::index::IndexRecord {
-        dataset: maxv1_data::Dataset::Nuscenes,
-        sample_token: "s".into(),
-        scene: "scene".into(),
-        timestamp: 1,
-        image: "f.png".into(),
-        lidar: String::new(),
-        waypoints: std::array::from_fn(|t| [2.0 * (t + 1) as f64, 0.1 * ((t + 1) * (t + 1)) as f64]),
-        valid: [true; 10],
-        category: HeadingCategory::Left,
-        description: "Intersection, turn left".into(),
-        instruction: String::new(),
-        frame: Default::default(),
-    };
-    let src = ExampleSource {
-        records: vec![record.clone()],
-        dataroot: tmp.path().to_path_buf(),
-        prompts: PromptBuilder::default(),
-        depth: None,
-    };
+    let waypoints = std::array::from_fn(|t| [2.0 * (t + 1) as f64, 0.1 * ((t + 1) * (t + 1)) as f64]);
+    let record =
+        one_record(maxv1_data::Dataset::Nuscenes, "f.png", waypoints, HeadingCategory::Left, "Intersection, turn left");
+    let src = one_record_source(record, tmp.path());
     let plain = src.load(&proc, 0, true).unwrap();
     let m = src.load_view(&proc, Draw { index: 0, view: View::Mirrored }, true).unwrap();
     assert_eq!(m.category, HeadingCategory::Right);
