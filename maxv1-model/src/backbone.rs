@@ -11,7 +11,7 @@ use crate::config::{QwenVlConfig, TextConfig, VisionConfig};
 use crate::error::{ModelError, Result};
 use crate::positions::rope_index;
 use crate::preprocess::{ImageProcessorConfig, PixelValues, preprocess};
-use crate::text::{KvCache, TextModel, TextOutput};
+use crate::text::{KvCache, TextModel, TextOutput, read_back};
 use crate::vision::VisionTower;
 use crate::weights::Weights;
 
@@ -152,14 +152,6 @@ pub struct PrefillReadout {
     pub width: usize,
 }
 
-fn host(t: &Tensor<2>, what: &str) -> Result<Vec<f32>> {
-    t.clone()
-        .into_data()
-        .convert::<f32>()
-        .try_to_vec::<f32>()
-        .map_err(|e| ModelError::Readback { what: what.into(), reason: format!("{e:?}") })
-}
-
 impl PrefillReadout {
     /// Reads back the output of [`Backbone::prefill`] of `p`.
     pub fn read(p: &Prepared, out: &TextOutput, config: &QwenVlConfig) -> Result<PrefillReadout> {
@@ -169,8 +161,8 @@ impl PrefillReadout {
             .ok_or_else(|| ModelError::Readback { what: "hidden states".into(), reason: "none".into() })?;
         Ok(PrefillReadout {
             ids: p.ids.clone(),
-            logits: host(&out.logits, "logits")?,
-            last_hidden: host(last, "the last hidden state")?,
+            logits: read_back(out.logits.clone(), "logits")?,
+            last_hidden: read_back(last.clone(), "the last hidden state")?,
             vocab: config.text.vocab_size,
             width: config.text.hidden_size,
         })

@@ -15,6 +15,14 @@ use crate::export::{NamedTensor, push, push_linear};
 use crate::vision::{RmsNorm, rotate_half};
 use crate::weights::Weights;
 
+/// A tensor's values on the host as f32 (any dtype), or a readback error naming `what`.
+pub(crate) fn read_back<const D: usize>(t: Tensor<D>, what: &str) -> Result<Vec<f32>> {
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .map_err(|e| ModelError::Readback { what: what.into(), reason: format!("{e:?}") })
+}
+
 /// Index of the largest logit (the first on ties): greedy decoding.
 pub fn argmax(row: &[f32]) -> u32 {
     row.iter().enumerate().fold((0, f32::MIN), |b, (i, &v)| if v > b.1 { (i, v) } else { b }).0 as u32
@@ -211,9 +219,7 @@ impl TextModel {
             }
             let pos = first_pos + out.len() as i64 - 1;
             let h = self.hidden(self.embed(&[next], image_token_id, None)?, &[[pos; 3]], cache);
-            let logits = self.logits(h).into_data().convert::<f32>().try_to_vec::<f32>();
-            next =
-                argmax(&logits.map_err(|e| ModelError::Readback { what: "logits".into(), reason: format!("{e:?}") })?);
+            next = argmax(&read_back(self.logits(h), "logits")?);
         }
         Ok(out)
     }

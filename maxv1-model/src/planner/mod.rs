@@ -30,7 +30,7 @@ pub use self::waypoint_head::{COORD_SCALE, HEAD_FILE, WaypointHead};
 use crate::backbone::{embed_with_image, load_towers};
 use crate::error::{ModelError, Result};
 use crate::export::{SaveDtype, save_safetensors, save_sharded};
-use crate::text::{KvCache, TextModel};
+use crate::text::{KvCache, TextModel, read_back};
 use crate::vision::VisionTower;
 use crate::weights::Weights;
 
@@ -52,13 +52,6 @@ pub struct MaxV1 {
 
 /// Largest shard of a saved checkpoint (transformers' default `max_shard_size`, 5 GB).
 const SHARD_BYTES: u64 = 5_000_000_000;
-
-fn to_vec<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
-    t.into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .map_err(|e| ModelError::Readback { what: "waypoints".into(), reason: format!("{e:?}") })
-}
 
 impl MaxV1 {
     /// Loads the backbone of checkpoint `dir`, then the head from `waypoint_head.safetensors`
@@ -163,7 +156,7 @@ impl MaxV1 {
             let pos = (s.prompt_len + t) as i64 + s.rope_delta;
             let h = self.text.hidden(token.clone() + self.head.encode(prev), &[[pos; 3]], &mut cache);
             let w = self.head.decode(h);
-            let v = to_vec(w.clone())?;
+            let v = read_back(w.clone(), "waypoints")?;
             if !v.iter().all(|x| x.is_finite()) {
                 return Err(ModelError::NonFinite { step: t + 1, value: v });
             }
@@ -192,7 +185,7 @@ impl MaxV1 {
     pub fn generate_text(&self, s: &Sample, max_new: usize, stop: &[u32]) -> Result<Vec<u32>> {
         let mut cache = KvCache::default();
         let h = self.prefill(s, &mut cache)?;
-        let last = to_vec(self.text.logits(h))?;
+        let last = read_back(self.text.logits(h), "logits")?;
         let first_pos = s.prompt_len as i64 + s.rope_delta;
         self.text.greedy(&last, first_pos, max_new, stop, self.image_token_id as u32, &mut cache)
     }
