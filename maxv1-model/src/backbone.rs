@@ -3,19 +3,19 @@
 
 use std::path::{Path, PathBuf};
 
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::Device;
 use image::RgbImage;
 
 use crate::chat::{ChatTokenizer, Message};
-use crate::config::{QwenVlConfig, TextConfig, VisionConfig};
+use crate::config::QwenVlConfig;
 use crate::error::{ModelError, Result};
 use crate::positions::rope_index;
 use crate::preprocess::{ImageProcessorConfig, PixelValues, preprocess};
-use crate::text::{KvCache, TextModel, TextOutput, read_back};
-use crate::vision::VisionTower;
+use crate::qwen_vl::QwenVl;
+use crate::text::{KvCache, TextOutput, read_back};
 use crate::weights::Weights;
 
-/// A loaded checkpoint: config, tokenizer, image processor, vision tower and language model.
+/// A loaded checkpoint: config, tokenizer, image processor and the model.
 #[derive(Debug)]
 pub struct Backbone {
     /// The folder it was loaded from.
@@ -26,10 +26,8 @@ pub struct Backbone {
     pub tokenizer: ChatTokenizer,
     /// Image processor settings.
     pub image_processor: ImageProcessorConfig,
-    /// Vision tower.
-    pub vision: VisionTower,
-    /// Language model.
-    pub text: TextModel,
+    /// The model: vision tower, language model and LM head.
+    pub vlm: QwenVl,
 }
 
 /// A prompt ready for the decoder.
@@ -69,39 +67,6 @@ pub fn positions_of(ids: &[u32], config: &QwenVlConfig, pixels: &PixelValues) ->
     Ok(((0..ids.len()).map(|i| [0, 1, 2].map(|a| rope.positions[a][i])).collect(), rope.rope_delta))
 }
 
-/// The two towers of a checkpoint from its open weights: the vision tower by `vision` and the
-/// language model by `text`; tensors beyond the architecture follow [`Weights::check_unused`].
-/// The one loader of both the backbone and the planner.
-pub fn load_towers(
-    w: &mut Weights,
-    dir: &Path,
-    vision: &VisionConfig,
-    text: &TextConfig,
-    device: &Device,
-) -> Result<(VisionTower, TextModel)> {
-    let v = VisionTower::load(w, vision, device)?;
-    let t = TextModel::load(w, text, device)?;
-    for k in w.check_unused(dir, text.tie_word_embeddings)? {
-        tracing::warn!("{}: '{k}' skipped: the head is tied to the embedding", dir.display());
-    }
-    Ok((v, t))
-}
-
-/// The token embeddings of `ids` with the image's vision features in the rows of its image
-/// tokens: the one path from pixels to the language model's input.
-pub fn embed_with_image(
-    vision: &VisionTower,
-    text: &TextModel,
-    pixels: &PixelValues,
-    ids: &[u32],
-    image_token_id: u32,
-    device: &Device,
-) -> Result<Tensor<2>> {
-    let x = Tensor::<2>::from_data(TensorData::new(pixels.data.clone(), [pixels.patches(), pixels.row_len]), device);
-    let features = vision.forward(x, &[pixels.grid_thw]);
-    text.embed(ids, image_token_id, Some(features))
-}
-
 impl Backbone {
     /// Loads `config.json`, the tokenizer, `preprocessor_config.json` (defaults if absent) and
     /// the weights; tensors beyond the architecture follow [`Weights::check_unused`].
@@ -110,8 +75,8 @@ impl Backbone {
         let tokenizer = ChatTokenizer::from_dir(dir)?;
         let image_processor = ImageProcessorConfig::for_model(dir, &config)?;
         let mut w = Weights::open(dir)?;
-        let (vision, text) = load_towers(&mut w, dir, &config.vision, &config.text, device)?;
-        Ok(Backbone { dir: dir.to_path_buf(), config, tokenizer, image_processor, vision, text })
+        let vlm = QwenVl::load(&mut w, dir, &config.vision, &config.text, device)?;
+        Ok(Backbone { dir: dir.to_path_buf(), config, tokenizer, image_processor, vlm })
     }
 
     /// One user turn (the image, then `prompt`) through the chat template with the generation
@@ -125,14 +90,14 @@ impl Backbone {
 
     /// Prefill: vision tower, embedding merge and the decoder over the whole prompt.
     pub fn prefill(&self, p: &Prepared, cache: &mut KvCache, device: &Device) -> Result<TextOutput> {
-        let emb = embed_with_image(&self.vision, &self.text, &p.pixels, &p.ids, self.config.image_token_id, device)?;
-        Ok(self.text.forward(emb, &p.positions, cache))
+        let emb = self.vlm.embed_image(&p.pixels, &p.ids, self.config.image_token_id, device)?;
+        Ok(self.vlm.forward(emb, &p.positions, cache))
     }
 
     /// Greedy decoding of `n` text tokens after a prefill whose last logits are `last`.
     pub fn greedy(&self, p: &Prepared, last: &[f32], n: usize, cache: &mut KvCache) -> Result<Vec<u32>> {
         let first_pos = p.ids.len() as i64 + p.rope_delta;
-        self.text.greedy(last, first_pos, n, &[], self.config.image_token_id, cache)
+        self.vlm.greedy(last, first_pos, n, &[], self.config.image_token_id, cache)
     }
 }
 

@@ -6,14 +6,17 @@
 
 use std::path::Path;
 
-use burn::nn::Linear;
-use burn::tensor::Tensor;
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::tensor::{Device, Tensor};
 use rand::SeedableRng;
 use safetensors::Dtype;
 use safetensors::tensor::TensorView;
 
 use crate::config::QwenVlConfig;
 use crate::error::{ModelError, Result};
+use crate::keys::{ModulePath, StoredShapes};
+use crate::qwen_vl::QwenVl;
+use crate::weights::transpose;
 
 /// One tensor by its checkpoint key, row-major f32.
 #[derive(Debug, Clone, PartialEq)]
@@ -26,18 +29,68 @@ pub struct NamedTensor {
     pub data: Vec<f32>,
 }
 
-/// Appends `t` under `key`.
-pub(crate) fn push<const D: usize>(out: &mut Vec<NamedTensor>, key: &str, t: Tensor<D>) {
-    let shape = t.dims().to_vec();
-    let data = t.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 tensor data");
-    out.push(NamedTensor { key: key.to_string(), shape, data });
+/// Appends every parameter of `module` under `prefix` as the checkpoint stores it (see
+/// [`crate::keys`]): hub-spelled keys, linear weights transposed to PyTorch's `[out, in]`, LoRA
+/// adapters merged into their weights.
+pub fn tensors_of<M: Module>(module: &M, prefix: &str, stored: &StoredShapes, out: &mut Vec<NamedTensor>) {
+    let mut e = Exporter { prefix, stored, path: ModulePath::default(), out };
+    module.clone().materialize().visit(&mut e);
 }
 
-/// Appends a Burn `Linear` (`[in, out]`) as PyTorch's `prefix.weight` `[out, in]` (+ `.bias`).
-pub(crate) fn push_linear(out: &mut Vec<NamedTensor>, prefix: &str, l: &Linear) {
-    push(out, &format!("{prefix}.weight"), l.weight.val().transpose());
-    if let Some(b) = &l.bias {
-        push(out, &format!("{prefix}.bias"), b.val());
+/// Every parameter's checkpoint key and stored shape under `prefix`, in the module's order;
+/// unloaded parameters stay unloaded.
+pub fn layout_of<M: Module>(module: &M, prefix: &str, stored: &StoredShapes) -> Vec<(String, Vec<usize>)> {
+    let mut l = Layout { prefix, stored, path: ModulePath::default(), out: Vec::new() };
+    module.visit(&mut l);
+    l.out
+}
+
+struct Exporter<'a> {
+    prefix: &'a str,
+    stored: &'a StoredShapes,
+    path: ModulePath,
+    out: &'a mut Vec<NamedTensor>,
+}
+
+impl ModuleVisitor for Exporter<'_> {
+    fn enter_module(&mut self, name: &str, container: &str) {
+        self.path.enter(name, container);
+    }
+    fn exit_module(&mut self, _: &str, _: &str) {
+        self.path.exit();
+    }
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let (key, linear) = (self.path.key(self.prefix), self.path.is_linear_weight());
+        let t = param.val();
+        let dims = t.dims();
+        let data = t.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 tensor data");
+        let data = match dims[..] {
+            [d_in, d_out] if linear => transpose(&data, d_in, d_out),
+            _ => data,
+        };
+        let shape = self.stored.of(&key, &dims, linear);
+        self.out.push(NamedTensor { key, shape, data });
+    }
+}
+
+struct Layout<'a> {
+    prefix: &'a str,
+    stored: &'a StoredShapes,
+    path: ModulePath,
+    out: Vec<(String, Vec<usize>)>,
+}
+
+impl ModuleVisitor for Layout<'_> {
+    fn enter_module(&mut self, name: &str, container: &str) {
+        self.path.enter(name, container);
+    }
+    fn exit_module(&mut self, _: &str, _: &str) {
+        self.path.exit();
+    }
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let key = self.path.key(self.prefix);
+        let shape = self.stored.of(&key, param.lazy_shape().as_slice(), self.path.is_linear_weight());
+        self.out.push((key, shape));
     }
 }
 
@@ -155,55 +208,11 @@ pub fn save_sharded(
     Ok(paths)
 }
 
-/// Every tensor key and shape of a Qwen2.5-VL checkpoint with this config, in load order.
+/// Every tensor key and stored shape of a Qwen2.5-VL checkpoint with this config, in the
+/// model's order: a walk over the unloaded module tree.
 pub fn hf_layout(cfg: &QwenVlConfig) -> Vec<(String, Vec<usize>)> {
-    let (v, t) = (&cfg.vision, &cfg.text);
-    let mut out = Vec::new();
-    let linear = |out: &mut Vec<(String, Vec<usize>)>, prefix: String, d_in: usize, d_out: usize, bias: bool| {
-        out.push((format!("{prefix}.weight"), vec![d_out, d_in]));
-        if bias {
-            out.push((format!("{prefix}.bias"), vec![d_out]));
-        }
-    };
-    out.push((
-        "visual.patch_embed.proj.weight".into(),
-        vec![v.hidden_size, v.in_channels, v.temporal_patch_size, v.patch_size, v.patch_size],
-    ));
-    let (h, i) = (v.hidden_size, v.intermediate_size);
-    for b in 0..v.depth {
-        let k = |s: &str| format!("visual.blocks.{b}.{s}");
-        out.push((k("norm1.weight"), vec![h]));
-        out.push((k("norm2.weight"), vec![h]));
-        linear(&mut out, k("attn.qkv"), h, 3 * h, true);
-        linear(&mut out, k("attn.proj"), h, h, true);
-        linear(&mut out, k("mlp.gate_proj"), h, i, true);
-        linear(&mut out, k("mlp.up_proj"), h, i, true);
-        linear(&mut out, k("mlp.down_proj"), i, h, true);
-    }
-    let m = h * v.spatial_merge_size * v.spatial_merge_size;
-    out.push(("visual.merger.ln_q.weight".into(), vec![h]));
-    linear(&mut out, "visual.merger.mlp.0".into(), m, m, true);
-    linear(&mut out, "visual.merger.mlp.2".into(), m, v.out_hidden_size, true);
-    let (d, i) = (t.hidden_size, t.intermediate_size);
-    let kv = t.num_key_value_heads * t.head_dim();
-    out.push(("model.embed_tokens.weight".into(), vec![t.vocab_size, d]));
-    for l in 0..t.num_hidden_layers {
-        let k = |s: &str| format!("model.layers.{l}.{s}");
-        out.push((k("input_layernorm.weight"), vec![d]));
-        out.push((k("post_attention_layernorm.weight"), vec![d]));
-        linear(&mut out, k("self_attn.q_proj"), d, d, true);
-        linear(&mut out, k("self_attn.k_proj"), d, kv, true);
-        linear(&mut out, k("self_attn.v_proj"), d, kv, true);
-        linear(&mut out, k("self_attn.o_proj"), d, d, false);
-        linear(&mut out, k("mlp.gate_proj"), d, i, false);
-        linear(&mut out, k("mlp.up_proj"), d, i, false);
-        linear(&mut out, k("mlp.down_proj"), i, d, false);
-    }
-    out.push(("model.norm.weight".into(), vec![d]));
-    if !t.tie_word_embeddings {
-        linear(&mut out, "lm_head".into(), d, t.vocab_size, false);
-    }
-    out
+    let skeleton = QwenVl::skeleton(&cfg.vision, &cfg.text, &Device::flex());
+    layout_of(&skeleton, "", &skeleton.stored_shapes())
 }
 
 /// Standard normal samples (Box-Muller; `rand` 0.10 has no normal distribution of its own).

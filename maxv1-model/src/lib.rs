@@ -20,8 +20,11 @@
 //! - [`weights`]: checkpoint tensors (single file or shards, both key spellings, bf16 / f32);
 //! - [`attention`]: attention within segments (vision windows, images) and causal attention,
 //!   in bounded blocks of scores;
+//! - [`layers`]: RMSNorm, the SwiGLU MLP and rotary helpers both towers share;
 //! - [`vision`]: the Qwen2.5-ViT vision tower in Burn;
 //! - [`text`]: the Qwen2 decoder with M-RoPE, GQA and a KV cache;
+//! - [`qwen_vl`]: the module tree of the whole model, fields nested as transformers' modules;
+//! - [`keys`]: module paths as checkpoint keys, the one walk behind loading, saving and LoRA;
 //! - [`backbone`]: a checkpoint folder behind one API (prepare, prefill, greedy decoding);
 //! - [`planner`]: Max-V1 itself: waypoint tokens, the waypoint head, teacher-forced and
 //!   KV-cached waypoint decoding, the text baseline, RGB-D input;
@@ -42,10 +45,13 @@ pub mod device;
 pub mod error;
 pub mod export;
 pub mod hub;
+pub mod keys;
+pub mod layers;
 pub mod planner;
 pub mod positions;
 pub mod preprocess;
 pub mod presets;
+pub mod qwen_vl;
 pub mod text;
 pub mod vision;
 pub mod weights;

@@ -1,19 +1,19 @@
 //! The Qwen2 language model of Qwen2.5-VL (transformers `modeling_qwen2_5_vl.py` @ 5.27.1,
 //! `Qwen2_5_VLTextModel`): token embedding with the vision tokens merged in, M-RoPE over 3-D
-//! positions, GQA attention with q/k/v biases, SwiGLU MLP, RMSNorm, tied or untied `lm_head`,
-//! and a KV cache for incremental decoding.
+//! positions, GQA attention with q/k/v biases, SwiGLU MLP, RMSNorm, and a KV cache for
+//! incremental decoding. The LM head is the model's, beside this one
+//! ([`crate::qwen_vl::QwenVl`]), as in transformers.
 
-use burn::module::{Module, Param};
-use burn::nn::Linear;
-use burn::tensor::activation::silu;
+use burn::module::Module;
+use burn::nn::{Embedding, EmbeddingConfig, Linear};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use crate::attention::causal_attention;
 use crate::config::TextConfig;
 use crate::error::{ModelError, Result};
-use crate::export::{NamedTensor, push, push_linear};
-use crate::vision::{RmsNorm, rotate_half};
-use crate::weights::Weights;
+use crate::export::{NamedTensor, tensors_of};
+use crate::keys::StoredShapes;
+use crate::layers::{Mlp, RmsNorm, apply_rotary, linear};
 
 /// A tensor's values on the host as f32 (any dtype), or a readback error naming `what`.
 pub(crate) fn read_back<const D: usize>(t: Tensor<D>, what: &str) -> Result<Vec<f32>> {
@@ -24,8 +24,17 @@ pub(crate) fn read_back<const D: usize>(t: Tensor<D>, what: &str) -> Result<Vec<
 }
 
 /// Index of the largest logit (the first on ties): greedy decoding.
-pub fn argmax(row: &[f32]) -> u32 {
+pub(crate) fn argmax(row: &[f32]) -> u32 {
     row.iter().enumerate().fold((0, f32::MIN), |b, (i, &v)| if v > b.1 { (i, v) } else { b }).0 as u32
+}
+
+/// A decoder layer's attention: q/k/v with biases, the output without.
+#[derive(Module, Debug)]
+pub struct Attention {
+    q_proj: Linear,
+    k_proj: Linear,
+    v_proj: Linear,
+    o_proj: Linear,
 }
 
 /// One decoder layer.
@@ -33,13 +42,8 @@ pub fn argmax(row: &[f32]) -> u32 {
 pub struct DecoderLayer {
     input_layernorm: RmsNorm,
     post_attention_layernorm: RmsNorm,
-    q_proj: Linear,
-    k_proj: Linear,
-    v_proj: Linear,
-    o_proj: Linear,
-    gate_proj: Linear,
-    up_proj: Linear,
-    down_proj: Linear,
+    self_attn: Attention,
+    mlp: Mlp,
 }
 
 /// Keys and values of the tokens seen so far, per layer: `[kv_heads, len, head_dim]`.
@@ -53,10 +57,9 @@ pub struct KvCache {
 /// The language model.
 #[derive(Module, Debug)]
 pub struct TextModel {
-    embed_tokens: Param<Tensor<2>>,
+    embed_tokens: Embedding,
     layers: Vec<DecoderLayer>,
     norm: RmsNorm,
-    lm_head: Option<Linear>,
     heads: usize,
     kv_heads: usize,
     head_dim: usize,
@@ -75,44 +78,36 @@ pub struct TextOutput {
 }
 
 impl TextModel {
-    /// Loads `model.*` and `lm_head.*` (absent when tied).
-    pub fn load(w: &mut Weights, cfg: &TextConfig, device: &Device) -> Result<Self> {
-        let (d, i, hd) = (cfg.hidden_size, cfg.intermediate_size, cfg.head_dim());
+    /// The language model of `cfg` with unloaded parameters (see [`crate::layers`]).
+    pub fn skeleton(cfg: &TextConfig, device: &Device) -> Self {
+        let (d, hd, eps) = (cfg.hidden_size, cfg.head_dim(), cfg.rms_norm_eps);
         let kv = cfg.num_key_value_heads * hd;
-        let mut layers = Vec::with_capacity(cfg.num_hidden_layers);
-        for l in 0..cfg.num_hidden_layers {
-            let p = |s: &str| format!("model.layers.{l}.{s}");
-            layers.push(DecoderLayer {
-                input_layernorm: RmsNorm::load(w, &p("input_layernorm"), d, cfg.rms_norm_eps, device)?,
-                post_attention_layernorm: RmsNorm::load(
-                    w,
-                    &p("post_attention_layernorm"),
-                    d,
-                    cfg.rms_norm_eps,
-                    device,
-                )?,
-                q_proj: w.linear(&p("self_attn.q_proj"), d, d, true, device)?,
-                k_proj: w.linear(&p("self_attn.k_proj"), d, kv, true, device)?,
-                v_proj: w.linear(&p("self_attn.v_proj"), d, kv, true, device)?,
-                o_proj: w.linear(&p("self_attn.o_proj"), d, d, false, device)?,
-                gate_proj: w.linear(&p("mlp.gate_proj"), d, i, false, device)?,
-                up_proj: w.linear(&p("mlp.up_proj"), d, i, false, device)?,
-                down_proj: w.linear(&p("mlp.down_proj"), i, d, false, device)?,
-            });
-        }
-        let lm_head =
-            if cfg.tie_word_embeddings { None } else { Some(w.linear("lm_head", d, cfg.vocab_size, false, device)?) };
-        Ok(TextModel {
-            embed_tokens: w.param("model.embed_tokens.weight", [cfg.vocab_size, d], device)?,
-            layers,
-            norm: RmsNorm::load(w, "model.norm", d, cfg.rms_norm_eps, device)?,
-            lm_head,
+        let layer = || DecoderLayer {
+            input_layernorm: RmsNorm::skeleton(d, eps, device),
+            post_attention_layernorm: RmsNorm::skeleton(d, eps, device),
+            self_attn: Attention {
+                q_proj: linear(d, d, true, device),
+                k_proj: linear(d, kv, true, device),
+                v_proj: linear(d, kv, true, device),
+                o_proj: linear(d, d, false, device),
+            },
+            mlp: Mlp::skeleton(d, cfg.intermediate_size, false, device),
+        };
+        TextModel {
+            embed_tokens: EmbeddingConfig::new(cfg.vocab_size, d).init(device),
+            layers: (0..cfg.num_hidden_layers).map(|_| layer()).collect(),
+            norm: RmsNorm::skeleton(d, eps, device),
             heads: cfg.num_attention_heads,
             kv_heads: cfg.num_key_value_heads,
             head_dim: hd,
             rope_theta: cfg.rope_theta,
             mrope_section: cfg.mrope_section,
-        })
+        }
+    }
+
+    /// The token embedding `[vocab rows, D]` (also the tied LM head).
+    pub fn embedding(&self) -> Tensor<2> {
+        self.embed_tokens.weight.val()
     }
 
     /// Token embeddings with the rows of `image_token_id` replaced, in order, by `vision`.
@@ -120,12 +115,12 @@ impl TextModel {
     /// # Shapes
     /// `ids`: L; `vision`: `[M, D]` with M the number of image tokens -> `[L, D]`
     pub fn embed(&self, ids: &[u32], image_token_id: u32, vision: Option<Tensor<2>>) -> Result<Tensor<2>> {
-        let device = self.embed_tokens.val().device();
+        let device = self.embedding().device();
         let idx = Tensor::<1, Int>::from_data(
             TensorData::new(ids.iter().map(|&i| i as i64).collect::<Vec<_>>(), [ids.len()]),
             &device,
         );
-        let emb = self.embed_tokens.val().select(0, idx);
+        let emb = self.embedding().select(0, idx);
         let image_rows: Vec<usize> =
             ids.iter().enumerate().filter(|(_, t)| **t == image_token_id).map(|(i, _)| i).collect();
         let Some(vision) = vision else {
@@ -180,87 +175,28 @@ impl TextModel {
         (t(cos), t(sin))
     }
 
-    /// Runs the decoder over `x` (new tokens) after the tokens in `cache`, appending to it.
+    /// The final normalised hidden state `[L, D]` of `x` (new tokens) after the tokens in
+    /// `cache`, appending to it.
     ///
     /// # Shapes
-    /// `x`: `[L, D]`, `positions`: L -> hidden states and logits of the L new tokens
-    pub fn forward(&self, x: Tensor<2>, positions: &[[i64; 3]], cache: &mut KvCache) -> TextOutput {
-        let hidden_states = self.run(x, positions, cache, true);
-        let logits = self.logits(hidden_states.last().expect("the final state").clone());
-        TextOutput { hidden_states, logits }
-    }
-
-    /// As [`TextModel::forward`], but only the final normalised hidden state `[L, D]` and no
-    /// logits: the waypoint head reads hidden states, and a `[L, 151936]` logits matrix would
-    /// dominate the cost of a step.
+    /// `x`: `[L, D]`, `positions`: L -> `[L, D]`
     pub fn hidden(&self, x: Tensor<2>, positions: &[[i64; 3]], cache: &mut KvCache) -> Tensor<2> {
         self.run(x, positions, cache, false).pop().expect("the final state")
     }
 
-    /// Greedy decoding with the KV cache after a prefill whose last logits are `last`: the
-    /// tokens after the prompt, the first at M-RoPE position `first_pos` (all three axes, as
-    /// every text token after the image), until a token of `stop` (not included) or `max_new`
-    /// tokens. The last token kept is never fed back: nothing reads what would follow it.
-    pub fn greedy(
-        &self,
-        last: &[f32],
-        first_pos: i64,
-        max_new: usize,
-        stop: &[u32],
-        image_token_id: u32,
-        cache: &mut KvCache,
-    ) -> Result<Vec<u32>> {
-        let mut out = Vec::with_capacity(max_new);
-        let mut next = argmax(last);
-        while !stop.contains(&next) && out.len() < max_new {
-            out.push(next);
-            if out.len() == max_new {
-                break;
-            }
-            let pos = first_pos + out.len() as i64 - 1;
-            let h = self.hidden(self.embed(&[next], image_token_id, None)?, &[[pos; 3]], cache);
-            next = argmax(&read_back(self.logits(h), "logits")?);
-        }
-        Ok(out)
+    /// As [`TextModel::hidden`], with the input of every layer before the final state (as
+    /// transformers' `output_hidden_states`): `layers + 1` tensors `[L, D]`.
+    pub fn hidden_states(&self, x: Tensor<2>, positions: &[[i64; 3]], cache: &mut KvCache) -> Vec<Tensor<2>> {
+        self.run(x, positions, cache, true)
     }
 
-    /// The LM head (the tied embedding when there is no `lm_head`): `[L, D] -> [L, vocab rows]`.
-    pub fn logits(&self, h: Tensor<2>) -> Tensor<2> {
-        match &self.lm_head {
-            Some(head) => head.forward(h),
-            None => h.matmul(self.embed_tokens.val().transpose()),
+    /// This model's tensors under `prefix`, a layer at a time (see [`crate::qwen_vl::QwenVl::export`]).
+    pub(crate) fn export(&self, prefix: &str, stored: &StoredShapes, out: &mut Vec<NamedTensor>) {
+        tensors_of(&self.embed_tokens, &format!("{prefix}embed_tokens."), stored, out);
+        for (i, layer) in self.layers.iter().enumerate() {
+            tensors_of(layer, &format!("{prefix}layers.{i}."), stored, out);
         }
-    }
-
-    /// Rows of the embedding (`vocab_size`).
-    pub fn vocab_rows(&self) -> usize {
-        self.embed_tokens.val().dims()[0]
-    }
-
-    /// Width D.
-    pub fn width(&self) -> usize {
-        self.embed_tokens.val().dims()[1]
-    }
-
-    /// Appends the language model's tensors in the checkpoint's layout and key spelling.
-    pub fn export(&self, out: &mut Vec<NamedTensor>) {
-        push(out, "model.embed_tokens.weight", self.embed_tokens.val());
-        for (l, layer) in self.layers.iter().enumerate() {
-            let k = |s: &str| format!("model.layers.{l}.{s}");
-            push(out, &k("input_layernorm.weight"), layer.input_layernorm.weight.val());
-            push(out, &k("post_attention_layernorm.weight"), layer.post_attention_layernorm.weight.val());
-            push_linear(out, &k("self_attn.q_proj"), &layer.q_proj);
-            push_linear(out, &k("self_attn.k_proj"), &layer.k_proj);
-            push_linear(out, &k("self_attn.v_proj"), &layer.v_proj);
-            push_linear(out, &k("self_attn.o_proj"), &layer.o_proj);
-            push_linear(out, &k("mlp.gate_proj"), &layer.gate_proj);
-            push_linear(out, &k("mlp.up_proj"), &layer.up_proj);
-            push_linear(out, &k("mlp.down_proj"), &layer.down_proj);
-        }
-        push(out, "model.norm.weight", self.norm.weight.val());
-        if let Some(head) = &self.lm_head {
-            push_linear(out, "lm_head", head);
-        }
+        tensors_of(&self.norm, &format!("{prefix}norm."), stored, out);
     }
 
     /// The decoder layers and the final norm; with `all`, the input of every layer too.
@@ -277,12 +213,12 @@ impl TextModel {
         }
         let mut x = x;
         for (li, layer) in self.layers.iter().enumerate() {
-            let h = layer.input_layernorm.forward(x.clone());
-            let q = layer.q_proj.forward(h.clone()).reshape([l, heads, hd]);
-            let k = layer.k_proj.forward(h.clone()).reshape([l, kvh, hd]);
-            let v = layer.v_proj.forward(h).reshape([l, kvh, hd]);
-            let q = (q.clone() * cos.clone() + rotate_half(q) * sin.clone()).swap_dims(0, 1);
-            let k = (k.clone() * cos.clone() + rotate_half(k) * sin.clone()).swap_dims(0, 1);
+            let (h, attn) = (layer.input_layernorm.forward(x.clone()), &layer.self_attn);
+            let q = attn.q_proj.forward(h.clone()).reshape([l, heads, hd]);
+            let k = attn.k_proj.forward(h.clone()).reshape([l, kvh, hd]);
+            let v = attn.v_proj.forward(h).reshape([l, kvh, hd]);
+            let q = apply_rotary(q, &cos, &sin).swap_dims(0, 1);
+            let k = apply_rotary(k, &cos, &sin).swap_dims(0, 1);
             let v = v.swap_dims(0, 1);
             let (k, v) = match cache.layers.get(li) {
                 Some((pk, pv)) => (Tensor::cat(vec![pk.clone(), k], 1), Tensor::cat(vec![pv.clone(), v], 1)),
@@ -297,10 +233,9 @@ impl TextModel {
             let rep = heads / kvh;
             let expand = |t: Tensor<3>| t.unsqueeze_dim::<4>(1).repeat_dim(1, rep).reshape([heads, total, hd]);
             let (k, v) = (expand(k), expand(v));
-            let attn = causal_attention(q, k, v, past, (hd as f64).powf(-0.5)).swap_dims(0, 1).reshape([l, d]);
-            x = x + layer.o_proj.forward(attn);
-            let h = layer.post_attention_layernorm.forward(x.clone());
-            x = x + layer.down_proj.forward(silu(layer.gate_proj.forward(h.clone())) * layer.up_proj.forward(h));
+            let heads_out = causal_attention(q, k, v, past, (hd as f64).powf(-0.5)).swap_dims(0, 1).reshape([l, d]);
+            x = x + attn.o_proj.forward(heads_out);
+            x = x.clone() + layer.mlp.forward(layer.post_attention_layernorm.forward(x));
             if all && li + 1 < self.layers.len() {
                 hidden.push(x.clone());
             }

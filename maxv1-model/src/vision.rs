@@ -3,48 +3,32 @@
 //! with full-attention blocks, SwiGLU MLPs with biases, the patch merger, and the reverse of the
 //! window order.
 
-use burn::module::{Module, Param};
+use burn::module::Module;
 use burn::nn::Linear;
-use burn::tensor::activation::{gelu, silu};
-use burn::tensor::{DType, Device, FloatDType, Int, Tensor, TensorData};
+use burn::tensor::activation::gelu;
+use burn::tensor::{Device, Int, Tensor, TensorData};
 use rand::SeedableRng;
 
 use crate::attention::segment_attention;
 use crate::config::VisionConfig;
-use crate::error::Result;
-use crate::export::{NamedTensor, push, push_linear};
+use crate::export::{NamedTensor, tensors_of};
+use crate::keys::{PATCH_EMBED, StoredShapes};
+use crate::layers::{Mlp, RmsNorm, apply_rotary, linear};
 use crate::positions::{vision_rotary_ids, window_layout};
-use crate::weights::{Weights, contiguous_transpose, param};
+use crate::weights::{contiguous_transpose, param};
 
-const PATCH_EMBED: &str = "visual.patch_embed.proj.weight";
-
-/// RMSNorm in f32: `w * x / sqrt(mean(x^2) + eps)` (Qwen2.5-ViT hard-codes eps 1e-6).
+/// The patch embedding: the Conv3d with stride = kernel, run as a matrix product of the
+/// flattened patches, `proj.weight` `[C * T * P * P, hidden]` (`Qwen2_5_VisionPatchEmbed`).
 #[derive(Module, Debug)]
-pub struct RmsNorm {
-    /// Gain.
-    pub weight: Param<Tensor<1>>,
-    /// Epsilon.
-    pub eps: f64,
+pub struct PatchEmbed {
+    proj: Linear,
 }
 
-impl RmsNorm {
-    /// Loads `key.weight`.
-    pub fn load(w: &mut Weights, key: &str, dim: usize, eps: f64, device: &Device) -> Result<Self> {
-        Ok(RmsNorm { weight: w.param(&format!("{key}.weight"), [dim], device)?, eps })
-    }
-
-    /// # Shapes
-    /// `[.., dim] -> [.., dim]`
-    pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        // As transformers: normalise in f32 whatever the model's precision (a bf16 mean of
-        // squares over thousands of channels loses the small ones), then scale in that precision.
-        let dtype = x.dtype();
-        let x = if dtype == DType::F32 { x } else { x.cast(FloatDType::F32) };
-        let rms = (x.clone().powi_scalar(2).mean_dim(D - 1).add_scalar(self.eps)).sqrt();
-        let x = x.div(rms);
-        let x = if dtype == DType::F32 { x } else { x.cast(FloatDType::from(dtype)) };
-        x.mul(self.weight.val().unsqueeze())
-    }
+/// A vision block's attention: fused `qkv` and the output `proj`, both with biases.
+#[derive(Module, Debug)]
+pub struct VisionAttention {
+    qkv: Linear,
+    proj: Linear,
 }
 
 /// One vision block.
@@ -52,22 +36,34 @@ impl RmsNorm {
 pub struct VisionBlock {
     norm1: RmsNorm,
     norm2: RmsNorm,
-    qkv: Linear,
-    proj: Linear,
-    gate_proj: Linear,
-    up_proj: Linear,
-    down_proj: Linear,
+    attn: VisionAttention,
+    mlp: Mlp,
+}
+
+/// The patch merger: RMSNorm, then `nn.Sequential(Linear, GELU, Linear)` over each 2x2 group
+/// of patches. `mlp` keeps the Sequential's indices (0 and 2; the GELU at 1 has no weights), so
+/// the paths are the checkpoint's `merger.mlp.0` / `merger.mlp.2`.
+#[derive(Module, Debug)]
+pub struct PatchMerger {
+    ln_q: RmsNorm,
+    mlp: Vec<Option<Linear>>,
+}
+
+impl PatchMerger {
+    /// # Shapes
+    /// `[M, hidden * merge^2] -> [M, out_hidden_size]`
+    fn project(&self, x: Tensor<2>) -> Tensor<2> {
+        let [Some(fc1), None, Some(fc2)] = &self.mlp[..] else { unreachable!("built as [Linear, GELU, Linear]") };
+        fc2.forward(gelu(fc1.forward(x)))
+    }
 }
 
 /// The vision tower.
 #[derive(Module, Debug)]
 pub struct VisionTower {
-    /// Patch embedding as a matrix `[3 * t * p * p, hidden]` (the Conv3d with stride = kernel).
-    patch_embed: Param<Tensor<2>>,
+    patch_embed: PatchEmbed,
     blocks: Vec<VisionBlock>,
-    ln_q: RmsNorm,
-    mlp0: Linear,
-    mlp2: Linear,
+    merger: PatchMerger,
     heads: usize,
     hidden: usize,
     merge: usize,
@@ -78,41 +74,25 @@ pub struct VisionTower {
     full_attention: Vec<usize>,
 }
 
-/// `[-x2, x1]` over the last axis (the half-split, NeoX, rotary layout).
-pub(crate) fn rotate_half(x: Tensor<3>) -> Tensor<3> {
-    let [n, h, d] = x.dims();
-    let a = x.clone().narrow(2, 0, d / 2);
-    let b = x.narrow(2, d / 2, d / 2);
-    Tensor::cat(vec![b.neg(), a], 2).reshape([n, h, d])
-}
-
 impl VisionTower {
-    /// Loads `visual.*` from a checkpoint.
-    pub fn load(w: &mut Weights, cfg: &VisionConfig, device: &Device) -> Result<Self> {
+    /// The tower of `cfg` with unloaded parameters (see [`crate::layers`]).
+    pub fn skeleton(cfg: &VisionConfig, device: &Device) -> Self {
         let (h, i) = (cfg.hidden_size, cfg.intermediate_size);
         let k = cfg.in_channels * cfg.temporal_patch_size * cfg.patch_size * cfg.patch_size;
-        let conv: Tensor<5> =
-            w.take(PATCH_EMBED, [h, cfg.in_channels, cfg.temporal_patch_size, cfg.patch_size, cfg.patch_size], device)?;
-        let mut blocks = Vec::with_capacity(cfg.depth);
-        for b in 0..cfg.depth {
-            let p = |s: &str| format!("visual.blocks.{b}.{s}");
-            blocks.push(VisionBlock {
-                norm1: RmsNorm::load(w, &p("norm1"), h, 1e-6, device)?,
-                norm2: RmsNorm::load(w, &p("norm2"), h, 1e-6, device)?,
-                qkv: w.linear(&p("attn.qkv"), h, 3 * h, true, device)?,
-                proj: w.linear(&p("attn.proj"), h, h, true, device)?,
-                gate_proj: w.linear(&p("mlp.gate_proj"), h, i, true, device)?,
-                up_proj: w.linear(&p("mlp.up_proj"), h, i, true, device)?,
-                down_proj: w.linear(&p("mlp.down_proj"), i, h, true, device)?,
-            });
-        }
+        let block = || VisionBlock {
+            norm1: RmsNorm::skeleton(h, 1e-6, device),
+            norm2: RmsNorm::skeleton(h, 1e-6, device),
+            attn: VisionAttention { qkv: linear(h, 3 * h, true, device), proj: linear(h, h, true, device) },
+            mlp: Mlp::skeleton(h, i, true, device),
+        };
         let m = h * cfg.spatial_merge_size * cfg.spatial_merge_size;
-        Ok(VisionTower {
-            patch_embed: param(PATCH_EMBED, contiguous_transpose(conv.reshape([h, k]))),
-            blocks,
-            ln_q: RmsNorm::load(w, "visual.merger.ln_q", h, 1e-6, device)?,
-            mlp0: w.linear("visual.merger.mlp.0", m, m, true, device)?,
-            mlp2: w.linear("visual.merger.mlp.2", m, cfg.out_hidden_size, true, device)?,
+        VisionTower {
+            patch_embed: PatchEmbed { proj: linear(k, h, false, device) },
+            blocks: (0..cfg.depth).map(|_| block()).collect(),
+            merger: PatchMerger {
+                ln_q: RmsNorm::skeleton(h, 1e-6, device),
+                mlp: vec![Some(linear(m, m, true, device)), None, Some(linear(m, cfg.out_hidden_size, true, device))],
+            },
             heads: cfg.num_heads,
             hidden: h,
             merge: cfg.spatial_merge_size,
@@ -121,7 +101,12 @@ impl VisionTower {
             in_channels: cfg.in_channels,
             window: cfg.window_size,
             full_attention: cfg.fullatt_block_indexes.clone(),
-        })
+        }
+    }
+
+    /// The patch embedding's stored Conv3d shape `[hidden, C, T, P, P]`.
+    pub fn patch_embed_shape(&self) -> [usize; 5] {
+        [self.hidden, self.in_channels, self.temporal, self.patch, self.patch]
     }
 
     /// Input channels of the patch embedding (3, or 4 with the depth channel).
@@ -147,30 +132,20 @@ impl VisionTower {
             (0..block * self.hidden).map(|_| rand::RngExt::random_range(&mut rng, -bound..bound)).collect();
         // Built as the Conv3d's [hidden, 4 * block] and transposed, as a loaded 4-channel
         // checkpoint is, so a saved and reloaded RGB-D tower computes bit for bit the same.
-        let w = self.patch_embed.val().transpose();
+        let w = self.patch_embed.proj.weight.val().transpose();
         let depth = Tensor::<2>::from_data(TensorData::new(depth, [self.hidden, block]), &w.device());
-        self.patch_embed = param(PATCH_EMBED, contiguous_transpose(Tensor::cat(vec![w, depth], 1)));
+        self.patch_embed.proj.weight = param(PATCH_EMBED, contiguous_transpose(Tensor::cat(vec![w, depth], 1)));
         self.in_channels = 4;
         self
     }
 
-    /// Appends this tower's tensors in the checkpoint's layout and key spelling.
-    pub fn export(&self, out: &mut Vec<NamedTensor>) {
-        let (h, p) = (self.hidden, self.patch);
-        push(out, PATCH_EMBED, self.patch_embed.val().transpose().reshape([h, self.in_channels, self.temporal, p, p]));
-        for (b, blk) in self.blocks.iter().enumerate() {
-            let k = |s: &str| format!("visual.blocks.{b}.{s}");
-            push(out, &k("norm1.weight"), blk.norm1.weight.val());
-            push(out, &k("norm2.weight"), blk.norm2.weight.val());
-            push_linear(out, &k("attn.qkv"), &blk.qkv);
-            push_linear(out, &k("attn.proj"), &blk.proj);
-            push_linear(out, &k("mlp.gate_proj"), &blk.gate_proj);
-            push_linear(out, &k("mlp.up_proj"), &blk.up_proj);
-            push_linear(out, &k("mlp.down_proj"), &blk.down_proj);
+    /// This tower's tensors under `prefix`, a block at a time (see [`crate::qwen_vl::QwenVl::export`]).
+    pub(crate) fn export(&self, prefix: &str, stored: &StoredShapes, out: &mut Vec<NamedTensor>) {
+        tensors_of(&self.patch_embed, &format!("{prefix}patch_embed."), stored, out);
+        for (i, block) in self.blocks.iter().enumerate() {
+            tensors_of(block, &format!("{prefix}blocks.{i}."), stored, out);
         }
-        push(out, "visual.merger.ln_q.weight", self.ln_q.weight.val());
-        push_linear(out, "visual.merger.mlp.0", &self.mlp0);
-        push_linear(out, "visual.merger.mlp.2", &self.mlp2);
+        tensors_of(&self.merger, &format!("{prefix}merger."), stored, out);
     }
 
     /// The merged vision tokens, images concatenated in raster order.
@@ -209,26 +184,24 @@ impl VisionTower {
         let sin = Tensor::<2>::from_data(TensorData::new(sin, [n, hd]), &device)
             .select(0, order.clone())
             .unsqueeze_dim::<3>(1);
-        let mut x = pixel_values.matmul(self.patch_embed.val()).select(0, order);
+        let mut x = self.patch_embed.proj.forward(pixel_values).select(0, order);
         let scale = (hd as f64).powf(-0.5);
         for (b, blk) in self.blocks.iter().enumerate() {
             let segments =
                 if self.full_attention.contains(&b) { &layout.cu_seqlens } else { &layout.cu_window_seqlens };
-            let qkv = blk.qkv.forward(blk.norm1.forward(x.clone())).reshape([n, 3, self.heads, hd]);
+            let qkv = blk.attn.qkv.forward(blk.norm1.forward(x.clone())).reshape([n, 3, self.heads, hd]);
             let q = qkv.clone().narrow(1, 0, 1).reshape([n, self.heads, hd]);
             let k = qkv.clone().narrow(1, 1, 1).reshape([n, self.heads, hd]);
             let v = qkv.narrow(1, 2, 1).reshape([n, self.heads, hd]);
-            let q = q.clone() * cos.clone() + rotate_half(q) * sin.clone();
-            let k = k.clone() * cos.clone() + rotate_half(k) * sin.clone();
+            let (q, k) = (apply_rotary(q, &cos, &sin), apply_rotary(k, &cos, &sin));
             // [heads, N, hd]
             let (q, k, v) = (q.swap_dims(0, 1), k.swap_dims(0, 1), v.swap_dims(0, 1));
             let attn = segment_attention(q, k, v, segments, scale).swap_dims(0, 1).reshape([n, self.hidden]);
-            x = x + blk.proj.forward(attn);
-            let h = blk.norm2.forward(x.clone());
-            x = x + blk.down_proj.forward(silu(blk.gate_proj.forward(h.clone())) * blk.up_proj.forward(h));
+            x = x + blk.attn.proj.forward(attn);
+            x = x.clone() + blk.mlp.forward(blk.norm2.forward(x));
         }
         let m = n / unit;
-        let merged = self.mlp2.forward(gelu(self.mlp0.forward(self.ln_q.forward(x).reshape([m, self.hidden * unit]))));
+        let merged = self.merger.project(self.merger.ln_q.forward(x).reshape([m, self.hidden * unit]));
         // Back to raster order: out[window_index[i]] = merged[i].
         let mut inverse = vec![0i64; m];
         for (i, &w) in layout.window_index.iter().enumerate() {

@@ -1,20 +1,21 @@
 //! Reading a HuggingFace checkpoint folder: `model.safetensors`, or the shards listed in
 //! `model.safetensors.index.json`, memory-mapped; bf16 / f32 tensors upcast to f32 as they are
 //! taken. Both key spellings are accepted (`visual.*` / `model.*` of the hub files and
-//! `model.visual.*` / `model.language_model.*` of transformers' in-memory names). Every tensor
-//! is taken at most once with its expected shape, and [`Weights::unused`] lists what was not;
+//! `model.visual.*` / `model.language_model.*` of transformers' in-memory names). A module is
+//! loaded by one walk over its tree ([`Weights::load_module`]): every parameter is taken by its
+//! path, at most once and with its expected shape, and [`Weights::unused`] lists what was not;
 //! [`Weights::check_unused`] is the rule for what a checkpoint may hold beyond the architecture.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
-use burn::module::{Param, ParamId};
-use burn::nn::Linear;
+use burn::module::{Module, ModuleMapper, Param, ParamId};
 use burn::tensor::{Device, Tensor, TensorData};
 use rayon::prelude::*;
 use safetensors::{Dtype, SafeTensors};
 
 use crate::error::{ModelError, Result};
+use crate::keys::{ModulePath, StoredShapes, hub_key};
 
 /// Where one tensor lives: its file, dtype, shape and byte range in the mapping.
 #[derive(Debug, Clone)]
@@ -43,17 +44,6 @@ fn bad(path: &Path, reason: impl Into<String>) -> ModelError {
     ModelError::BadConfig { path: path.to_path_buf(), reason: reason.into() }
 }
 
-/// The hub spelling of a key.
-fn canonical(key: &str) -> String {
-    if let Some(rest) = key.strip_prefix("model.visual.") {
-        format!("visual.{rest}")
-    } else if let Some(rest) = key.strip_prefix("model.language_model.") {
-        format!("model.{rest}")
-    } else {
-        key.to_string()
-    }
-}
-
 /// A trainable parameter whose [`ParamId`] is a hash of its checkpoint key, not a random number:
 /// the optimizer state saved with a training checkpoint is keyed by these ids, so a resumed run
 /// finds each moment again although its parameters were created anew.
@@ -72,7 +62,7 @@ pub fn contiguous_transpose(t: Tensor<2>) -> Tensor<2> {
 }
 
 /// The transpose of a row-major `r x c` matrix.
-fn transpose(v: &[f32], r: usize, c: usize) -> Vec<f32> {
+pub(crate) fn transpose(v: &[f32], r: usize, c: usize) -> Vec<f32> {
     convert(r * c, Some((r, c)), |i| v[i])
 }
 
@@ -171,7 +161,7 @@ impl Weights {
                     shape: view.shape().to_vec(),
                     bytes: start..start + view.data().len(),
                 };
-                if w.keys.insert(canonical(&key), entry).is_some() {
+                if w.keys.insert(hub_key(&key), entry).is_some() {
                     return Err(bad(&path, format!("tensor '{key}' appears twice in the checkpoint")));
                 }
             }
@@ -188,14 +178,8 @@ impl Weights {
 
     /// Takes tensor `key` (hub spelling) as f32, checking its shape.
     pub fn take<const D: usize>(&mut self, key: &str, shape: [usize; D], device: &Device) -> Result<Tensor<D>> {
-        let values = self.take_shaped(key, &shape)?;
+        let values = self.take_stored(key, &shape, false)?;
         Ok(Tensor::from_data(TensorData::new(values, shape), device))
-    }
-
-    /// The values of tensor `key`, which must have `shape`.
-    fn take_shaped(&mut self, key: &str, shape: &[usize]) -> Result<Vec<f32>> {
-        self.check_shape(key, shape)?;
-        Ok(self.take_values(key)?.1)
     }
 
     fn check_shape(&self, key: &str, shape: &[usize]) -> Result<()> {
@@ -225,9 +209,9 @@ impl Weights {
         self.decode(key, false)
     }
 
-    /// Decodes `key` to f32, transposing a 2-D tensor on the way when asked: straight from the
-    /// mapped bytes into the one buffer that is kept, so loading holds at most the mapped pages
-    /// of one tensor besides the weights.
+    /// Decodes `key` to f32, transposing it on the way when asked (a tensor `[r, ...]` as the
+    /// matrix `[r, rest]`): straight from the mapped bytes into the one buffer that is kept, so
+    /// loading holds at most the mapped pages of one tensor besides the weights.
     fn decode(&mut self, key: &str, transposed: bool) -> Result<(Vec<usize>, Vec<f32>)> {
         let e = self.keys.get(key).ok_or_else(|| self.missing(key, None))?;
         let bad_tensor =
@@ -248,8 +232,8 @@ impl Weights {
             return Err(bad_tensor(format!("has {} bytes for shape {:?}", data.len(), e.shape)));
         }
         let rows_cols = match (transposed, e.shape.as_slice()) {
-            (true, &[r, c]) => Some((r, c)),
-            (true, other) => return Err(bad_tensor(format!("of shape {other:?} is not 2-D"))),
+            (true, &[r, ref rest @ ..]) if !rest.is_empty() => Some((r, rest.iter().product())),
+            (true, other) => return Err(bad_tensor(format!("of shape {other:?} is not a matrix"))),
             (false, _) => None,
         };
         // The tensor's pages in one call instead of a fault per page (Linux 5.14+; elsewhere
@@ -283,21 +267,30 @@ impl Weights {
         Ok((shape, values))
     }
 
-    /// Tensor `key` as a trainable parameter whose id is derived from the key (see [`param`]).
-    pub fn param<const D: usize>(&mut self, key: &str, shape: [usize; D], device: &Device) -> Result<Param<Tensor<D>>> {
-        Ok(param(key, self.take(key, shape, device)?))
+    /// Loads every parameter of `skeleton` (a module built with unloaded parameters) from its
+    /// checkpoint key: its path under `prefix` in the hub's spelling, linear weights transposed
+    /// from PyTorch's `[out, in]` (see [`crate::keys`]). Each tensor's shape is checked against
+    /// the module's; the first missing or misshapen tensor is the error.
+    pub fn load_module<M: Module>(
+        &mut self,
+        skeleton: M,
+        prefix: &str,
+        stored: &StoredShapes,
+        device: &Device,
+    ) -> Result<M> {
+        let mut loader = Loader { w: self, prefix, stored, device, path: ModulePath::default(), error: None };
+        let module = skeleton.map(&mut loader);
+        match loader.error {
+            Some(e) => Err(e),
+            None => Ok(module),
+        }
     }
 
-    /// A PyTorch `nn.Linear` (weight `[out, in]`) as a Burn `Linear` (weight `[in, out]`), the
-    /// transpose materialised in memory: a strided view would send every matmul down the
-    /// backend's slower transposed-operand path.
-    pub fn linear(&mut self, prefix: &str, d_in: usize, d_out: usize, bias: bool, device: &Device) -> Result<Linear> {
-        let key = format!("{prefix}.weight");
-        self.check_shape(&key, &[d_out, d_in])?;
-        let (_, t) = self.decode(&key, true)?;
-        let weight = param(&key, Tensor::from_data(TensorData::new(t, [d_in, d_out]), device));
-        let bias = if bias { Some(self.param(&format!("{prefix}.bias"), [d_out], device)?) } else { None };
-        Ok(Linear { weight, bias })
+    /// The values of `key`, stored with shape `stored`, in Burn's layout (transposed for a
+    /// linear weight).
+    fn take_stored(&mut self, key: &str, stored: &[usize], linear_weight: bool) -> Result<Vec<f32>> {
+        self.check_shape(key, stored)?;
+        Ok(self.decode(key, linear_weight)?.1)
     }
 
     /// Keys starting with `prefix` that were never taken.
@@ -319,6 +312,40 @@ impl Weights {
             return Err(ModelError::UnusedTensors { origin: dir.to_path_buf(), keys: refused });
         }
         Ok(skipped)
+    }
+}
+
+/// The walk of [`Weights::load_module`]: each parameter replaced by its checkpoint tensor.
+struct Loader<'a> {
+    w: &'a mut Weights,
+    prefix: &'a str,
+    stored: &'a StoredShapes,
+    device: &'a Device,
+    path: ModulePath,
+    error: Option<ModelError>,
+}
+
+impl ModuleMapper for Loader<'_> {
+    fn enter_module(&mut self, name: &str, container: &str) {
+        self.path.enter(name, container);
+    }
+    fn exit_module(&mut self, _: &str, _: &str) {
+        self.path.exit();
+    }
+    fn map_float<const D: usize>(&mut self, p: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        if self.error.is_some() {
+            return p;
+        }
+        let key = self.path.key(self.prefix);
+        let shape = p.lazy_shape();
+        let stored = self.stored.of(&key, shape.as_slice(), self.path.is_linear_weight());
+        match self.w.take_stored(&key, &stored, self.path.is_linear_weight()) {
+            Ok(values) => param(&key, Tensor::from_data(TensorData::new(values, shape), self.device)),
+            Err(e) => {
+                self.error = Some(e);
+                p
+            }
+        }
     }
 }
 

@@ -130,7 +130,7 @@ fn rgbd_with_a_zero_depth_channel_equals_rgb() {
     assert_eq!(rgbd.config.vision.in_channels, 4);
     let m3 = MaxV1::load(&tied(), &rgb, 5, &device).unwrap();
     let m4 = MaxV1::load(&tied(), &rgbd, 5, &device).unwrap();
-    assert_eq!(m4.vision.in_channels(), 4);
+    assert_eq!(m4.vlm.model.visual.in_channels(), 4);
     let img = image();
     let (w, h) = resized_size(img.width(), img.height(), &rgb.image_processor).unwrap();
     let p3 = preprocess(&img, &rgb.image_processor).unwrap();

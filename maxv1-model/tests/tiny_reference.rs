@@ -129,7 +129,7 @@ fn parity_on(device: &burn::tensor::Device, backend: Backend) {
             TensorData::new(p.pixels.data.clone(), [p.pixels.patches(), p.pixels.row_len]),
             device,
         );
-        let vision: Vec<f32> = bb.vision.forward(x, &[p.pixels.grid_thw]).into_data().try_to_vec().unwrap();
+        let vision: Vec<f32> = bb.vlm.model.visual.forward(x, &[p.pixels.grid_thw]).into_data().try_to_vec().unwrap();
         let (d, s) = max_diff(&vision, &floats(&r, "vision_output"));
         eprintln!("{backend} {name}: vision output max |diff| {d:.2e} (scale {s:.2})");
         assert!(d <= 1e-4 * s.max(1.0), "{backend} {name}: vision output");
@@ -159,16 +159,17 @@ fn parity_on(device: &burn::tensor::Device, backend: Backend) {
 #[test]
 fn kv_cache_decoding_equals_full_recomputation() {
     use burn::tensor::Device;
-    use maxv1_model::text::{KvCache, TextModel};
-    use maxv1_model::weights::Weights;
+    use maxv1_model::backbone::Backbone;
+    use maxv1_model::text::KvCache;
     let device = Device::flex();
     let dir = fixtures().join("tiny/untied");
     let cfg = QwenVlConfig::from_file(&dir.join("config.json")).unwrap();
-    let text = TextModel::load(&mut Weights::open(&dir).unwrap(), &cfg.text, &device).unwrap();
+    let vlm = Backbone::load(&dir, &device).unwrap().vlm;
+    let text = &vlm.model.language_model;
     // A text-only sequence: positions are arange on all three axes.
     let ids: Vec<u32> = vec![5, 17, 42, 99, 3, 250, 77, 12, 8, 301];
     let pos = |i: usize| [i as i64; 3];
-    let full = text.forward(
+    let full = vlm.forward(
         text.embed(&ids, cfg.image_token_id, None).unwrap(),
         &(0..ids.len()).map(pos).collect::<Vec<_>>(),
         &mut KvCache::default(),
@@ -176,7 +177,7 @@ fn kv_cache_decoding_equals_full_recomputation() {
     let full: Vec<f32> = full.logits.into_data().try_to_vec().unwrap();
     // Prefill 6 tokens, then 4 single steps.
     let mut cache = KvCache::default();
-    let mut stepped: Vec<f32> = text
+    let mut stepped: Vec<f32> = vlm
         .forward(
             text.embed(&ids[..6], cfg.image_token_id, None).unwrap(),
             &(0..6).map(pos).collect::<Vec<_>>(),
@@ -187,7 +188,7 @@ fn kv_cache_decoding_equals_full_recomputation() {
         .try_to_vec()
         .unwrap();
     for i in 6..ids.len() {
-        let o = text.forward(text.embed(&ids[i..=i], cfg.image_token_id, None).unwrap(), &[pos(i)], &mut cache);
+        let o = vlm.forward(text.embed(&ids[i..=i], cfg.image_token_id, None).unwrap(), &[pos(i)], &mut cache);
         stepped.extend(o.logits.into_data().try_to_vec::<f32>().unwrap());
     }
     let (d, s) = max_diff(&stepped, &full);

@@ -113,19 +113,19 @@ pub fn update_state(dir: &Path, state: &TrainState) -> Result<()> {
 /// The module path of the first parameter of `model` holding a NaN or an infinity.
 pub fn first_non_finite(model: &MaxV1) -> Option<String> {
     struct Finite {
-        path: crate::lora::PathStack,
+        path: maxv1_model::keys::ModulePath,
         found: Option<String>,
     }
     impl ModuleVisitor for Finite {
-        fn enter_module(&mut self, name: &str, _: &str) {
-            self.path.enter(name);
+        fn enter_module(&mut self, name: &str, container: &str) {
+            self.path.enter(name, container);
         }
         fn exit_module(&mut self, _: &str, _: &str) {
             self.path.exit();
         }
         fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
             if self.found.is_none() && !param.val().is_finite().all().into_scalar::<bool>() {
-                self.found = Some(self.path.key());
+                self.found = Some(self.path.joined());
             }
         }
     }

@@ -16,6 +16,7 @@ use std::path::Path;
 use burn::module::{Lora, Module, ModuleMapper, ModuleVisitor, Param, ParamGroup, ParamId};
 use burn::tensor::{Tensor, TensorData};
 use maxv1_model::export::{NamedTensor, SaveDtype, normal};
+use maxv1_model::keys::ModulePath;
 use maxv1_model::planner::MaxV1;
 use maxv1_model::weights::Weights;
 use rand::SeedableRng;
@@ -74,49 +75,30 @@ impl LoraConfig {
         Ok(())
     }
 
-    /// The module paths (Burn's, e.g. `text.layers.3.q_proj.weight`) that get adapters.
+    /// The module paths that get adapters: transformers' module names below [`MaxV1`]'s `vlm`
+    /// (`vlm.model.language_model.layers.3.self_attn.q_proj.weight`).
     fn patterns(&self) -> Vec<String> {
         let mut p = Vec::new();
         if !self.targets.is_empty() {
-            p.push(format!(r"^text\.layers\.\d+\.({})\.weight$", self.targets.join("|")));
+            p.push(format!(
+                r"^{VLM}model\.language_model\.layers\.\d+\.(self_attn|mlp)\.({})\.weight$",
+                self.targets.join("|")
+            ));
         }
         if self.vision {
-            p.push(format!(r"^vision\.blocks\.\d+\.({})\.weight$", VIT_PROJECTIONS.join("|")));
+            p.push(format!(r"^{VLM}model\.visual\.blocks\.\d+\.(attn|mlp)\.({})\.weight$", VIT_PROJECTIONS.join("|")));
         }
         p
     }
 }
 
-/// Tracks the module path during a visit or a map.
-#[derive(Default)]
-pub(crate) struct PathStack(Vec<String>);
-
-impl PathStack {
-    pub(crate) fn enter(&mut self, name: &str) {
-        self.0.push(name.to_string());
-    }
-    pub(crate) fn exit(&mut self) {
-        self.0.pop();
-    }
-    /// The current path, `text.layers.3.q_proj.weight`.
-    pub(crate) fn key(&self) -> String {
-        self.0.join(".")
-    }
-    /// `Some(key)` when the current parameter is a LoRA factor: `<base path>.lora_a` / `.lora_b`.
-    fn factor_key(&self) -> Option<String> {
-        match self.0.as_slice() {
-            [base @ .., lora, ab] if lora == "lora" && (ab == "a" || ab == "b") => {
-                Some(format!("{}.lora_{ab}", base.join(".")))
-            }
-            _ => None,
-        }
-    }
-}
+/// The prefix of the backbone's paths in [`MaxV1`], as a regular expression.
+const VLM: &str = r"vlm\.";
 
 /// Replaces every factor's id by a hash of its key and, where `values` has the key, its value
 /// (else `A` is drawn from `seed`, as LoRA's usual N(0, 1 / rank), and `B` is kept at zero).
 struct Factors<'a> {
-    path: PathStack,
+    path: ModulePath,
     values: Option<&'a BTreeMap<String, NamedTensor>>,
     rank: usize,
     seed: u64,
@@ -125,8 +107,8 @@ struct Factors<'a> {
 }
 
 impl ModuleMapper for Factors<'_> {
-    fn enter_module(&mut self, name: &str, _: &str) {
-        self.path.enter(name);
+    fn enter_module(&mut self, name: &str, container: &str) {
+        self.path.enter(name, container);
     }
     fn exit_module(&mut self, _: &str, _: &str) {
         self.path.exit();
@@ -165,9 +147,9 @@ pub fn attach(model: MaxV1, cfg: &LoraConfig, seed: u64) -> Result<MaxV1> {
     let group = ParamGroup::from_any_regexes(cfg.patterns())
         .map_err(|e| TrainError::Config { path: None, reason: format!("lora targets: {e:?}") })?;
     let mut model = model.apply_lora(Lora::new(cfg.rank, cfg.alpha).set_param_group(group));
-    model.head = model.head.unfreeze();
+    model.waypoint_head = model.waypoint_head.unfreeze();
     let mut f =
-        Factors { path: PathStack::default(), values: None, rank: cfg.rank, seed, seen: vec![], missing: vec![] };
+        Factors { path: ModulePath::default(), values: None, rank: cfg.rank, seed, seen: vec![], missing: vec![] };
     let model = model.map(&mut f);
     if f.seen.is_empty() {
         return Err(TrainError::Config { path: None, reason: "lora: no parameter matched the targets".into() });
@@ -186,7 +168,7 @@ pub fn restore(model: MaxV1, path: &Path) -> Result<MaxV1> {
         values.insert(key.clone(), NamedTensor { key, shape, data });
     }
     let mut f =
-        Factors { path: PathStack::default(), values: Some(&values), rank: 1, seed: 0, seen: vec![], missing: vec![] };
+        Factors { path: ModulePath::default(), values: Some(&values), rank: 1, seed: 0, seen: vec![], missing: vec![] };
     let model = model.map(&mut f);
     if let Some(k) = f.missing.first() {
         return Err(bad(format!(
@@ -204,13 +186,13 @@ pub fn restore(model: MaxV1, path: &Path) -> Result<MaxV1> {
 /// Collects the factors by key.
 #[derive(Default)]
 struct Collect {
-    path: PathStack,
+    path: ModulePath,
     out: Vec<NamedTensor>,
 }
 
 impl ModuleVisitor for Collect {
-    fn enter_module(&mut self, name: &str, _: &str) {
-        self.path.enter(name);
+    fn enter_module(&mut self, name: &str, container: &str) {
+        self.path.enter(name, container);
     }
     fn exit_module(&mut self, _: &str, _: &str) {
         self.path.exit();
@@ -233,23 +215,10 @@ pub fn adapters(model: &MaxV1) -> Vec<NamedTensor> {
 }
 
 /// transformers' module name (`Qwen2_5_VLForConditionalGeneration.named_modules()` @ 5.27.1)
-/// of an adapted Burn weight: `text.layers.3.q_proj.weight` ->
-/// `model.language_model.layers.3.self_attn.q_proj`.
-fn hf_module(burn_weight: &str) -> Option<String> {
-    let parts: Vec<&str> = burn_weight.split('.').collect();
-    let [tower, "layers" | "blocks", n, proj, "weight"] = parts[..] else { return None };
-    let group = match (tower, proj) {
-        ("text", "q_proj" | "k_proj" | "v_proj" | "o_proj") => "model.language_model.layers",
-        ("text", "gate_proj" | "up_proj" | "down_proj") => "model.language_model.layers",
-        ("vision", "qkv" | "proj" | "gate_proj" | "up_proj" | "down_proj") => "model.visual.blocks",
-        _ => return None,
-    };
-    let sub = match proj {
-        "q_proj" | "k_proj" | "v_proj" | "o_proj" => "self_attn",
-        "qkv" | "proj" => "attn",
-        _ => "mlp",
-    };
-    Some(format!("{group}.{n}.{sub}.{proj}"))
+/// of an adapted weight: its path without `vlm.` and `.weight`, as the backbone's fields nest as
+/// transformers' modules.
+fn hf_module(weight_path: &str) -> Option<&str> {
+    weight_path.strip_prefix("vlm.")?.strip_suffix(".weight")
 }
 
 impl LoraConfig {

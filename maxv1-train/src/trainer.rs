@@ -328,14 +328,15 @@ fn load_model(cfg: &TrainConfig, resume: bool, model_dir: &Path, device: &Device
         // The checkpoint holds merged weights; LoRA continues from the base and the saved factors.
         (Some(l), true) => {
             let mut m = MaxV1::load(&base_model_dir(cfg)?, &processor, cfg.seed, device)?;
-            m.head = WaypointHead::from_file(&model_dir.join(HEAD_FILE), processor.config.text.hidden_size, device)?;
+            m.waypoint_head =
+                WaypointHead::from_file(&model_dir.join(HEAD_FILE), processor.config.text.hidden_size, device)?;
             crate::lora::restore(crate::lora::attach(m, l, cfg.seed)?, &model_dir.join(crate::lora::ADAPTER_FILE))?
         }
         (Some(l), false) => crate::lora::attach(MaxV1::load(model_dir, &processor, cfg.seed, device)?, l, cfg.seed)?,
         (None, _) => MaxV1::load(model_dir, &processor, cfg.seed, device)?,
     };
     if cfg.freeze_vision {
-        model.vision = model.vision.freeze();
+        model.vlm.model.visual = model.vlm.model.visual.freeze();
     }
     let parameters = model.num_params();
     let trainable_parameters = crate::lora::trainable_parameters(&model);

@@ -27,25 +27,25 @@ use burn::tensor::{Device, Tensor};
 use self::processor::io_err;
 pub use self::processor::{Answer, CARRIED_FILES, Mode, Processor, SETTINGS_FILE, Sample, Settings};
 pub use self::waypoint_head::{COORD_SCALE, HEAD_FILE, WaypointHead};
-use crate::backbone::{embed_with_image, load_towers};
 use crate::error::{ModelError, Result};
 use crate::export::{SaveDtype, save_safetensors, save_sharded};
-use crate::text::{KvCache, TextModel, read_back};
-use crate::vision::VisionTower;
+use crate::keys::PATCH_EMBED;
+use crate::qwen_vl::QwenVl;
+use crate::text::{KvCache, read_back};
 use crate::weights::Weights;
 
 /// Waypoints per trajectory (5 s at 2 Hz).
 pub const NUM_WAYPOINTS: usize = 10;
 
-/// The trainable Max-V1 model: vision tower, language model and waypoint head.
+/// The trainable Max-V1 model: the Qwen2.5-VL backbone and the waypoint head. Module paths
+/// are checkpoint keys below `vlm.` (`vlm.model.language_model.layers.0.self_attn.q_proj`) and
+/// in the head's file (`waypoint_head.enc1`).
 #[derive(Module, Debug)]
 pub struct MaxV1 {
-    /// Vision tower.
-    pub vision: VisionTower,
-    /// Language model.
-    pub text: TextModel,
+    /// The backbone.
+    pub vlm: QwenVl,
     /// Waypoint head.
-    pub head: WaypointHead,
+    pub waypoint_head: WaypointHead,
     image_token_id: usize,
     waypoint_token_id: usize,
 }
@@ -61,26 +61,25 @@ impl MaxV1 {
     pub fn load(dir: &Path, processor: &Processor, seed: u64, device: &Device) -> Result<MaxV1> {
         let mut w = Weights::open(dir)?;
         let mut vcfg = processor.config.vision.clone();
-        let stored_channels = w.shape("visual.patch_embed.proj.weight").map(|s| s.get(1).copied().unwrap_or(0));
+        let stored_channels = w.shape(PATCH_EMBED).map(|s| s.get(1).copied().unwrap_or(0));
         let add_depth = processor.settings.fusion && stored_channels == Some(3);
         if add_depth {
             vcfg.in_channels = 3;
         }
-        let (mut vision, text) = load_towers(&mut w, dir, &vcfg, &processor.config.text, device)?;
+        let mut vlm = QwenVl::load(&mut w, dir, &vcfg, &processor.config.text, device)?;
         if add_depth {
-            vision = vision.with_depth_channel(seed ^ 0xde97);
+            vlm.model.visual = vlm.model.visual.with_depth_channel(seed ^ 0xde97);
         }
         let d = processor.config.text.hidden_size;
         let head_path = dir.join(HEAD_FILE);
-        let head = if head_path.is_file() {
+        let waypoint_head = if head_path.is_file() {
             WaypointHead::from_file(&head_path, d, device)?
         } else {
             WaypointHead::init(d, seed, device)
         };
         Ok(MaxV1 {
-            vision,
-            text,
-            head,
+            vlm,
+            waypoint_head,
             image_token_id: processor.config.image_token_id as usize,
             waypoint_token_id: processor.waypoint_id as usize,
         })
@@ -91,28 +90,24 @@ impl MaxV1 {
     /// the head in `waypoint_head.safetensors`, and the processor's files.
     pub fn save(&self, processor: &Processor, dir: &Path, dtype: SaveDtype) -> Result<()> {
         std::fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
-        let mut backbone = Vec::new();
-        self.vision.export(&mut backbone);
-        self.text.export(&mut backbone);
+        let backbone = self.vlm.export();
         if dtype.bytes_of(&backbone) > SHARD_BYTES {
             save_sharded(dir, &backbone, dtype, SHARD_BYTES)?;
         } else {
             save_safetensors(&dir.join("model.safetensors"), &backbone, dtype)?;
         }
-        let mut head = Vec::new();
-        self.head.export(&mut head);
-        save_safetensors(&dir.join(HEAD_FILE), &head, SaveDtype::F32)?;
+        save_safetensors(&dir.join(HEAD_FILE), &self.waypoint_head.export(), SaveDtype::F32)?;
         processor.save(dir)
     }
 
     /// Vision features merged into the token embeddings of `ids`.
     fn embed(&self, s: &Sample, ids: &[u32], device: &Device) -> Result<Tensor<2>> {
-        embed_with_image(&self.vision, &self.text, &s.pixels, ids, self.image_token_id as u32, device)
+        self.vlm.embed_image(&s.pixels, ids, self.image_token_id as u32, device)
     }
 
     /// The device of the model's parameters.
     pub fn device(&self) -> Device {
-        self.head.device()
+        self.waypoint_head.device()
     }
 
     /// Teacher-forced (or mixed-input) pass over a regression sample: `prev[t]` is the waypoint
@@ -127,10 +122,10 @@ impl MaxV1 {
             return Err(ModelError::NotWaypointSample { answer_tokens: n });
         }
         let emb = self.embed(s, &s.ids, &device)?;
-        let answer = emb.clone().narrow(0, s.prompt_len, n) + self.head.encode(prev);
+        let answer = emb.clone().narrow(0, s.prompt_len, n) + self.waypoint_head.encode(prev);
         let emb = Tensor::cat(vec![emb.narrow(0, 0, s.prompt_len), answer], 0);
-        let h = self.text.hidden(emb, &s.positions, &mut KvCache::default());
-        Ok(self.head.decode(h.narrow(0, s.prompt_len, n)))
+        let h = self.vlm.hidden(emb, &s.positions, &mut KvCache::default());
+        Ok(self.waypoint_head.decode(h.narrow(0, s.prompt_len, n)))
     }
 
     /// Prefills the prompt of `s` into `cache`; returns the final hidden state of its last token.
@@ -138,7 +133,7 @@ impl MaxV1 {
         let device = self.device();
         let ids = &s.ids[..s.prompt_len];
         let emb = self.embed(s, ids, &device)?;
-        let h = self.text.hidden(emb, &s.positions[..s.prompt_len], cache);
+        let h = self.vlm.hidden(emb, &s.positions[..s.prompt_len], cache);
         Ok(h.narrow(0, s.prompt_len - 1, 1))
     }
 
@@ -149,13 +144,14 @@ impl MaxV1 {
         let device = self.device();
         let mut cache = KvCache::default();
         self.prefill(s, &mut cache)?;
-        let token = self.text.embed(&[self.waypoint_token_id as u32], self.image_token_id as u32, None)?;
+        let token =
+            self.vlm.model.language_model.embed(&[self.waypoint_token_id as u32], self.image_token_id as u32, None)?;
         let mut prev = Tensor::<2>::zeros([1, 2], &device);
         let mut out = [[0.0f32; 2]; NUM_WAYPOINTS];
         for (t, slot) in out.iter_mut().enumerate() {
             let pos = (s.prompt_len + t) as i64 + s.rope_delta;
-            let h = self.text.hidden(token.clone() + self.head.encode(prev), &[[pos; 3]], &mut cache);
-            let w = self.head.decode(h);
+            let h = self.vlm.hidden(token.clone() + self.waypoint_head.encode(prev), &[[pos; 3]], &mut cache);
+            let w = self.waypoint_head.decode(h);
             let v = read_back(w.clone(), "waypoints")?;
             if !v.iter().all(|x| x.is_finite()) {
                 return Err(ModelError::NonFinite { step: t + 1, value: v });
@@ -176,8 +172,8 @@ impl MaxV1 {
             return Err(ModelError::MissingAnswer);
         }
         let emb = self.embed(s, &s.ids, &device)?;
-        let h = self.text.hidden(emb, &s.positions, &mut KvCache::default());
-        Ok(self.text.logits(h.narrow(0, s.prompt_len - 1, n)))
+        let h = self.vlm.hidden(emb, &s.positions, &mut KvCache::default());
+        Ok(self.vlm.logits(h.narrow(0, s.prompt_len - 1, n)))
     }
 
     /// Text baseline, inference: greedy decoding with the KV cache until a token of `stop` or
@@ -185,8 +181,8 @@ impl MaxV1 {
     pub fn generate_text(&self, s: &Sample, max_new: usize, stop: &[u32]) -> Result<Vec<u32>> {
         let mut cache = KvCache::default();
         let h = self.prefill(s, &mut cache)?;
-        let last = read_back(self.text.logits(h), "logits")?;
+        let last = read_back(self.vlm.logits(h), "logits")?;
         let first_pos = s.prompt_len as i64 + s.rope_delta;
-        self.text.greedy(&last, first_pos, max_new, stop, self.image_token_id as u32, &mut cache)
+        self.vlm.greedy(&last, first_pos, max_new, stop, self.image_token_id as u32, &mut cache)
     }
 }

@@ -14,7 +14,9 @@ use burn::tensor::{Device, Tensor, TensorData};
 use rand::SeedableRng;
 
 use crate::error::{ModelError, Result};
-use crate::export::{NamedTensor, normal, push_linear};
+use crate::export::{NamedTensor, normal, tensors_of};
+use crate::keys::StoredShapes;
+use crate::layers;
 use crate::weights::{Weights, contiguous_transpose, param};
 
 /// Metres per unit inside the waypoint head.
@@ -46,30 +48,31 @@ fn linear(key: &str, d_in: usize, d_out: usize, rng: &mut impl rand::Rng, device
     Linear { weight: param(&format!("{key}.weight"), w), bias: Some(param(&format!("{key}.bias"), b)) }
 }
 
-const HEAD_LAYERS: [&str; 4] = ["waypoint_head.enc1", "waypoint_head.enc2", "waypoint_head.dec1", "waypoint_head.dec2"];
+/// The head's keys in [`HEAD_FILE`] are its module paths under this prefix.
+const PREFIX: &str = "waypoint_head.";
 
 impl WaypointHead {
     /// A fresh head for an LLM of width `d`, from `seed`.
     pub fn init(d: usize, seed: u64, device: &Device) -> Self {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        let [e1, e2, d1, d2] = HEAD_LAYERS;
+        let mut layer = |name: &str, d_in, d_out| linear(&format!("{PREFIX}{name}"), d_in, d_out, &mut rng, device);
         WaypointHead {
-            enc1: linear(e1, 2, d, &mut rng, device),
-            enc2: linear(e2, d, d, &mut rng, device),
-            dec1: linear(d1, d, d, &mut rng, device),
-            dec2: linear(d2, d, 2, &mut rng, device),
+            enc1: layer("enc1", 2, d),
+            enc2: layer("enc2", d, d),
+            dec1: layer("dec1", d, d),
+            dec2: layer("dec2", d, 2),
         }
+    }
+
+    /// A head for width `d` with unloaded parameters (see [`crate::layers`]).
+    fn skeleton(d: usize, device: &Device) -> Self {
+        let layer = |d_in, d_out| layers::linear(d_in, d_out, true, device);
+        WaypointHead { enc1: layer(2, d), enc2: layer(d, d), dec1: layer(d, d), dec2: layer(d, 2) }
     }
 
     /// Loads a head saved by [`WaypointHead::export`].
     pub fn load(w: &mut Weights, d: usize, device: &Device) -> Result<Self> {
-        let [e1, e2, d1, d2] = HEAD_LAYERS;
-        Ok(WaypointHead {
-            enc1: w.linear(e1, 2, d, true, device)?,
-            enc2: w.linear(e2, d, d, true, device)?,
-            dec1: w.linear(d1, d, d, true, device)?,
-            dec2: w.linear(d2, d, 2, true, device)?,
-        })
+        w.load_module(WaypointHead::skeleton(d, device), PREFIX, &StoredShapes::default(), device)
     }
 
     /// Loads the head file of a Max-V1 checkpoint ([`HEAD_FILE`]); every tensor must be used.
@@ -83,10 +86,10 @@ impl WaypointHead {
     }
 
     /// The head's tensors (PyTorch layout).
-    pub fn export(&self, out: &mut Vec<NamedTensor>) {
-        for (k, l) in HEAD_LAYERS.iter().zip([&self.enc1, &self.enc2, &self.dec1, &self.dec2]) {
-            push_linear(out, k, l);
-        }
+    pub fn export(&self) -> Vec<NamedTensor> {
+        let mut out = Vec::new();
+        tensors_of(self, PREFIX, &StoredShapes::default(), &mut out);
+        out
     }
 
     /// The device of the head's parameters.

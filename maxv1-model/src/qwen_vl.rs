@@ -1,0 +1,222 @@
+//! The Qwen2.5-VL module tree (transformers `modeling_qwen2_5_vl.py` @ 5.27.1,
+//! `Qwen2_5_VLForConditionalGeneration`): `model.visual` (the vision tower),
+//! `model.language_model` (the decoder) and `lm_head`, each field named and nested as
+//! transformers' module, so a parameter's path is its checkpoint key (see [`crate::keys`]).
+//! The inspector's [`crate::backbone::Backbone`] and the planner's [`crate::planner::MaxV1`]
+//! both hold one.
+
+use std::path::Path;
+
+use burn::module::Module;
+use burn::nn::Linear;
+use burn::tensor::{Device, Tensor, TensorData};
+
+use crate::config::{TextConfig, VisionConfig};
+use crate::error::Result;
+use crate::export::{NamedTensor, tensors_of};
+use crate::keys::StoredShapes;
+use crate::layers::linear;
+use crate::preprocess::PixelValues;
+use crate::text::{KvCache, TextModel, TextOutput, argmax, read_back};
+use crate::vision::VisionTower;
+use crate::weights::Weights;
+
+/// `Qwen2_5_VLModel`: the two towers.
+#[derive(Module, Debug)]
+pub struct QwenVlModel {
+    /// The vision tower.
+    pub visual: VisionTower,
+    /// The language model.
+    pub language_model: TextModel,
+}
+
+/// `Qwen2_5_VLForConditionalGeneration`: the towers and the LM head.
+#[derive(Module, Debug)]
+pub struct QwenVl {
+    /// The two towers.
+    pub model: QwenVlModel,
+    /// The LM head; `None` when it is tied to the token embedding.
+    pub lm_head: Option<Linear>,
+}
+
+impl QwenVl {
+    /// The model of these configs with unloaded parameters (see [`crate::layers`]).
+    pub fn skeleton(vision: &VisionConfig, text: &TextConfig, device: &Device) -> Self {
+        QwenVl {
+            model: QwenVlModel {
+                visual: VisionTower::skeleton(vision, device),
+                language_model: TextModel::skeleton(text, device),
+            },
+            lm_head: (!text.tie_word_embeddings).then(|| linear(text.hidden_size, text.vocab_size, false, device)),
+        }
+    }
+
+    /// Loads the model from the open weights of checkpoint `dir` in one walk over the tree;
+    /// tensors beyond the architecture follow [`Weights::check_unused`]. The one loader of both
+    /// the backbone and the planner.
+    pub fn load(
+        w: &mut Weights,
+        dir: &Path,
+        vision: &VisionConfig,
+        text: &TextConfig,
+        device: &Device,
+    ) -> Result<Self> {
+        let skeleton = QwenVl::skeleton(vision, text, device);
+        let stored = skeleton.stored_shapes();
+        let model = w.load_module(skeleton, "", &stored, device)?;
+        for k in w.check_unused(dir, text.tie_word_embeddings)? {
+            tracing::warn!("{}: '{k}' skipped: the head is tied to the embedding", dir.display());
+        }
+        Ok(model)
+    }
+
+    /// What the tree alone does not say about the stored shapes (the Conv3d patch embedding).
+    pub fn stored_shapes(&self) -> StoredShapes {
+        StoredShapes { patch_embed: Some(self.model.visual.patch_embed_shape()) }
+    }
+
+    /// Every tensor in the checkpoint's layout and key spelling, LoRA adapters merged. Walked a
+    /// block or layer at a time, so merging adapters holds one layer's merged copy at a time,
+    /// not the model's.
+    pub fn export(&self) -> Vec<NamedTensor> {
+        let (stored, mut out) = (self.stored_shapes(), Vec::new());
+        self.model.visual.export("model.visual.", &stored, &mut out);
+        self.model.language_model.export("model.language_model.", &stored, &mut out);
+        if let Some(head) = &self.lm_head {
+            tensors_of(head, "lm_head.", &stored, &mut out);
+        }
+        out
+    }
+
+    /// The token embeddings of `ids` with the image's vision features in the rows of its image
+    /// tokens: the one path from pixels to the language model's input.
+    pub fn embed_image(
+        &self,
+        pixels: &PixelValues,
+        ids: &[u32],
+        image_token_id: u32,
+        device: &Device,
+    ) -> Result<Tensor<2>> {
+        let x =
+            Tensor::<2>::from_data(TensorData::new(pixels.data.clone(), [pixels.patches(), pixels.row_len]), device);
+        let features = self.model.visual.forward(x, &[pixels.grid_thw]);
+        self.model.language_model.embed(ids, image_token_id, Some(features))
+    }
+
+    /// Runs the decoder over `x` (new tokens) after the tokens in `cache`, appending to it:
+    /// every layer's input, the final state and the logits.
+    ///
+    /// # Shapes
+    /// `x`: `[L, D]`, `positions`: L -> hidden states and logits of the L new tokens
+    pub fn forward(&self, x: Tensor<2>, positions: &[[i64; 3]], cache: &mut KvCache) -> TextOutput {
+        let hidden_states = self.model.language_model.hidden_states(x, positions, cache);
+        let logits = self.logits(hidden_states.last().expect("the final state").clone());
+        TextOutput { hidden_states, logits }
+    }
+
+    /// The final normalised hidden state `[L, D]` only, no logits: the waypoint head reads
+    /// hidden states, and a `[L, 151936]` logits matrix would dominate the cost of a step.
+    pub fn hidden(&self, x: Tensor<2>, positions: &[[i64; 3]], cache: &mut KvCache) -> Tensor<2> {
+        self.model.language_model.hidden(x, positions, cache)
+    }
+
+    /// The LM head (the tied embedding when there is no `lm_head`): `[L, D] -> [L, vocab rows]`.
+    pub fn logits(&self, h: Tensor<2>) -> Tensor<2> {
+        match &self.lm_head {
+            Some(head) => head.forward(h),
+            None => h.matmul(self.model.language_model.embedding().transpose()),
+        }
+    }
+
+    /// Greedy decoding with the KV cache after a prefill whose last logits are `last`: the
+    /// tokens after the prompt, the first at M-RoPE position `first_pos` (all three axes, as
+    /// every text token after the image), until a token of `stop` (not included) or `max_new`
+    /// tokens. The last token kept is never fed back: nothing reads what would follow it.
+    pub fn greedy(
+        &self,
+        last: &[f32],
+        first_pos: i64,
+        max_new: usize,
+        stop: &[u32],
+        image_token_id: u32,
+        cache: &mut KvCache,
+    ) -> Result<Vec<u32>> {
+        let mut out = Vec::with_capacity(max_new);
+        let mut next = argmax(last);
+        while !stop.contains(&next) && out.len() < max_new {
+            out.push(next);
+            if out.len() == max_new {
+                break;
+            }
+            let pos = first_pos + out.len() as i64 - 1;
+            let x = self.model.language_model.embed(&[next], image_token_id, None)?;
+            next = argmax(&read_back(self.logits(self.hidden(x, &[[pos; 3]], cache)), "logits")?);
+        }
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::QwenVlConfig;
+    use crate::error::ModelError;
+    use crate::export::{SaveDtype, hf_layout, random_weights, save_safetensors};
+
+    fn tiny(name: &str) -> (std::path::PathBuf, QwenVlConfig) {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny").join(name);
+        let cfg = QwenVlConfig::from_file(&dir.join("config.json")).unwrap();
+        (dir, cfg)
+    }
+
+    #[test]
+    fn one_walk_loads_and_saves_every_checkpoint_tensor_unchanged() {
+        let device = Device::flex();
+        for name in ["tied", "untied"] {
+            let (dir, cfg) = tiny(name);
+            let vlm = QwenVl::load(&mut Weights::open(&dir).unwrap(), &dir, &cfg.vision, &cfg.text, &device).unwrap();
+            let saved = vlm.export();
+            let keys: Vec<(String, Vec<usize>)> = saved.iter().map(|t| (t.key.clone(), t.shape.clone())).collect();
+            assert_eq!(keys, hf_layout(&cfg), "{name}: the export's keys and shapes are the layout's, in order");
+            assert_eq!(
+                keys[0],
+                ("visual.patch_embed.proj.weight".into(), vlm.model.visual.patch_embed_shape().to_vec())
+            );
+            let mut w = Weights::open(&dir).unwrap();
+            for t in &saved {
+                assert_eq!(w.take_values(&t.key).unwrap(), (t.shape.clone(), t.data.clone()), "{name}: {}", t.key);
+            }
+        }
+    }
+
+    #[test]
+    fn a_missing_or_misshapen_tensor_is_named_with_its_stored_shape() {
+        let device = Device::flex();
+        let (_, cfg) = tiny("untied");
+        let d = tempfile::tempdir().unwrap();
+        let mut tensors = random_weights(&cfg, 3);
+        let q = tensors.iter().position(|t| t.key == "model.layers.1.self_attn.q_proj.weight").unwrap();
+        let removed = tensors.remove(q);
+        save_safetensors(&d.path().join("model.safetensors"), &tensors, SaveDtype::F32).unwrap();
+        let e =
+            QwenVl::load(&mut Weights::open(d.path()).unwrap(), d.path(), &cfg.vision, &cfg.text, &device).unwrap_err();
+        assert!(
+            matches!(&e, ModelError::MissingTensor { key, expected: Some(s), .. }
+                if key == "model.layers.1.self_attn.q_proj.weight" && *s == removed.shape),
+            "{e:?}"
+        );
+        // A linear weight stored as Burn's [in, out] instead of PyTorch's [out, in].
+        tensors.insert(q, removed);
+        let g = tensors.iter().position(|t| t.key == "model.layers.1.mlp.gate_proj.weight").unwrap();
+        let stored = tensors[g].shape.clone();
+        tensors[g].shape.reverse();
+        save_safetensors(&d.path().join("model.safetensors"), &tensors, SaveDtype::F32).unwrap();
+        let e =
+            QwenVl::load(&mut Weights::open(d.path()).unwrap(), d.path(), &cfg.vision, &cfg.text, &device).unwrap_err();
+        assert!(
+            matches!(&e, ModelError::ShapeMismatch { key, expected, found, .. }
+                if key == "model.layers.1.mlp.gate_proj.weight" && *expected == stored && found[0] == stored[1]),
+            "{e:?}"
+        );
+    }
+}
