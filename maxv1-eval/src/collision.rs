@@ -127,19 +127,35 @@ pub struct CollisionReport {
     pub skipped_gt_collisions: usize,
     /// Counted sample-steps per step.
     pub n_per_step: Vec<usize>,
+    /// Every counted sample-step where the prediction collides, in input order: which samples
+    /// to look at (and draw) when the rate is high.
+    #[serde(default)]
+    pub hits: Vec<CollisionHit>,
 }
 
-/// Collision rates of `preds` against the future agents of each sample.
+/// One sample-step where the predicted ego box overlaps an agent's.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct CollisionHit {
+    /// The sample.
+    pub sample_token: String,
+    /// The waypoint, 1..=10 (at `0.5 x step` s).
+    pub step: usize,
+}
+
+/// Collision rates of `preds` against the future agents of each sample (`tokens` names them
+/// in [`CollisionReport::hits`]).
 pub fn collision_rates(
     preds: &[Prediction],
     gts: &[Trajectory],
     agents: &[&FutureAgents],
+    tokens: &[&str],
     protocol: Protocol,
 ) -> CollisionReport {
     let mut hits = [0usize; NUM_WAYPOINTS];
     let mut n = [0usize; NUM_WAYPOINTS];
     let mut skipped = 0;
-    for ((p, g), a) in preds.iter().zip(gts).zip(agents) {
+    let mut listed = Vec::new();
+    for (((p, g), a), token) in preds.iter().zip(gts).zip(agents).zip(tokens) {
         let (pe, ge) = (ego_boxes(&p.points), ego_boxes(&g.points));
         for k in 0..NUM_WAYPOINTS {
             let Some(boxes) = a.steps.get(k).filter(|_| g.valid[k]) else { continue };
@@ -150,6 +166,7 @@ pub fn collision_rates(
             n[k] += 1;
             if boxes.iter().any(|b| intersects(&pe[k], b)) {
                 hits[k] += 1;
+                listed.push(CollisionHit { sample_token: token.to_string(), step: k + 1 });
             }
         }
     }
@@ -169,6 +186,7 @@ pub fn collision_rates(
         per_step,
         skipped_gt_collisions: skipped,
         n_per_step: n.to_vec(),
+        hits: listed,
     }
 }
 
@@ -300,8 +318,10 @@ mod tests {
         for k in 3..10 {
             pred.points[k][1] = 3.0;
         }
-        let r = collision_rates(&[pred], &[gt], &[&agents], Protocol::Valid);
+        let r = collision_rates(&[pred], &[gt], &[&agents], &["s0"], Protocol::Valid);
         assert_eq!(r.per_step[3], Some(1.0));
+        // The car (x 18..22) overlaps the swerved ego box at x = 20 only: waypoint 4.
+        assert_eq!(r.hits, vec![CollisionHit { sample_token: "s0".into(), step: 4 }]);
         assert_eq!(r.per_step[0], Some(0.0));
         assert_eq!(r.skipped_gt_collisions, 0);
         // 2 s: steps 0..4, one hit -> 0.25.
@@ -309,13 +329,13 @@ mod tests {
         // An agent on the GT path: those steps are skipped, not counted.
         let blocking =
             FutureAgents { steps: vec![vec![Rect { center: [10.5, 0.0], length: 4.0, width: 1.8, yaw: 0.0 }]; 10] };
-        let r = collision_rates(&[pred], &[gt], &[&blocking], Protocol::Valid);
+        let r = collision_rates(&[pred], &[gt], &[&blocking], &["s0"], Protocol::Valid);
         assert!(r.skipped_gt_collisions >= 1);
         assert!(r.n_per_step[1] == 0);
         // Invalid steps are not counted.
         let mut short = gt;
         short.valid[5..].fill(false);
-        let r = collision_rates(&[pred], &[short], &[&agents], Protocol::Valid);
+        let r = collision_rates(&[pred], &[short], &[&agents], &["s0"], Protocol::Valid);
         assert_eq!(r.n_per_step[6], 0);
         assert_eq!(r.per_step[6], None);
     }

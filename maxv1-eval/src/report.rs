@@ -205,7 +205,8 @@ pub fn build_report(
         Some(a) => {
             let empty = FutureAgents::default();
             let per: Vec<&FutureAgents> = j.gt.iter().map(|r| a.get(&r.sample_token).unwrap_or(&empty)).collect();
-            Some(collision_rates(&j.preds, &gts, &per, opts.protocol))
+            let tokens: Vec<&str> = j.gt.iter().map(|r| r.sample_token.as_str()).collect();
+            Some(collision_rates(&j.preds, &gts, &per, &tokens, opts.protocol))
         }
     };
     let mut failed_by_type: BTreeMap<String, usize> =
@@ -348,12 +349,14 @@ impl Report {
         s.push('.');
         if let Some(c) = &self.collision {
             s.push_str(&format!(
-                "\nCollision rate (%): 1s {:.2} | 2s {:.2} | 3s {:.2} | Avg. {:.2} ({} sample-steps skipped where the ground truth collides).",
+                "\nCollision rate (%): 1s {:.2} | 2s {:.2} | 3s {:.2} | Avg. {:.2} ({} sample-steps skipped where the ground truth collides; {} colliding sample-steps in {} samples, listed in report.json's collision.hits).",
                 100.0 * c.at_1s,
                 100.0 * c.at_2s,
                 100.0 * c.at_3s,
                 100.0 * c.avg,
-                c.skipped_gt_collisions
+                c.skipped_gt_collisions,
+                c.hits.len(),
+                c.hits.iter().map(|h| h.sample_token.as_str()).collect::<std::collections::BTreeSet<_>>().len()
             ));
         }
         s

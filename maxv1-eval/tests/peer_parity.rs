@@ -70,6 +70,16 @@ fn report_matches_numpy_reference() {
         }
         assert!(c.per_step.iter().flatten().any(|&v| v > 0.0), "the fixture exercises collisions");
         assert!(c.skipped_gt_collisions > 0, "the fixture exercises skipped ground-truth collisions");
+        // The listed hits are the counted ones, step by step, and name samples of the set.
+        for k in 0..10 {
+            let listed = c.hits.iter().filter(|h| h.step == k + 1).count();
+            let counted = match protocol {
+                Protocol::Valid => c.per_step[k].unwrap() * c.n_per_step[k] as f64,
+                Protocol::Uniad => c.per_step[k].unwrap() * gt.len() as f64,
+            };
+            assert_eq!(listed, counted.round() as usize, "{key} hits listed at step {}", k + 1);
+        }
+        assert!(c.hits.iter().all(|h| gt.iter().any(|g| g.sample_token == h.sample_token)));
     }
     // The fixture is built so that the two protocols disagree at 3 s.
     let v = build_report(&gt, &preds, None, &ReportOptions::default()).unwrap();
