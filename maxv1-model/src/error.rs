@@ -54,6 +54,23 @@ pub enum ModelError {
         /// The shape the configuration implies, when known.
         expected: Option<Vec<usize>>,
     },
+    /// Several tensors the architecture needs are not in the checkpoint: all of them, with the
+    /// shapes the configuration implies.
+    #[error(
+        "{}: {} tensors the architecture of config.json needs are missing, first '{}' (expected shape {:?}): {}{}",
+        .origin.display(),
+        .keys.len(),
+        .keys[0].0,
+        .keys[0].1,
+        .keys.iter().take(8).map(|k| k.0.clone()).collect::<Vec<_>>().join(", "),
+        if .keys.len() > 8 { ", ..." } else { "" }
+    )]
+    MissingTensors {
+        /// The checkpoint folder or file.
+        origin: PathBuf,
+        /// Every missing key (hub spelling) with its expected shape (at least two).
+        keys: Vec<(String, Vec<usize>)>,
+    },
     /// Checkpoint tensors the architecture of `config.json` does not have.
     #[error(
         "{}: {} checkpoint tensor(s) that the architecture of config.json does not have, first '{}' ({}{})",

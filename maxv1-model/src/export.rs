@@ -33,23 +33,25 @@ pub struct NamedTensor {
 /// [`crate::keys`]): hub-spelled keys, linear weights transposed to PyTorch's `[out, in]`, LoRA
 /// adapters merged into their weights.
 pub fn tensors_of<M: Module>(module: &M, prefix: &str, stored: &StoredShapes, out: &mut Vec<NamedTensor>) {
-    let mut e = Exporter { prefix, stored, path: ModulePath::default(), out };
+    let mut e = Exporter { prefix, stored, path: ModulePath::default(), out, values: true };
     module.clone().materialize().visit(&mut e);
 }
 
 /// Every parameter's checkpoint key and stored shape under `prefix`, in the module's order;
 /// unloaded parameters stay unloaded.
 pub fn layout_of<M: Module>(module: &M, prefix: &str, stored: &StoredShapes) -> Vec<(String, Vec<usize>)> {
-    let mut l = Layout { prefix, stored, path: ModulePath::default(), out: Vec::new() };
-    module.visit(&mut l);
-    l.out
+    let mut out = Vec::new();
+    module.visit(&mut Exporter { prefix, stored, path: ModulePath::default(), out: &mut out, values: false });
+    out.into_iter().map(|t| (t.key, t.shape)).collect()
 }
 
+/// The walk of [`tensors_of`] and (without `values`, reading only shapes) [`layout_of`].
 struct Exporter<'a> {
     prefix: &'a str,
     stored: &'a StoredShapes,
     path: ModulePath,
     out: &'a mut Vec<NamedTensor>,
+    values: bool,
 }
 
 impl ModuleVisitor for Exporter<'_> {
@@ -61,36 +63,19 @@ impl ModuleVisitor for Exporter<'_> {
     }
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
         let (key, linear) = (self.path.key(self.prefix), self.path.is_linear_weight());
-        let t = param.val();
-        let dims = t.dims();
-        let data = t.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 tensor data");
-        let data = match dims[..] {
-            [d_in, d_out] if linear => transpose(&data, d_in, d_out),
-            _ => data,
+        let (dims, data) = if self.values {
+            let t = param.val();
+            let dims = t.dims().to_vec();
+            let data = t.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 tensor data");
+            match dims[..] {
+                [d_in, d_out] if linear => (dims, transpose(&data, d_in, d_out)),
+                _ => (dims, data),
+            }
+        } else {
+            (param.lazy_shape().to_vec(), Vec::new())
         };
         let shape = self.stored.of(&key, &dims, linear);
         self.out.push(NamedTensor { key, shape, data });
-    }
-}
-
-struct Layout<'a> {
-    prefix: &'a str,
-    stored: &'a StoredShapes,
-    path: ModulePath,
-    out: Vec<(String, Vec<usize>)>,
-}
-
-impl ModuleVisitor for Layout<'_> {
-    fn enter_module(&mut self, name: &str, container: &str) {
-        self.path.enter(name, container);
-    }
-    fn exit_module(&mut self, _: &str, _: &str) {
-        self.path.exit();
-    }
-    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        let key = self.path.key(self.prefix);
-        let shape = self.stored.of(&key, param.lazy_shape().as_slice(), self.path.is_linear_weight());
-        self.out.push((key, shape));
     }
 }
 

@@ -205,6 +205,16 @@ mod tests {
                 if key == "model.layers.1.self_attn.q_proj.weight" && *s == removed.shape),
             "{e:?}"
         );
+        // Every missing tensor is named, with its shape.
+        let v = tensors.iter().position(|t| t.key == "visual.merger.mlp.2.bias").unwrap();
+        let bias = tensors.remove(v);
+        save_safetensors(&d.path().join("model.safetensors"), &tensors, SaveDtype::F32).unwrap();
+        let e =
+            QwenVl::load(&mut Weights::open(d.path()).unwrap(), d.path(), &cfg.vision, &cfg.text, &device).unwrap_err();
+        let want = vec![(bias.key.clone(), bias.shape.clone()), (removed.key.clone(), removed.shape.clone())];
+        assert!(matches!(&e, ModelError::MissingTensors { keys, .. } if *keys == want), "{e:?}");
+        assert!(e.to_string().contains("2 tensors the architecture of config.json needs are missing"), "{e}");
+        tensors.insert(v, bias);
         // A linear weight stored as Burn's [in, out] instead of PyTorch's [out, in].
         tensors.insert(q, removed);
         let g = tensors.iter().position(|t| t.key == "model.layers.1.mlp.gate_proj.weight").unwrap();

@@ -195,13 +195,17 @@ impl Weights {
         }
     }
 
-    /// The error for a tensor that is not there, naming the checkpoint (its folder when sharded).
+    /// The error for a tensor that is not there, naming the checkpoint.
     fn missing(&self, key: &str, expected: Option<&[usize]>) -> ModelError {
-        let origin = match &self.files[..] {
+        ModelError::MissingTensor { key: key.into(), origin: self.origin(), expected: expected.map(<[usize]>::to_vec) }
+    }
+
+    /// The checkpoint: its file, or its folder when sharded.
+    fn origin(&self) -> PathBuf {
+        match &self.files[..] {
             [(file, _)] => file.clone(),
             files => files.first().and_then(|(f, _)| f.parent()).map(Path::to_path_buf).unwrap_or_default(),
-        };
-        ModelError::MissingTensor { key: key.into(), origin, expected: expected.map(<[usize]>::to_vec) }
+        }
     }
 
     /// Takes tensor `key` (hub spelling) of any shape: its shape and its values as f32.
@@ -270,7 +274,8 @@ impl Weights {
     /// Loads every parameter of `skeleton` (a module built with unloaded parameters) from its
     /// checkpoint key: its path under `prefix` in the hub's spelling, linear weights transposed
     /// from PyTorch's `[out, in]` (see [`crate::keys`]). Each tensor's shape is checked against
-    /// the module's; the first missing or misshapen tensor is the error.
+    /// the module's. Missing tensors are all named in one error; a misshapen or unreadable one
+    /// stops the walk.
     pub fn load_module<M: Module>(
         &mut self,
         skeleton: M,
@@ -278,11 +283,18 @@ impl Weights {
         stored: &StoredShapes,
         device: &Device,
     ) -> Result<M> {
-        let mut loader = Loader { w: self, prefix, stored, device, path: ModulePath::default(), error: None };
+        let mut loader =
+            Loader { w: self, prefix, stored, device, path: ModulePath::default(), missing: Vec::new(), error: None };
         let module = skeleton.map(&mut loader);
-        match loader.error {
-            Some(e) => Err(e),
-            None => Ok(module),
+        let Loader { mut missing, error, .. } = loader;
+        match (error, missing.len()) {
+            (Some(e), _) => Err(e),
+            (None, 0) => Ok(module),
+            (None, 1) => {
+                let (key, shape) = missing.remove(0);
+                Err(self.missing(&key, Some(&shape)))
+            }
+            (None, _) => Err(ModelError::MissingTensors { origin: self.origin(), keys: missing }),
         }
     }
 
@@ -322,6 +334,7 @@ struct Loader<'a> {
     stored: &'a StoredShapes,
     device: &'a Device,
     path: ModulePath,
+    missing: Vec<(String, Vec<usize>)>,
     error: Option<ModelError>,
 }
 
@@ -341,6 +354,10 @@ impl ModuleMapper for Loader<'_> {
         let stored = self.stored.of(&key, shape.as_slice(), self.path.is_linear_weight());
         match self.w.take_stored(&key, &stored, self.path.is_linear_weight()) {
             Ok(values) => param(&key, Tensor::from_data(TensorData::new(values, shape), self.device)),
+            Err(ModelError::MissingTensor { .. }) => {
+                self.missing.push((key, stored));
+                p
+            }
             Err(e) => {
                 self.error = Some(e);
                 p
