@@ -7,8 +7,8 @@ use maxv1_model::device::{Backend, Placement, Precision};
 /// configuration file's value).
 #[derive(Debug, Args, Default, Clone, Copy)]
 pub struct DeviceArgs {
-    /// Compute backend: flex (CPU, default), ndarray (CPU), wgpu, cuda; the last three only in a
-    /// build with the Cargo feature of the same name (`cargo build --release --features wgpu`).
+    /// Compute backend: flex (CPU, default), ndarray (CPU), wgpu (GPU through Vulkan / Metal /
+    /// DX12), cuda (only in a build with `--features cuda`).
     #[arg(long)]
     pub backend: Option<Backend>,
     /// Device index on the backend (default: its first, for wgpu its best, device).

@@ -155,10 +155,10 @@ mod tests {
         (a - b).abs().max().into_scalar::<f32>()
     }
 
-    /// A device of every backend of this build (flex; ndarray by default; wgpu, cuda by feature):
-    /// the attention is one code path over Burn's ops, checked on each.
+    /// A device of every backend under test (flex, ndarray; wgpu, cuda where their driver is:
+    /// `Backend::under_test`): the attention is one code path over Burn's ops, checked on each.
     fn devices() -> Vec<Device> {
-        crate::device::Backend::available().into_iter().map(|b| b.device(None).expect("a built backend")).collect()
+        crate::device::Backend::under_test().into_iter().map(|b| b.device(None).expect("a built backend")).collect()
     }
 
     fn random(shape: [usize; 3], seed: u64, device: &Device) -> Tensor<3> {

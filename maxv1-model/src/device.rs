@@ -4,7 +4,8 @@
 //! `flex` (Burn's SIMD + rayon CPU backend) is always there. `ndarray` (CPU, f32 only), `wgpu`
 //! (Vulkan / Metal / DX12 GPUs; also llvmpipe's software Vulkan on a CPU machine) and `cuda`
 //! (NVIDIA, needs the CUDA toolkit; its build downloads an LLVM bundle) are Cargo features of
-//! the same names, off by default because they add minutes of build and need drivers.
+//! the same names. ndarray and wgpu are in the default build (wgpu opens the system's GPU driver
+//! at run time, so building needs none); cuda is opt-in.
 
 use std::fmt;
 use std::str::FromStr;
@@ -71,6 +72,35 @@ impl Backend {
         ALL_BACKENDS.into_iter().filter(|b| b.compiled()).collect()
     }
 
+    /// Whether the backend runs on a GPU driver (a machine without one cannot make its device).
+    pub fn needs_driver(self) -> bool {
+        matches!(self, Backend::Wgpu | Backend::Cuda)
+    }
+
+    /// The backends a test run exercises: every CPU backend of this build, and its GPU backends
+    /// only where the environment variable `MAXV1_TEST_GPU` is `1`. The default build has wgpu
+    /// but a machine may have no driver for it, and the README's test command must pass there;
+    /// CI installs Mesa's llvmpipe (software Vulkan) and sets the variable, so every CI run
+    /// executes the GPU kernels. Which backends were left out is printed; asking for GPU backends
+    /// in a build without one panics, so a CI run cannot pass without them.
+    pub fn under_test() -> Vec<Backend> {
+        let gpu = std::env::var("MAXV1_TEST_GPU").is_ok_and(|v| v == "1");
+        let built = Backend::available();
+        assert!(
+            !gpu || built.iter().any(|b| b.needs_driver()),
+            "MAXV1_TEST_GPU=1 asks for the GPU backends, but this build has none (built with: {built:?})"
+        );
+        let (run, skip): (Vec<_>, Vec<_>) = built.into_iter().partition(|b| gpu || !b.needs_driver());
+        if !skip.is_empty() {
+            let names: Vec<_> = skip.iter().map(|b| b.name()).collect();
+            eprintln!(
+                "not tested: the {} backend (set MAXV1_TEST_GPU=1 where its driver is installed)",
+                names.join(", ")
+            );
+        }
+        run
+    }
+
     /// Whether the backend computes in bf16 (ndarray does not).
     pub fn supports_bf16(self) -> bool {
         !matches!(self, Backend::Ndarray)
@@ -104,13 +134,37 @@ fn ndarray_device() -> Result<Device> {
     unreachable!("checked by Backend::compiled")
 }
 
+/// The wgpu device, its adapter acquired here the first time (once per process and index), so
+/// that a machine without a usable driver gets an error instead of a panic at the first tensor.
 #[cfg(feature = "wgpu")]
 fn wgpu_device(index: Option<usize>) -> Result<Device> {
+    use std::sync::Mutex;
+
     use burn::tensor::DeviceKind;
-    Ok(Device::wgpu(match index {
+    /// Each index asked for, with the acquisition's error if it failed.
+    type Acquired = Vec<(Option<usize>, std::result::Result<(), String>)>;
+    static ACQUIRED: Mutex<Acquired> = Mutex::new(Vec::new());
+    let kind = match index {
         None => DeviceKind::DefaultDevice,
         Some(i) => DeviceKind::DiscreteGpu(i),
-    }))
+    };
+    let mut acquired = ACQUIRED.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+    let outcome = match acquired.iter().find(|(i, _)| *i == index) {
+        Some((_, outcome)) => outcome.clone(),
+        None => {
+            let outcome =
+                Device::wgpu_options().device_kind(kind.clone()).init().map(|_| ()).map_err(|e| e.to_string());
+            acquired.push((index, outcome.clone()));
+            outcome
+        }
+    };
+    outcome.map(|()| Device::wgpu(kind)).map_err(|e| {
+        let which = index.map_or("the default adapter".to_string(), |i| format!("discrete GPU {i}"));
+        ModelError::Backend(format!(
+            "wgpu could not open {which}: {e} (it needs a Vulkan, Metal, DX12 or OpenGL driver; on a machine \
+             without a GPU, Mesa's software Vulkan: apt-get install mesa-vulkan-drivers libvulkan1)"
+        ))
+    })
 }
 #[cfg(not(feature = "wgpu"))]
 fn wgpu_device(_: Option<usize>) -> Result<Device> {

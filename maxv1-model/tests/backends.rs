@@ -1,7 +1,8 @@
 //! The optional backends against flex, on the tiny parity checkpoint with a waypoint head: cached
 //! waypoint decoding (vision tower, decoder, KV cache, head), and the gradient of the
-//! teacher-forced pass with respect to the previous waypoints (back through the whole decoder). Exists only in a build with another backend:
-//! `cargo test --release -p maxv1-model --features ndarray,wgpu --test backends`.
+//! teacher-forced pass with respect to the previous waypoints (back through the whole decoder), on
+//! every backend under test (`Backend::under_test`: wgpu and cuda where `MAXV1_TEST_GPU=1`, as in
+//! CI). Exists only in a build with another backend.
 #![cfg(any(feature = "ndarray", feature = "wgpu", feature = "cuda"))]
 
 use std::path::{Path, PathBuf};
@@ -43,7 +44,7 @@ fn run(device: &Device) -> (Vec<f32>, Vec<f32>) {
 fn every_backend_decodes_and_differentiates_like_flex() {
     let (want_w, want_g) = run(&Device::flex());
     assert!(want_g.iter().any(|v| v.abs() > 1e-6), "the reference gradient is not trivially zero");
-    for backend in Backend::available().into_iter().filter(|b| *b != Backend::Flex) {
+    for backend in Backend::under_test().into_iter().filter(|b| *b != Backend::Flex) {
         let (w, g) = run(&backend.device(None).unwrap());
         let (dw, dg) = (rel_diff(&w, &want_w), rel_diff(&g, &want_g));
         eprintln!("{backend}: waypoints {dw:.2e}, gradient {dg:.2e} (relative to flex)");

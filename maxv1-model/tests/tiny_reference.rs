@@ -100,11 +100,11 @@ fn max_diff(a: &[f32], b: &[f32]) -> (f32, f32) {
     (a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max), scale)
 }
 
-/// The parity check on every backend of this build (flex always; ndarray, wgpu, cuda when their
-/// features are on: `cargo test --release -p maxv1-model --features wgpu --test tiny_reference`).
+/// The parity check on every backend under test (flex, ndarray; wgpu and cuda where their driver
+/// is installed and `MAXV1_TEST_GPU=1`, as in CI: `Backend::under_test`).
 #[test]
 fn vision_decoder_and_greedy_tokens_match_transformers_on_every_backend() {
-    for backend in Backend::available() {
+    for backend in Backend::under_test() {
         eprintln!("backend {backend}");
         let device = backend.device(None).unwrap();
         parity_on(&device, backend);

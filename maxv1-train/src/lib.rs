@@ -10,6 +10,7 @@
 //! - [`augment`]: left-right mirroring of training draws (off by default);
 //! - [`micro_batch`]: one micro-batch's loss and its forward and backward pass (used by the
 //!   single-device step and the parallel workers alike);
+//! - [`adamw`]: Burn's AdamW, its resumed moments put on their parameter's device and type;
 //! - [`trainer`]: the loop (balanced sampling, L2 distance loss or cross-entropy, AdamW,
 //!   global-norm clipping, validation, `metrics.jsonl`, loss curve);
 //! - [`gradients`]: a step's gradients (on one device or sharded), global-norm clipping;
@@ -23,6 +24,7 @@
 //! - [`tensorboard`]: the run's curves as TensorBoard event files.
 #![deny(missing_docs)]
 
+pub mod adamw;
 pub mod augment;
 pub mod checkpoint;
 pub mod config;

@@ -26,6 +26,7 @@ use maxv1_model::hub::{HubEnv, ModelSource};
 use maxv1_model::planner::{HEAD_FILE, MaxV1, Mode, NUM_WAYPOINTS, Processor, WaypointHead};
 use serde::{Deserialize, Serialize};
 
+use crate::adamw::ResumableAdamW;
 use crate::augment::{Draw, view_of};
 use crate::checkpoint::{
     OPTIMIZER_FILE, TINY_INIT_DIR, TrainState, first_non_finite, read_state, resolve, save_step, save_to, update_state,
@@ -340,12 +341,14 @@ fn load_model(cfg: &TrainConfig, resume: bool, model_dir: &Path, device: &Device
     }
     let parameters = model.num_params();
     let trainable_parameters = crate::lora::trainable_parameters(&model);
-    let mut optim: ModuleOptimizer = AdamWConfig::new()
+    let adamw = AdamWConfig::new()
         .with_beta_1(cfg.betas[0])
         .with_beta_2(cfg.betas[1])
         .with_epsilon(cfg.eps)
         .with_weight_decay(cfg.weight_decay)
-        .init();
+        .build();
+    // Global-norm clipping is the trainer's own (`gradients`), so the optimizer has none.
+    let mut optim = ModuleOptimizer::from(ResumableAdamW(adamw));
     if resume {
         let p = model_dir.join(OPTIMIZER_FILE);
         optim = optim
