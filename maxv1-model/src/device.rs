@@ -141,6 +141,7 @@ fn wgpu_device(index: Option<usize>) -> Result<Device> {
     use std::sync::Mutex;
 
     use burn::tensor::DeviceKind;
+    use burn::tensor::wgpu::WgpuInitError;
     /// Each index asked for, with the acquisition's error if it failed.
     type Acquired = Vec<(Option<usize>, std::result::Result<(), String>)>;
     static ACQUIRED: Mutex<Acquired> = Mutex::new(Vec::new());
@@ -152,8 +153,11 @@ fn wgpu_device(index: Option<usize>) -> Result<Device> {
     let outcome = match acquired.iter().find(|(i, _)| *i == index) {
         Some((_, outcome)) => outcome.clone(),
         None => {
-            let outcome =
-                Device::wgpu_options().device_kind(kind.clone()).init().map(|_| ()).map_err(|e| e.to_string());
+            let outcome = match Device::wgpu_options().device_kind(kind.clone()).init() {
+                // Already opened (by a tensor made on this device before it was asked for here).
+                Ok(_) | Err(WgpuInitError::Registration { .. }) => Ok(()),
+                Err(e) => Err(e.to_string()),
+            };
             acquired.push((index, outcome.clone()));
             outcome
         }
@@ -256,7 +260,8 @@ impl Placement {
             let current = device.settings().float_dtype;
             if current != dtype {
                 return Err(ModelError::Backend(format!(
-                    "{} device already computes in {current:?}, cannot switch to {}: {e:?}",
+                    "the {} device cannot compute in {} (it computes in {current:?}: a device keeps the type it \
+                     was first set to, and not every adapter has bf16): {e:?}",
                     self.backend, self.precision
                 )));
             }
