@@ -260,7 +260,7 @@ impl Placement {
             let current = device.settings().float_dtype;
             if current != dtype {
                 return Err(ModelError::Backend(format!(
-                    "the {} device cannot compute in {} (it computes in {current:?}: a device keeps the type it \
+                    "the {} device computes in {current:?} and cannot switch to {} (a device keeps the type it \
                      was first set to, and not every adapter has bf16): {e:?}",
                     self.backend, self.precision
                 )));
