@@ -81,7 +81,7 @@ impl Backend {
     /// only where the environment variable `MAXV1_TEST_GPU` is `1`. The default build has wgpu
     /// but a machine may have no driver for it, and the README's test command must pass there;
     /// CI installs Mesa's llvmpipe (software Vulkan) and sets the variable, so every CI run
-    /// executes the GPU kernels. Which backends were left out is printed; asking for GPU backends
+    /// executes the GPU kernels. Which backends were left out is printed (once); asking for GPU backends
     /// in a build without one panics, so a CI run cannot pass without them.
     pub fn under_test() -> Vec<Backend> {
         let gpu = std::env::var("MAXV1_TEST_GPU").is_ok_and(|v| v == "1");
@@ -91,12 +91,16 @@ impl Backend {
             "MAXV1_TEST_GPU=1 asks for the GPU backends, but this build has none (built with: {built:?})"
         );
         let (run, skip): (Vec<_>, Vec<_>) = built.into_iter().partition(|b| gpu || !b.needs_driver());
+        // Once per process: the attention tests ask for their devices in every test.
+        static SAID: std::sync::Once = std::sync::Once::new();
         if !skip.is_empty() {
             let names: Vec<_> = skip.iter().map(|b| b.name()).collect();
-            eprintln!(
-                "not tested: the {} backend (set MAXV1_TEST_GPU=1 where its driver is installed)",
-                names.join(", ")
-            );
+            SAID.call_once(|| {
+                eprintln!(
+                    "not tested: the {} backend (set MAXV1_TEST_GPU=1 where its driver is installed)",
+                    names.join(", ")
+                )
+            });
         }
         run
     }
