@@ -4,13 +4,12 @@
 //! what maxv1 fine-tuned. Also the random initialisation of a checkpoint from its config (the
 //! built-in `tiny` model).
 
+use std::io::Write;
 use std::path::Path;
 
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::{Device, Tensor};
 use rand::SeedableRng;
-use safetensors::Dtype;
-use safetensors::tensor::TensorView;
 
 use crate::config::QwenVlConfig;
 use crate::error::{ModelError, Result};
@@ -37,7 +36,8 @@ pub fn tensors_of<M: Module>(module: &M, prefix: &str, stored: &StoredShapes, ou
     module.clone().materialize().visit(&mut e);
 }
 
-/// Every parameter's checkpoint key and stored shape under `prefix`, in the module's order;
+/// Every parameter's checkpoint key and stored shape under `prefix`, in the module's order, as
+/// [`tensors_of`] exports them (LoRA factors left out: merging folds them into their weights);
 /// unloaded parameters stay unloaded.
 pub fn layout_of<M: Module>(module: &M, prefix: &str, stored: &StoredShapes) -> Vec<(String, Vec<usize>)> {
     let mut out = Vec::new();
@@ -62,6 +62,9 @@ impl ModuleVisitor for Exporter<'_> {
         self.path.exit();
     }
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if !self.values && self.path.factor_key().is_some() {
+            return;
+        }
         let (key, linear) = (self.path.key(self.prefix), self.path.is_linear_weight());
         let (dims, data) = if self.values {
             let t = param.val();
@@ -104,11 +107,23 @@ impl std::str::FromStr for SaveDtype {
 impl SaveDtype {
     /// Bytes of `tensors` stored in this precision.
     pub fn bytes_of(self, tensors: &[NamedTensor]) -> u64 {
-        let width = match self {
+        tensors.iter().map(|t| self.width() * t.data.len() as u64).sum()
+    }
+
+    /// Bytes per value.
+    pub fn width(self) -> u64 {
+        match self {
             SaveDtype::F32 => 4,
             SaveDtype::Bf16 => 2,
-        };
-        tensors.iter().map(|t| (t.data.len() * width) as u64).sum()
+        }
+    }
+
+    /// The safetensors dtype name.
+    fn name(self) -> &'static str {
+        match self {
+            SaveDtype::F32 => "F32",
+            SaveDtype::Bf16 => "BF16",
+        }
     }
 }
 
@@ -122,34 +137,42 @@ pub fn f32_to_bf16(x: f32) -> u16 {
     ((bits + round) >> 16) as u16
 }
 
+/// One part of a model's export (a submodule's tensors): its layout is known up front (for the
+/// file headers) and its values are computed when the writer reaches it, so a checkpoint is
+/// written holding one part's values at a time besides the model, never a host copy of the
+/// whole model (15 GB in f32 for the 3B one).
+pub trait ExportPart {
+    /// The keys and stored shapes of [`ExportPart::tensors`], in order.
+    fn layout(&self) -> Vec<(String, Vec<usize>)>;
+    /// The tensors, LoRA adapters merged.
+    fn tensors(&self) -> Vec<NamedTensor>;
+}
+
+/// `module`'s tensors under `prefix` as one [`ExportPart`].
+pub fn part<'a, M: Module>(module: &'a M, prefix: String, stored: &StoredShapes) -> Box<dyn ExportPart + 'a> {
+    Box::new(ModulePart { module, prefix, stored: stored.clone() })
+}
+
+struct ModulePart<'a, M> {
+    module: &'a M,
+    prefix: String,
+    stored: StoredShapes,
+}
+
+impl<M: Module> ExportPart for ModulePart<'_, M> {
+    fn layout(&self) -> Vec<(String, Vec<usize>)> {
+        layout_of(self.module, &self.prefix, &self.stored)
+    }
+    fn tensors(&self) -> Vec<NamedTensor> {
+        let mut out = Vec::new();
+        tensors_of(self.module, &self.prefix, &self.stored, &mut out);
+        out
+    }
+}
+
 /// Writes `tensors` to one safetensors file, atomically (a temporary file renamed into place).
 pub fn save_safetensors(path: &Path, tensors: &[NamedTensor], dtype: SaveDtype) -> Result<()> {
-    let io = |e: std::io::Error| ModelError::BadConfig { path: path.to_path_buf(), reason: e.to_string() };
-    let bytes: Vec<Vec<u8>> = tensors
-        .iter()
-        .map(|t| match dtype {
-            SaveDtype::F32 => t.data.iter().flat_map(|v| v.to_le_bytes()).collect(),
-            SaveDtype::Bf16 => t.data.iter().flat_map(|&v| f32_to_bf16(v).to_le_bytes()).collect(),
-        })
-        .collect();
-    let st_dtype = match dtype {
-        SaveDtype::F32 => Dtype::F32,
-        SaveDtype::Bf16 => Dtype::BF16,
-    };
-    let mut views = Vec::with_capacity(tensors.len());
-    for (t, b) in tensors.iter().zip(&bytes) {
-        let view = TensorView::new(st_dtype, t.shape.clone(), b).map_err(|e| ModelError::BadConfig {
-            path: path.to_path_buf(),
-            reason: format!("tensor '{}': {e}", t.key),
-        })?;
-        views.push((t.key.clone(), view));
-    }
-    let mut meta = std::collections::HashMap::new();
-    meta.insert("format".to_string(), "pt".to_string());
-    maxv1_durable::write_via(path, |tmp| {
-        safetensors::serialize_to_file(views, Some(meta), tmp).map_err(std::io::Error::other)
-    })
-    .map_err(io)
+    write_file(path, &layout(tensors), &mut tensors.iter().cloned(), dtype)
 }
 
 /// Writes `tensors` as HuggingFace shards of at most about `shard_bytes` each:
@@ -162,35 +185,130 @@ pub fn save_sharded(
     dtype: SaveDtype,
     shard_bytes: u64,
 ) -> Result<Vec<std::path::PathBuf>> {
-    let mut groups: Vec<Vec<NamedTensor>> = vec![Vec::new()];
-    let mut size = 0u64;
-    for t in tensors {
-        let b = dtype.bytes_of(std::slice::from_ref(t));
+    write_shards(dir, &layout(tensors), &mut tensors.iter().cloned(), dtype, shard_bytes)
+}
+
+/// Writes a model's weights into `dir` as transformers does: `model.safetensors` when they fit
+/// in `shard_bytes`, else shards and their index ([`save_sharded`]), a part at a time.
+pub fn save_model(
+    dir: &Path,
+    parts: &[Box<dyn ExportPart + '_>],
+    dtype: SaveDtype,
+    shard_bytes: u64,
+) -> Result<Vec<std::path::PathBuf>> {
+    let layout: Vec<(String, Vec<usize>)> = parts.iter().flat_map(|p| p.layout()).collect();
+    let mut tensors = parts.iter().flat_map(|p| p.tensors());
+    let total: u64 = layout.iter().map(|(_, shape)| dtype.width() * numel(shape) as u64).sum();
+    if total <= shard_bytes {
+        let path = dir.join("model.safetensors");
+        write_file(&path, &layout, &mut tensors, dtype)?;
+        return Ok(vec![path]);
+    }
+    write_shards(dir, &layout, &mut tensors, dtype, shard_bytes)
+}
+
+fn layout(tensors: &[NamedTensor]) -> Vec<(String, Vec<usize>)> {
+    tensors.iter().map(|t| (t.key.clone(), t.shape.clone())).collect()
+}
+
+fn numel(shape: &[usize]) -> usize {
+    shape.iter().product()
+}
+
+fn write_shards(
+    dir: &Path,
+    layout: &[(String, Vec<usize>)],
+    tensors: &mut dyn Iterator<Item = NamedTensor>,
+    dtype: SaveDtype,
+    shard_bytes: u64,
+) -> Result<Vec<std::path::PathBuf>> {
+    let mut groups: Vec<&[(String, Vec<usize>)]> = Vec::new();
+    let (mut first, mut size) = (0, 0u64);
+    for (i, (_, shape)) in layout.iter().enumerate() {
+        let b = dtype.width() * numel(shape) as u64;
         if size > 0 && size + b > shard_bytes {
-            groups.push(Vec::new());
-            size = 0;
+            groups.push(&layout[first..i]);
+            (first, size) = (i, 0);
         }
         size += b;
-        groups.last_mut().expect("one group").push(t.clone());
     }
+    groups.push(&layout[first..]);
     let n = groups.len();
     let mut weight_map = serde_json::Map::new();
     let mut paths = Vec::with_capacity(n);
-    for (i, g) in groups.iter().enumerate() {
+    for (i, group) in groups.iter().enumerate() {
         let name = format!("model-{:05}-of-{n:05}.safetensors", i + 1);
         let path = dir.join(&name);
-        save_safetensors(&path, g, dtype)?;
-        for t in g {
-            weight_map.insert(t.key.clone(), name.clone().into());
+        write_file(&path, group, tensors, dtype)?;
+        for (key, _) in group.iter() {
+            weight_map.insert(key.clone(), name.clone().into());
         }
         paths.push(path);
     }
-    let total = dtype.bytes_of(tensors);
+    let total: u64 = layout.iter().map(|(_, shape)| dtype.width() * numel(shape) as u64).sum();
     let index = serde_json::json!({ "metadata": { "total_size": total }, "weight_map": weight_map });
     let path = dir.join("model.safetensors.index.json");
     let io = |e: std::io::Error| ModelError::BadConfig { path: path.clone(), reason: e.to_string() };
     maxv1_durable::write(&path, serde_json::to_string_pretty(&index).expect("json").as_bytes()).map_err(io)?;
     Ok(paths)
+}
+
+/// One safetensors file of the tensors `layout` names, taken in order from `tensors` and
+/// converted as they are written: the header (keys, dtypes, shapes, offsets; `"format": "pt"`
+/// as PyTorch's files carry), padded to 8 bytes as the safetensors library pads it, then the
+/// little-endian values.
+fn write_file(
+    path: &Path,
+    layout: &[(String, Vec<usize>)],
+    tensors: &mut dyn Iterator<Item = NamedTensor>,
+    dtype: SaveDtype,
+) -> Result<()> {
+    let bad = |reason: String| ModelError::BadConfig { path: path.to_path_buf(), reason };
+    let mut header = serde_json::Map::new();
+    header.insert("__metadata__".into(), serde_json::json!({ "format": "pt" }));
+    let mut offset = 0u64;
+    for (key, shape) in layout {
+        let end = offset + dtype.width() * numel(shape) as u64;
+        let entry = serde_json::json!({ "dtype": dtype.name(), "shape": shape, "data_offsets": [offset, end] });
+        if header.insert(key.clone(), entry).is_some() {
+            return Err(bad(format!("tensor '{key}' is written twice")));
+        }
+        offset = end;
+    }
+    let mut header = serde_json::to_vec(&header).expect("json");
+    header.resize(header.len().next_multiple_of(8), b' ');
+    maxv1_durable::write_with(path, |w| {
+        w.write_all(&(header.len() as u64).to_le_bytes())?;
+        w.write_all(&header)?;
+        for (key, shape) in layout {
+            let t = tensors.next().ok_or_else(|| std::io::Error::other(format!("no values for tensor '{key}'")))?;
+            if t.key != *key || t.shape != *shape || t.data.len() != numel(shape) {
+                return Err(std::io::Error::other(format!(
+                    "tensor '{}' {:?} ({} values) where the layout has '{key}' {shape:?}",
+                    t.key,
+                    t.shape,
+                    t.data.len()
+                )));
+            }
+            write_values(w, &t.data, dtype)?;
+        }
+        Ok(())
+    })
+    .map_err(|e| bad(e.to_string()))
+}
+
+/// `values` in `dtype`, little-endian, through a small buffer (no byte copy of the tensor).
+fn write_values(w: &mut dyn Write, values: &[f32], dtype: SaveDtype) -> std::io::Result<()> {
+    let mut buf = Vec::with_capacity(1 << 16);
+    for chunk in values.chunks(1 << 14) {
+        buf.clear();
+        match dtype {
+            SaveDtype::F32 => chunk.iter().for_each(|v| buf.extend_from_slice(&v.to_le_bytes())),
+            SaveDtype::Bf16 => chunk.iter().for_each(|&v| buf.extend_from_slice(&f32_to_bf16(v).to_le_bytes())),
+        }
+        w.write_all(&buf)?;
+    }
+    Ok(())
 }
 
 /// Every tensor key and stored shape of a Qwen2.5-VL checkpoint with this config, in the

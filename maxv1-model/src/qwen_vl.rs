@@ -13,7 +13,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::config::{TextConfig, VisionConfig};
 use crate::error::Result;
-use crate::export::{NamedTensor, tensors_of};
+use crate::export::{ExportPart, NamedTensor, part};
 use crate::keys::StoredShapes;
 use crate::layers::linear;
 use crate::preprocess::PixelValues;
@@ -75,17 +75,21 @@ impl QwenVl {
         StoredShapes { patch_embed: Some(self.model.visual.patch_embed_shape()) }
     }
 
-    /// Every tensor in the checkpoint's layout and key spelling, LoRA adapters merged. Walked a
-    /// block or layer at a time, so merging adapters holds one layer's merged copy at a time,
-    /// not the model's.
+    /// Every tensor in the checkpoint's layout and key spelling, LoRA adapters merged.
     pub fn export(&self) -> Vec<NamedTensor> {
-        let (stored, mut out) = (self.stored_shapes(), Vec::new());
-        self.model.visual.export("model.visual.", &stored, &mut out);
-        self.model.language_model.export("model.language_model.", &stored, &mut out);
+        self.export_parts().iter().flat_map(|p| p.tensors()).collect()
+    }
+
+    /// [`QwenVl::export`] a block or layer at a time (for [`crate::export::save_model`]), so
+    /// merging adapters and reading values back hold one layer's copy at a time, not the model's.
+    pub fn export_parts(&self) -> Vec<Box<dyn ExportPart + '_>> {
+        let (stored, mut parts) = (self.stored_shapes(), Vec::new());
+        self.model.visual.export_parts("model.visual.", &stored, &mut parts);
+        self.model.language_model.export_parts("model.language_model.", &stored, &mut parts);
         if let Some(head) = &self.lm_head {
-            tensors_of(head, "lm_head.", &stored, &mut out);
+            parts.push(part(head, "lm_head.".into(), &stored));
         }
-        out
+        parts
     }
 
     /// The token embeddings of `ids` with the image's vision features in the rows of its image
@@ -161,7 +165,7 @@ mod tests {
     use super::*;
     use crate::config::QwenVlConfig;
     use crate::error::ModelError;
-    use crate::export::{SaveDtype, hf_layout, random_weights, save_safetensors};
+    use crate::export::{SaveDtype, f32_to_bf16, hf_layout, random_weights, save_model, save_safetensors};
 
     fn tiny(name: &str) -> (std::path::PathBuf, QwenVlConfig) {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny").join(name);
@@ -187,6 +191,51 @@ mod tests {
                 assert_eq!(w.take_values(&t.key).unwrap(), (t.shape.clone(), t.data.clone()), "{name}: {}", t.key);
             }
         }
+    }
+
+    #[test]
+    fn the_model_is_written_a_part_at_a_time_into_the_files_it_is_read_from() {
+        let device = Device::flex();
+        let (dir, cfg) = tiny("untied");
+        let vlm = QwenVl::load(&mut Weights::open(&dir).unwrap(), &dir, &cfg.vision, &cfg.text, &device).unwrap();
+        let saved = vlm.export();
+        for (dtype, shard_bytes) in [(SaveDtype::F32, 100_000), (SaveDtype::Bf16, u64::MAX)] {
+            let d = tempfile::tempdir().unwrap();
+            let files = save_model(d.path(), &vlm.export_parts(), dtype, shard_bytes).unwrap();
+            if shard_bytes == u64::MAX {
+                assert_eq!(files, vec![d.path().join("model.safetensors")], "one file when it fits");
+            } else {
+                assert!(files.len() > 3 && d.path().join("model.safetensors.index.json").is_file(), "{files:?}");
+            }
+            let mut w = Weights::open(d.path()).unwrap();
+            for t in &saved {
+                let (shape, values) = w.take_values(&t.key).unwrap();
+                assert_eq!(shape, t.shape, "{}", t.key);
+                let want: Vec<f32> = match dtype {
+                    SaveDtype::F32 => t.data.clone(),
+                    SaveDtype::Bf16 => t.data.iter().map(|&v| f32::from_bits((f32_to_bf16(v) as u32) << 16)).collect(),
+                };
+                assert_eq!(values, want, "{dtype:?}: {}", t.key);
+            }
+        }
+    }
+
+    #[test]
+    fn a_part_that_disagrees_with_its_layout_is_refused_and_leaves_no_file() {
+        struct Wrong;
+        impl ExportPart for Wrong {
+            fn layout(&self) -> Vec<(String, Vec<usize>)> {
+                vec![("a".into(), vec![2])]
+            }
+            fn tensors(&self) -> Vec<NamedTensor> {
+                vec![NamedTensor { key: "a".into(), shape: vec![3], data: vec![0.0; 3] }]
+            }
+        }
+        let d = tempfile::tempdir().unwrap();
+        let parts: Vec<Box<dyn ExportPart>> = vec![Box::new(Wrong)];
+        let err = save_model(d.path(), &parts, SaveDtype::F32, u64::MAX).unwrap_err().to_string();
+        assert!(err.contains("model.safetensors") && err.contains("'a' [3]") && err.contains("'a' [2]"), "{err}");
+        assert_eq!(std::fs::read_dir(d.path()).unwrap().count(), 0, "no file, no temporary");
     }
 
     #[test]

@@ -11,7 +11,7 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 use crate::attention::causal_attention;
 use crate::config::TextConfig;
 use crate::error::{ModelError, Result};
-use crate::export::{NamedTensor, tensors_of};
+use crate::export::{ExportPart, part};
 use crate::keys::StoredShapes;
 use crate::layers::{Mlp, RmsNorm, apply_rotary, linear};
 
@@ -190,13 +190,18 @@ impl TextModel {
         self.run(x, positions, cache, true)
     }
 
-    /// This model's tensors under `prefix`, a layer at a time (see [`crate::qwen_vl::QwenVl::export`]).
-    pub(crate) fn export(&self, prefix: &str, stored: &StoredShapes, out: &mut Vec<NamedTensor>) {
-        tensors_of(&self.embed_tokens, &format!("{prefix}embed_tokens."), stored, out);
+    /// This model's export parts under `prefix`, a layer each (see [`crate::qwen_vl::QwenVl::export_parts`]).
+    pub(crate) fn export_parts<'a>(
+        &'a self,
+        prefix: &str,
+        stored: &StoredShapes,
+        out: &mut Vec<Box<dyn ExportPart + 'a>>,
+    ) {
+        out.push(part(&self.embed_tokens, format!("{prefix}embed_tokens."), stored));
         for (i, layer) in self.layers.iter().enumerate() {
-            tensors_of(layer, &format!("{prefix}layers.{i}."), stored, out);
+            out.push(part(layer, format!("{prefix}layers.{i}."), stored));
         }
-        tensors_of(&self.norm, &format!("{prefix}norm."), stored, out);
+        out.push(part(&self.norm, format!("{prefix}norm."), stored));
     }
 
     /// The decoder layers and the final norm; with `all`, the input of every layer too.

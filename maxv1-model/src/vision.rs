@@ -11,7 +11,7 @@ use rand::SeedableRng;
 
 use crate::attention::segment_attention;
 use crate::config::VisionConfig;
-use crate::export::{NamedTensor, tensors_of};
+use crate::export::{ExportPart, part};
 use crate::keys::{PATCH_EMBED, StoredShapes};
 use crate::layers::{Mlp, RmsNorm, apply_rotary, linear};
 use crate::positions::{vision_rotary_ids, window_layout};
@@ -139,13 +139,18 @@ impl VisionTower {
         self
     }
 
-    /// This tower's tensors under `prefix`, a block at a time (see [`crate::qwen_vl::QwenVl::export`]).
-    pub(crate) fn export(&self, prefix: &str, stored: &StoredShapes, out: &mut Vec<NamedTensor>) {
-        tensors_of(&self.patch_embed, &format!("{prefix}patch_embed."), stored, out);
+    /// This tower's export parts under `prefix`, a block each (see [`crate::qwen_vl::QwenVl::export_parts`]).
+    pub(crate) fn export_parts<'a>(
+        &'a self,
+        prefix: &str,
+        stored: &StoredShapes,
+        out: &mut Vec<Box<dyn ExportPart + 'a>>,
+    ) {
+        out.push(part(&self.patch_embed, format!("{prefix}patch_embed."), stored));
         for (i, block) in self.blocks.iter().enumerate() {
-            tensors_of(block, &format!("{prefix}blocks.{i}."), stored, out);
+            out.push(part(block, format!("{prefix}blocks.{i}."), stored));
         }
-        tensors_of(&self.merger, &format!("{prefix}merger."), stored, out);
+        out.push(part(&self.merger, format!("{prefix}merger."), stored));
     }
 
     /// The merged vision tokens, images concatenated in raster order.

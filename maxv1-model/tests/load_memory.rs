@@ -1,7 +1,8 @@
 //! Peak memory while loading a checkpoint: below the f32 model plus one shard (the issue's
-//! bound). The checkpoint is bf16 and sharded, as the hub's are; it is written by this process
-//! and loaded by a fresh copy of this test binary (re-executed), so the writer's freed buffers
-//! cannot hide in, or inflate, the loader's peak. Linux only (`/proc/self/status`).
+//! bound); and while saving one: a layer's copy besides the model, not the model's. The
+//! checkpoint is bf16 and sharded, as the hub's are; it is written by this process and loaded
+//! by a fresh copy of this test binary (re-executed), so the writer's freed buffers cannot hide
+//! in, or inflate, the loader's peak. Linux only (`/proc/self/status`).
 #![cfg(target_os = "linux")]
 
 use std::path::Path;
@@ -9,7 +10,7 @@ use std::process::Command;
 
 use maxv1_model::backbone::Backbone;
 use maxv1_model::config::QwenVlConfig;
-use maxv1_model::export::{SaveDtype, random_weights, save_sharded};
+use maxv1_model::export::{SaveDtype, random_weights, save_model, save_sharded};
 use maxv1_model::presets::{mid_config_json, write_tiny};
 
 const CHILD_DIR: &str = "MAXV1_LOAD_MEMORY_DIR";
@@ -34,6 +35,15 @@ fn child_load() {
     let bb = Backbone::load(Path::new(&dir), &device).unwrap();
     let peak = status_bytes("VmHWM:");
     println!("MEMORY {base} {peak} {}", bb.config.parameter_count());
+    // Saving it again, the way a training run saves a checkpoint.
+    let parts = bb.vlm.export_parts();
+    let largest: usize =
+        parts.iter().map(|p| p.layout().iter().map(|(_, s)| s.iter().product::<usize>()).sum()).max().unwrap();
+    let out = tempfile::tempdir().unwrap();
+    std::fs::write("/proc/self/clear_refs", "5").expect("reset VmHWM");
+    let base = status_bytes("VmRSS:");
+    save_model(out.path(), &parts, SaveDtype::Bf16, 24 << 20).unwrap();
+    println!("SAVING {base} {} {}", status_bytes("VmHWM:"), largest * 4);
 }
 
 #[test]
@@ -62,8 +72,11 @@ fn loading_peaks_below_the_f32_model_plus_one_shard() {
         .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "child failed: {stdout}\n{}", String::from_utf8_lossy(&out.stderr));
-    let figures = stdout.split("MEMORY ").nth(1).unwrap_or_else(|| panic!("no figures from the child: {stdout}"));
-    let v: Vec<u64> = figures.split_whitespace().take(3).map(|x| x.parse().unwrap()).collect();
+    let figures = |tag: &str| -> Vec<u64> {
+        let f = stdout.split(tag).nth(1).unwrap_or_else(|| panic!("no {tag}figures from the child: {stdout}"));
+        f.split_whitespace().take(3).map(|x| x.parse().unwrap()).collect()
+    };
+    let v = figures("MEMORY ");
     let (base, peak, params) = (v[0], v[1], v[2]);
     assert_eq!(params, qcfg.parameter_count());
     let grew = peak.saturating_sub(base);
@@ -80,4 +93,16 @@ fn loading_peaks_below_the_f32_model_plus_one_shard() {
     assert!(grew <= f32_model + largest, "peak RSS grew by {grew} B, above the f32 model ({f32_model} B) + one shard");
     // The f32 weights themselves are resident: the measurement sees the load.
     assert!(grew >= f32_model * 9 / 10, "peak RSS grew by only {grew} B for a {f32_model} B model");
+
+    // Saving: one part's values read back and transposed (a decoder layer here, 44 MB in f32),
+    // where exporting the whole model first held its f32 copy (this model's 160 MB) and more.
+    let v = figures("SAVING ");
+    let (base, peak, part) = (v[0], v[1], v[2]);
+    let grew = peak.saturating_sub(base);
+    eprintln!("saving: peak RSS +{:.1} MB; largest part {:.1} MB in f32", mb(grew), mb(part));
+    assert!(
+        grew <= 2 * part + (16 << 20),
+        "saving grew RSS by {grew} B, above two copies of its largest part ({part} B)"
+    );
+    assert!(2 * part + (16 << 20) < f32_model, "the bound is below the model's f32 copy");
 }

@@ -28,7 +28,7 @@ use self::processor::io_err;
 pub use self::processor::{Answer, CARRIED_FILES, Mode, Processor, SETTINGS_FILE, Sample, Settings};
 pub use self::waypoint_head::{COORD_SCALE, HEAD_FILE, WaypointHead};
 use crate::error::{ModelError, Result};
-use crate::export::{SaveDtype, save_safetensors, save_sharded};
+use crate::export::{SaveDtype, save_model, save_safetensors};
 use crate::keys::PATCH_EMBED;
 use crate::qwen_vl::QwenVl;
 use crate::text::{KvCache, read_back};
@@ -87,15 +87,11 @@ impl MaxV1 {
 
     /// Saves the model into `dir` (created): the backbone in the HF layout (`model.safetensors`,
     /// or above 5 GB shards with `model.safetensors.index.json`, as transformers writes them),
-    /// the head in `waypoint_head.safetensors`, and the processor's files.
+    /// the head in `waypoint_head.safetensors`, and the processor's files. The backbone is read
+    /// back and written a layer at a time, so saving needs a layer's copy besides the model.
     pub fn save(&self, processor: &Processor, dir: &Path, dtype: SaveDtype) -> Result<()> {
         std::fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
-        let backbone = self.vlm.export();
-        if dtype.bytes_of(&backbone) > SHARD_BYTES {
-            save_sharded(dir, &backbone, dtype, SHARD_BYTES)?;
-        } else {
-            save_safetensors(&dir.join("model.safetensors"), &backbone, dtype)?;
-        }
+        save_model(dir, &self.vlm.export_parts(), dtype, SHARD_BYTES)?;
         save_safetensors(&dir.join(HEAD_FILE), &self.waypoint_head.export(), SaveDtype::F32)?;
         processor.save(dir)
     }

@@ -1,0 +1,177 @@
+"""The real-size side of docs/benchmarks.md: a random-weight checkpoint with the exact
+Qwen2.5-VL-3B architecture, and transformers' load, prefill and logits on it, to hold
+`maxv1 inspect` against.
+
+  write DIR       the checkpoint: the hub's flat 3B config.json (maxv1-model/tests/fixtures/config/
+                  qwen2_5_vl_3b_hub.json) with its token ids moved to those of the tiny Qwen2-style
+                  tokenizer it ships with (tests/fixtures/tokenizer; the ids are config values, not
+                  architecture), bf16 weights built on the meta device then filled (seed 0), saved
+                  as 2 shards with the head tied, and preprocessor_config.json with max_pixels =
+                  1433600 (configs/paper-qwen2.5-vl-3b.toml's: a 1600x900 frame -> 1596x896).
+  run DIR         times `from_pretrained(dtype=float32)` and one prefill (vision tower + decoder
+                  over the prompt, logits for every position as transformers computes them),
+                  prints the peak RSS, and writes the prompt's ids and its last 16 logit rows.
+  compare REF DUMP   REF from `run --out`, DUMP from `maxv1 inspect --dump`: the largest
+                  difference on those rows relative to the largest logit, and the argmax of each.
+
+Usage (torch 2.15, transformers 5.27.1, one process at a time on an idle machine):
+  python tools/qwen3b_bench.py write /tmp/qwen3b
+  OMP_NUM_THREADS=2 python tools/qwen3b_bench.py run /tmp/qwen3b --image frame.png \
+      --prompt "You want turn left." --attn sdpa --out /tmp/ref.safetensors
+  maxv1 inspect --model /tmp/qwen3b --image frame.png --prompt "You want turn left." --dump /tmp/dump.safetensors
+  python tools/qwen3b_bench.py compare /tmp/ref.safetensors /tmp/dump.safetensors
+"""
+import argparse
+import json
+import pathlib
+import resource
+import shutil
+import time
+
+import numpy as np
+import torch
+from safetensors.numpy import load_file, save_file
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent / "maxv1-model" / "tests" / "fixtures"
+TOK = ROOT / "tokenizer"
+LAST = 16
+
+
+def tokenizer():
+    from transformers import PreTrainedTokenizerFast
+
+    tok = PreTrainedTokenizerFast(tokenizer_file=str(TOK / "tokenizer.json"), eos_token="<|im_end|>", pad_token="<|endoftext|>")
+    tok.chat_template = json.loads((TOK / "tokenizer_config.json").read_text())["chat_template"]
+    return tok
+
+
+def flat_config(tok):
+    flat = json.loads((ROOT / "config" / "qwen2_5_vl_3b_hub.json").read_text())
+    ids = {k: tok.convert_tokens_to_ids(t) for k, t in [
+        ("bos_token_id", "<|endoftext|>"), ("eos_token_id", "<|im_end|>"), ("vision_start_token_id", "<|vision_start|>"),
+        ("vision_end_token_id", "<|vision_end|>"), ("vision_token_id", "<|vision_pad|>"),
+        ("image_token_id", "<|image_pad|>"), ("video_token_id", "<|video_pad|>")]}
+    flat.update(ids)
+    return flat
+
+
+def fill(model):
+    # As tools/qwen_tiny_reference.py: norms near 1, small biases, weights scaled by 1/sqrt(fan_in),
+    # so 36 layers of random weights keep their activations in range.
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if p.dim() == 1 and ("norm" in name or "ln_q" in name):
+                p.copy_(1.0 + 0.1 * torch.randn_like(p))
+            elif name.endswith("bias"):
+                p.copy_(0.05 * torch.randn_like(p))
+            else:
+                fan_in = int(np.prod(p.shape[1:]))
+                p.copy_(torch.randn_like(p) / np.sqrt(fan_in))
+
+
+def write(out):
+    from transformers import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
+
+    torch.manual_seed(0)
+    tok = tokenizer()
+    flat = flat_config(tok)
+    with torch.device("meta"):
+        model = Qwen2_5_VLForConditionalGeneration._from_config(Qwen2_5_VLConfig(**flat), dtype=torch.bfloat16)
+    model.to_empty(device="cpu")
+    fill(model)
+    model.tie_weights()
+    if out.exists():
+        shutil.rmtree(out)
+    model.save_pretrained(out, max_shard_size="4GB")
+    (out / "config.json").write_text(json.dumps(flat, indent=2) + "\n")
+    for f in ["tokenizer.json", "tokenizer_config.json"]:
+        shutil.copy(TOK / f, out / f)
+    (out / "preprocessor_config.json").write_text(json.dumps({"min_pixels": 3136, "max_pixels": 1433600, "patch_size": 14,
+                                                           "merge_size": 2, "temporal_patch_size": 2}) + "\n")
+    n = sum(p.numel() for p in model.parameters())
+    print(f"{out}: {n / 1e9:.3f} B parameters (tied head counted once)", sorted(p.name for p in out.iterdir()))
+
+
+def inputs(d, image, prompt, tok):
+    from PIL import Image
+    from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
+
+    pre = json.loads((d / "preprocessor_config.json").read_text())
+    proc = Qwen2VLImageProcessorPil(min_pixels=pre["min_pixels"], max_pixels=pre["max_pixels"])
+    vis = proc(images=[Image.open(image).convert("RGB")], return_tensors="np")
+    grid = vis["image_grid_thw"]
+    messages = [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": prompt}]}]
+    text = tok.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
+    text = text.replace("<|image_pad|>", "<|image_pad|>" * (int(np.prod(grid[0])) // 4))
+    ids = torch.tensor([tok(text, add_special_tokens=False)["input_ids"]])
+    mm = (ids == tok.convert_tokens_to_ids("<|image_pad|>")).long()
+    return dict(input_ids=ids, attention_mask=torch.ones_like(ids), mm_token_type_ids=mm,
+                pixel_values=torch.from_numpy(vis["pixel_values"]), image_grid_thw=torch.from_numpy(grid))
+
+
+def peak_gib():
+    # ru_maxrss is in KiB on Linux.
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
+def run(a):
+    from transformers import Qwen2_5_VLForConditionalGeneration
+
+    torch.set_num_threads(a.threads)
+    tok = tokenizer()
+    x = inputs(a.dir, a.image, a.prompt, tok)
+    t = time.perf_counter()
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(a.dir, dtype=torch.float32, attn_implementation=a.attn).eval()
+    load = time.perf_counter() - t
+    print(f"from_pretrained (f32, {a.attn}): {load:.2f} s; peak RSS {peak_gib():.2f} GiB")
+    grid = x["image_grid_thw"][0].tolist()
+    print(f"grid {grid}: {grid[1] * grid[2]} patches, {grid[1] * grid[2] // 4} image tokens; prompt {x['input_ids'].shape[1]} tokens")
+    with torch.no_grad():
+        t = time.perf_counter()
+        out = model(**x, use_cache=True)
+        prefill = time.perf_counter() - t
+    logits = out.logits[0, -LAST:].float().numpy()
+    print(f"prefill ({a.attn}, {a.threads} threads): {prefill:.2f} s; peak RSS {peak_gib():.2f} GiB; argmax of the last position {int(logits[-1].argmax())}")
+    if a.out:
+        save_file({"input_ids": x["input_ids"][0].numpy().astype(np.int64), "last_logits": logits}, str(a.out))
+
+
+def compare(ref_path, dump_path):
+    ref, dump = load_file(str(ref_path)), load_file(str(dump_path))
+    if not np.array_equal(ref["input_ids"], dump["input_ids"]):
+        raise SystemExit(f"the prompts differ: {len(ref['input_ids'])} and {len(dump['input_ids'])} tokens")
+    r = ref["last_logits"]
+    m = dump["logits"][-r.shape[0]:]
+    rel = float(np.abs(r - m).max() / np.abs(r).max())
+    same = [int(a) == int(b) for a, b in zip(r.argmax(-1), m.argmax(-1))]
+    print(f"last {r.shape[0]} positions of {len(ref['input_ids'])}: max |diff| / max |logit| = {rel:.3e} "
+          f"(max |logit| {float(np.abs(r).max()):.3f}); argmax equal at {sum(same)} of {len(same)}, "
+          f"last position {int(r[-1].argmax())} vs {int(m[-1].argmax())}")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    w = sub.add_parser("write")
+    w.add_argument("dir", type=pathlib.Path)
+    r = sub.add_parser("run")
+    r.add_argument("dir", type=pathlib.Path)
+    r.add_argument("--image", type=pathlib.Path, required=True)
+    r.add_argument("--prompt", required=True)
+    r.add_argument("--attn", choices=["eager", "sdpa"], default="sdpa")
+    r.add_argument("--threads", type=int, default=2)
+    r.add_argument("--out", type=pathlib.Path)
+    c = sub.add_parser("compare")
+    c.add_argument("ref", type=pathlib.Path)
+    c.add_argument("dump", type=pathlib.Path)
+    a = ap.parse_args()
+    if a.cmd == "write":
+        write(a.dir)
+    elif a.cmd == "run":
+        run(a)
+    else:
+        compare(a.ref, a.dump)
+
+
+if __name__ == "__main__":
+    main()
