@@ -32,6 +32,8 @@ import numpy as np
 import torch
 from safetensors.numpy import load_file, save_file
 
+from qwen_random import reinit
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent / "maxv1-model" / "tests" / "fixtures"
 TOK = ROOT / "tokenizer"
 LAST = 16
@@ -55,20 +57,6 @@ def flat_config(tok):
     return flat
 
 
-def fill(model):
-    # As tools/qwen_tiny_reference.py: norms near 1, small biases, weights scaled by 1/sqrt(fan_in),
-    # so 36 layers of random weights keep their activations in range.
-    with torch.no_grad():
-        for name, p in model.named_parameters():
-            if p.dim() == 1 and ("norm" in name or "ln_q" in name):
-                p.copy_(1.0 + 0.1 * torch.randn_like(p))
-            elif name.endswith("bias"):
-                p.copy_(0.05 * torch.randn_like(p))
-            else:
-                fan_in = int(np.prod(p.shape[1:]))
-                p.copy_(torch.randn_like(p) / np.sqrt(fan_in))
-
-
 def write(out):
     from transformers import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
 
@@ -78,7 +66,7 @@ def write(out):
     with torch.device("meta"):
         model = Qwen2_5_VLForConditionalGeneration._from_config(Qwen2_5_VLConfig(**flat), dtype=torch.bfloat16)
     model.to_empty(device="cpu")
-    fill(model)
+    reinit(model)
     model.tie_weights()
     if out.exists():
         shutil.rmtree(out)

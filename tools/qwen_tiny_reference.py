@@ -27,6 +27,8 @@ from transformers import PreTrainedTokenizerFast, Qwen2_5_VLConfig, Qwen2_5_VLFo
 from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 from transformers.vision_utils import get_vision_window_index
 
+from qwen_random import reinit
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent / "maxv1-model" / "tests" / "fixtures"
 OUT = ROOT / "tiny"
 TOK = ROOT / "tokenizer"
@@ -51,18 +53,6 @@ def config(tied):
         vision_start_token_id=ids["<|vision_start|>"], vision_end_token_id=ids["<|vision_end|>"],
         tie_word_embeddings=tied,
     )
-
-
-def reinit(model):
-    with torch.no_grad():
-        for name, p in model.named_parameters():
-            if p.dim() == 1 and ("norm" in name or "ln_q" in name):
-                p.copy_(1.0 + 0.1 * torch.randn_like(p))
-            elif name.endswith("bias"):
-                p.copy_(0.05 * torch.randn_like(p))
-            else:
-                fan_in = int(np.prod(p.shape[1:])) if p.dim() > 1 else p.shape[0]
-                p.copy_(torch.randn_like(p) / np.sqrt(fan_in))
 
 
 def flat_config(nested):
