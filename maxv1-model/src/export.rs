@@ -4,6 +4,7 @@
 //! what maxv1 fine-tuned. Also the random initialisation of a checkpoint from its config (the
 //! built-in `tiny` model).
 
+use std::borrow::Cow;
 use std::io::Write;
 use std::path::Path;
 
@@ -105,17 +106,18 @@ impl std::str::FromStr for SaveDtype {
 }
 
 impl SaveDtype {
-    /// Bytes of `tensors` stored in this precision.
-    pub fn bytes_of(self, tensors: &[NamedTensor]) -> u64 {
-        tensors.iter().map(|t| self.width() * t.data.len() as u64).sum()
-    }
-
-    /// Bytes per value.
-    pub fn width(self) -> u64 {
-        match self {
+    /// Bytes of a tensor of `shape` stored in this precision.
+    fn size_of(self, shape: &[usize]) -> u64 {
+        let width = match self {
             SaveDtype::F32 => 4,
             SaveDtype::Bf16 => 2,
-        }
+        };
+        width * shape.iter().product::<usize>() as u64
+    }
+
+    /// Bytes of every tensor of `layout` stored in this precision.
+    fn size_of_layout(self, layout: &[(String, Vec<usize>)]) -> u64 {
+        layout.iter().map(|(_, shape)| self.size_of(shape)).sum()
     }
 
     /// The safetensors dtype name.
@@ -172,7 +174,7 @@ impl<M: Module> ExportPart for ModulePart<'_, M> {
 
 /// Writes `tensors` to one safetensors file, atomically (a temporary file renamed into place).
 pub fn save_safetensors(path: &Path, tensors: &[NamedTensor], dtype: SaveDtype) -> Result<()> {
-    write_file(path, &layout(tensors), &mut tensors.iter().cloned(), dtype)
+    write_file(path, &layout(tensors), &mut tensors.iter().map(Cow::Borrowed), dtype)
 }
 
 /// Writes `tensors` as HuggingFace shards of at most about `shard_bytes` each:
@@ -185,7 +187,7 @@ pub fn save_sharded(
     dtype: SaveDtype,
     shard_bytes: u64,
 ) -> Result<Vec<std::path::PathBuf>> {
-    write_shards(dir, &layout(tensors), &mut tensors.iter().cloned(), dtype, shard_bytes)
+    write_shards(dir, &layout(tensors), &mut tensors.iter().map(Cow::Borrowed), dtype, shard_bytes)
 }
 
 /// Writes a model's weights into `dir` as transformers does: `model.safetensors` when they fit
@@ -197,9 +199,8 @@ pub fn save_model(
     shard_bytes: u64,
 ) -> Result<Vec<std::path::PathBuf>> {
     let layout: Vec<(String, Vec<usize>)> = parts.iter().flat_map(|p| p.layout()).collect();
-    let mut tensors = parts.iter().flat_map(|p| p.tensors());
-    let total: u64 = layout.iter().map(|(_, shape)| dtype.width() * numel(shape) as u64).sum();
-    if total <= shard_bytes {
+    let mut tensors = parts.iter().flat_map(|p| p.tensors()).map(Cow::Owned);
+    if dtype.size_of_layout(&layout) <= shard_bytes {
         let path = dir.join("model.safetensors");
         write_file(&path, &layout, &mut tensors, dtype)?;
         return Ok(vec![path]);
@@ -211,21 +212,21 @@ fn layout(tensors: &[NamedTensor]) -> Vec<(String, Vec<usize>)> {
     tensors.iter().map(|t| (t.key.clone(), t.shape.clone())).collect()
 }
 
-fn numel(shape: &[usize]) -> usize {
-    shape.iter().product()
-}
+/// The tensors a file or shard writer takes in order: borrowed from a slice, or owned as each
+/// [`ExportPart`] produces them.
+type Tensors<'a> = dyn Iterator<Item = Cow<'a, NamedTensor>> + 'a;
 
 fn write_shards(
     dir: &Path,
     layout: &[(String, Vec<usize>)],
-    tensors: &mut dyn Iterator<Item = NamedTensor>,
+    tensors: &mut Tensors<'_>,
     dtype: SaveDtype,
     shard_bytes: u64,
 ) -> Result<Vec<std::path::PathBuf>> {
     let mut groups: Vec<&[(String, Vec<usize>)]> = Vec::new();
     let (mut first, mut size) = (0, 0u64);
     for (i, (_, shape)) in layout.iter().enumerate() {
-        let b = dtype.width() * numel(shape) as u64;
+        let b = dtype.size_of(shape);
         if size > 0 && size + b > shard_bytes {
             groups.push(&layout[first..i]);
             (first, size) = (i, 0);
@@ -245,8 +246,8 @@ fn write_shards(
         }
         paths.push(path);
     }
-    let total: u64 = layout.iter().map(|(_, shape)| dtype.width() * numel(shape) as u64).sum();
-    let index = serde_json::json!({ "metadata": { "total_size": total }, "weight_map": weight_map });
+    let index =
+        serde_json::json!({ "metadata": { "total_size": dtype.size_of_layout(layout) }, "weight_map": weight_map });
     let path = dir.join("model.safetensors.index.json");
     let io = |e: std::io::Error| ModelError::BadConfig { path: path.clone(), reason: e.to_string() };
     maxv1_durable::write(&path, serde_json::to_string_pretty(&index).expect("json").as_bytes()).map_err(io)?;
@@ -257,18 +258,13 @@ fn write_shards(
 /// converted as they are written: the header (keys, dtypes, shapes, offsets; `"format": "pt"`
 /// as PyTorch's files carry), padded to 8 bytes as the safetensors library pads it, then the
 /// little-endian values.
-fn write_file(
-    path: &Path,
-    layout: &[(String, Vec<usize>)],
-    tensors: &mut dyn Iterator<Item = NamedTensor>,
-    dtype: SaveDtype,
-) -> Result<()> {
+fn write_file(path: &Path, layout: &[(String, Vec<usize>)], tensors: &mut Tensors<'_>, dtype: SaveDtype) -> Result<()> {
     let bad = |reason: String| ModelError::BadConfig { path: path.to_path_buf(), reason };
     let mut header = serde_json::Map::new();
     header.insert("__metadata__".into(), serde_json::json!({ "format": "pt" }));
     let mut offset = 0u64;
     for (key, shape) in layout {
-        let end = offset + dtype.width() * numel(shape) as u64;
+        let end = offset + dtype.size_of(shape);
         let entry = serde_json::json!({ "dtype": dtype.name(), "shape": shape, "data_offsets": [offset, end] });
         if header.insert(key.clone(), entry).is_some() {
             return Err(bad(format!("tensor '{key}' is written twice")));
@@ -282,7 +278,7 @@ fn write_file(
         w.write_all(&header)?;
         for (key, shape) in layout {
             let t = tensors.next().ok_or_else(|| std::io::Error::other(format!("no values for tensor '{key}'")))?;
-            if t.key != *key || t.shape != *shape || t.data.len() != numel(shape) {
+            if t.key != *key || t.shape != *shape || t.data.len() != shape.iter().product::<usize>() {
                 return Err(std::io::Error::other(format!(
                     "tensor '{}' {:?} ({} values) where the layout has '{key}' {shape:?}",
                     t.key,
