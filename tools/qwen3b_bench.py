@@ -10,7 +10,9 @@ Qwen2.5-VL-3B architecture, and transformers' load, prefill and logits on it, to
                   1433600 (configs/paper-qwen2.5-vl-3b.toml's: a 1600x900 frame -> 1596x896).
   run DIR         times `from_pretrained(dtype=float32)` and one prefill (vision tower + decoder
                   over the prompt, logits for every position as transformers computes them),
-                  prints the peak RSS, and writes the prompt's ids and its last 16 logit rows.
+                  prints the peak RSS, and writes the prompt's ids and its last 16 logit rows;
+                  `--decode N` then times N greedy cached steps (`maxv1 inspect --generate N`).
+  train DIR       one LoRA training step of the planner on it, timed (`train` below).
   compare REF DUMP   REF from `run --out`, DUMP from `maxv1 inspect --dump`: the largest
                   difference on those rows relative to the largest logit, and the argmax of each.
 
@@ -20,6 +22,8 @@ Usage (torch 2.15, transformers 5.27.1, one process at a time on an idle machine
       --prompt "You want turn left." --attn sdpa --out /tmp/ref.safetensors
   maxv1 inspect --model /tmp/qwen3b --image frame.png --prompt "You want turn left." --dump /tmp/dump.safetensors
   python tools/qwen3b_bench.py compare /tmp/ref.safetensors /tmp/dump.safetensors
+  OMP_NUM_THREADS=2 python tools/qwen3b_bench.py train /tmp/qwen3b --image frame.png --prompt "..." \
+      --precision bf16 --steps 2        # needs peft; against `maxv1 train --lora-rank 16 --precision bf16`
 """
 import argparse
 import json
@@ -120,8 +124,81 @@ def run(a):
         prefill = time.perf_counter() - t
     logits = out.logits[0, -LAST:].float().numpy()
     print(f"prefill ({a.attn}, {a.threads} threads): {prefill:.2f} s; peak RSS {peak_gib():.2f} GiB; argmax of the last position {int(logits[-1].argmax())}")
+    if a.decode:
+        decode_steps(model, x, out, a)
     if a.out:
         save_file({"input_ids": x["input_ids"][0].numpy().astype(np.int64), "last_logits": logits}, str(a.out))
+
+
+def decode_steps(model, x, out, a):
+    """Greedy cached decoding after the prefill, as `maxv1 inspect --generate N` times it: each step
+    one token through the decoder against the filled cache, and the head over its hidden state."""
+    ids, cache = [int(out.logits[0, -1].argmax())], out.past_key_values
+    with torch.no_grad():
+        t = time.perf_counter()
+        for _ in range(a.decode):
+            step = model(input_ids=torch.tensor([[ids[-1]]]), past_key_values=cache, use_cache=True)
+            cache = step.past_key_values
+            ids.append(int(step.logits[0, -1].argmax()))
+        took = time.perf_counter() - t
+    print(f"greedy {a.decode} tokens in {took:.2f} s ({took / a.decode * 1e3:.1f} ms per cached step): {ids[1:]}")
+
+
+LORA_TARGETS = r"model\.language_model\.layers\.\d+\.(self_attn\.(q_proj|k_proj|v_proj|o_proj)|mlp\.(gate_proj|up_proj|down_proj))"
+
+
+def train(a):
+    """One training step as `maxv1 train --lora-rank R --set gradient_checkpointing=true` takes it:
+    LoRA (PEFT) on the decoder's seven projections, alpha = 2 R, the vision tower frozen, the
+    image + prompt followed by 10 waypoint placeholders whose embeddings get the encoded previous
+    waypoint (teacher forcing), a 2-layer MLP head regressing (x, y) from their hidden states, the
+    summed squared L2 loss, backward with the decoder checkpointed, gradient clipping, AdamW."""
+    from peft import LoraConfig, get_peft_model
+    from transformers import Qwen2_5_VLForConditionalGeneration
+
+    torch.set_num_threads(a.threads)
+    torch.manual_seed(0)
+    tok = tokenizer()
+    x = inputs(a.dir, a.image, a.prompt, tok)
+    dtype = {"f32": torch.float32, "bf16": torch.bfloat16}[a.precision]
+    t = time.perf_counter()
+    vlm = Qwen2_5_VLForConditionalGeneration.from_pretrained(a.dir, dtype=dtype, attn_implementation=a.attn)
+    print(f"from_pretrained ({a.precision}, {a.attn}): {time.perf_counter() - t:.2f} s; peak RSS {peak_gib():.2f} GiB")
+    vlm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+    model = get_peft_model(vlm, LoraConfig(r=a.lora_rank, lora_alpha=2 * a.lora_rank, lora_dropout=0.0,
+                                           target_modules=LORA_TARGETS))
+    model.train()
+    d = vlm.config.text_config.hidden_size
+    mlp = lambda i, o: torch.nn.Sequential(torch.nn.Linear(i, d), torch.nn.GELU(), torch.nn.Linear(d, o))
+    head = torch.nn.ModuleDict({"enc": mlp(2, d), "dec": mlp(d, 2)}).to(dtype)
+    params = [p for p in model.parameters() if p.requires_grad] + list(head.parameters())
+    print(f"{sum(p.numel() for p in params) / 1e6:.2f} M parameters trained")
+    opt = torch.optim.AdamW(params, lr=1e-5, weight_decay=0.0)
+    pad = tok.convert_tokens_to_ids("<|image_pad|>")
+    ids = torch.cat([x["input_ids"], torch.full((1, 10), tok.convert_tokens_to_ids("<|endoftext|>"))], 1)
+    target = torch.randn(1, 10, 2) * 10
+    print(f"sequence {ids.shape[1]} tokens ({int((ids == pad).sum())} image tokens, 10 waypoint tokens)")
+    inner = vlm.model
+    for k in range(a.steps):
+        t = time.perf_counter()
+        with torch.no_grad():
+            img = inner.get_image_features(x["pixel_values"].to(dtype), x["image_grid_thw"])
+            img = getattr(img, "pooler_output", img)
+            img = torch.cat(list(img) if isinstance(img, (list, tuple)) else [img], 0)
+        emb = inner.get_input_embeddings()(ids)
+        prev = torch.cat([torch.zeros(1, 1, 2), target[:, :-1]], 1).to(dtype)
+        emb = torch.cat([emb[:, :-10], emb[:, -10:] + head["enc"](prev / 10)], 1)
+        emb = emb.masked_scatter((ids == pad).unsqueeze(-1).expand_as(emb), img.to(emb.dtype))
+        pos, _ = inner.get_rope_index(ids, (ids == pad).int(), image_grid_thw=x["image_grid_thw"],
+                                      attention_mask=torch.ones_like(ids))
+        h = inner.language_model(inputs_embeds=emb, position_ids=pos).last_hidden_state
+        pred = head["dec"](h[:, -10:]).float() * 10
+        loss = ((pred - target) ** 2).sum(-1).sum(-1).mean()
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+        print(f"step {k + 1}: loss {loss.item():.3f}, {time.perf_counter() - t:.2f} s; peak RSS {peak_gib():.2f} GiB")
 
 
 def compare(ref_path, dump_path):
@@ -149,6 +226,16 @@ def main():
     r.add_argument("--attn", choices=["eager", "sdpa"], default="sdpa")
     r.add_argument("--threads", type=int, default=2)
     r.add_argument("--out", type=pathlib.Path)
+    r.add_argument("--decode", type=int, default=0, help="then greedy-decode this many tokens, timed")
+    t = sub.add_parser("train")
+    t.add_argument("dir", type=pathlib.Path)
+    t.add_argument("--image", type=pathlib.Path, required=True)
+    t.add_argument("--prompt", required=True)
+    t.add_argument("--attn", choices=["eager", "sdpa"], default="sdpa")
+    t.add_argument("--threads", type=int, default=2)
+    t.add_argument("--precision", choices=["f32", "bf16"], default="f32")
+    t.add_argument("--lora-rank", type=int, default=16)
+    t.add_argument("--steps", type=int, default=1)
     c = sub.add_parser("compare")
     c.add_argument("ref", type=pathlib.Path)
     c.add_argument("dump", type=pathlib.Path)
@@ -157,6 +244,8 @@ def main():
         write(a.dir)
     elif a.cmd == "run":
         run(a)
+    elif a.cmd == "train":
+        train(a)
     else:
         compare(a.ref, a.dump)
 

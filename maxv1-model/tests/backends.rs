@@ -6,6 +6,7 @@
 #![cfg(any(feature = "ndarray", feature = "wgpu", feature = "cuda"))]
 
 use std::path::{Path, PathBuf};
+use std::process::Command;
 
 use burn::tensor::{Device, Tensor, TensorData};
 use maxv1_model::device::Backend;
@@ -50,5 +51,46 @@ fn every_backend_decodes_and_differentiates_like_flex() {
         eprintln!("{backend}: waypoints {dw:.2e}, gradient {dg:.2e} (relative to flex)");
         assert!(dw <= 1e-4, "{backend}: waypoints differ from flex by {dw}");
         assert!(dg <= 1e-3, "{backend}: gradient differs from flex by {dg}");
+    }
+}
+
+/// Set for the child process of [`a_wgpu_runtime_a_tensor_already_opened_is_accepted`].
+const OPENED_CHILD: &str = "MAXV1_WGPU_OPENED_CHILD";
+
+/// A tensor made on the default wgpu device before `Backend::device` was asked for it opens and
+/// registers Burn's runtime; `Backend::device` must then hand out that device, not report the
+/// refused second registration as a missing driver. In its own process: the runtime and
+/// `Backend::device`'s record of what it opened are per process, and the other tests open them.
+#[test]
+fn a_wgpu_runtime_a_tensor_already_opened_is_accepted() {
+    if !Backend::under_test().contains(&Backend::Wgpu) {
+        return;
+    }
+    let out = Command::new(std::env::current_exe().unwrap())
+        .args(["--exact", "wgpu_opened_child", "--include-ignored", "--nocapture", "--test-threads", "1"])
+        .env(OPENED_CHILD, "1")
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "child failed: {stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("OPENED SUM 6"), "the child did not compute on the device: {stdout}");
+}
+
+#[test]
+#[ignore = "the child process of a_wgpu_runtime_a_tensor_already_opened_is_accepted"]
+fn wgpu_opened_child() {
+    #[cfg(feature = "wgpu")]
+    if std::env::var_os(OPENED_CHILD).is_some() {
+        use burn::tensor::DeviceKind;
+        use burn::tensor::wgpu::WgpuInitError;
+        let early = Tensor::<1>::from_data([1.0f32, 2.0], &Device::wgpu(DeviceKind::DefaultDevice));
+        let again = Device::wgpu_options().device_kind(DeviceKind::DefaultDevice).init();
+        assert!(
+            matches!(again, Err(WgpuInitError::Registration { .. })),
+            "the premise: a second initialisation of an opened runtime is refused as a registration"
+        );
+        let device = Backend::Wgpu.device(None).expect("the already opened runtime's device");
+        let sum = early.to_device(&device).mul_scalar(2.0).sum().into_scalar::<f32>();
+        println!("OPENED SUM {sum}");
     }
 }
