@@ -37,6 +37,7 @@ import torch
 from safetensors.numpy import load_file, save_file
 
 from qwen_random import reinit
+from torch_planner import teacher_forced_loss, waypoint_head
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent / "maxv1-model" / "tests" / "fixtures"
 TOK = ROOT / "tokenizer"
@@ -150,9 +151,8 @@ LORA_TARGETS = r"model\.language_model\.layers\.\d+\.(self_attn\.(q_proj|k_proj|
 def train(a):
     """One training step as `maxv1 train --lora-rank R --set gradient_checkpointing=true` takes it:
     LoRA (PEFT) on the decoder's seven projections, alpha = 2 R, the vision tower frozen, the
-    image + prompt followed by 10 waypoint placeholders whose embeddings get the encoded previous
-    waypoint (teacher forcing), a 2-layer MLP head regressing (x, y) from their hidden states, the
-    summed squared L2 loss, backward with the decoder checkpointed, gradient clipping, AdamW."""
+    planner's teacher-forced loss (tools/torch_planner.py), backward with the decoder
+    checkpointed, gradient clipping, AdamW."""
     from peft import LoraConfig, get_peft_model
     from transformers import Qwen2_5_VLForConditionalGeneration
 
@@ -168,9 +168,7 @@ def train(a):
     model = get_peft_model(vlm, LoraConfig(r=a.lora_rank, lora_alpha=2 * a.lora_rank, lora_dropout=0.0,
                                            target_modules=LORA_TARGETS))
     model.train()
-    d = vlm.config.text_config.hidden_size
-    mlp = lambda i, o: torch.nn.Sequential(torch.nn.Linear(i, d), torch.nn.GELU(), torch.nn.Linear(d, o))
-    head = torch.nn.ModuleDict({"enc": mlp(2, d), "dec": mlp(d, 2)}).to(dtype)
+    head = waypoint_head(vlm.config.text_config.hidden_size, dtype)
     params = [p for p in model.parameters() if p.requires_grad] + list(head.parameters())
     print(f"{sum(p.numel() for p in params) / 1e6:.2f} M parameters trained")
     opt = torch.optim.AdamW(params, lr=1e-5, weight_decay=0.0)
@@ -178,22 +176,10 @@ def train(a):
     ids = torch.cat([x["input_ids"], torch.full((1, 10), tok.convert_tokens_to_ids("<|endoftext|>"))], 1)
     target = torch.randn(1, 10, 2) * 10
     print(f"sequence {ids.shape[1]} tokens ({int((ids == pad).sum())} image tokens, 10 waypoint tokens)")
-    inner = vlm.model
     for k in range(a.steps):
         t = time.perf_counter()
-        with torch.no_grad():
-            img = inner.get_image_features(x["pixel_values"].to(dtype), x["image_grid_thw"])
-            img = getattr(img, "pooler_output", img)
-            img = torch.cat(list(img) if isinstance(img, (list, tuple)) else [img], 0)
-        emb = inner.get_input_embeddings()(ids)
-        prev = torch.cat([torch.zeros(1, 1, 2), target[:, :-1]], 1).to(dtype)
-        emb = torch.cat([emb[:, :-10], emb[:, -10:] + head["enc"](prev / 10)], 1)
-        emb = emb.masked_scatter((ids == pad).unsqueeze(-1).expand_as(emb), img.to(emb.dtype))
-        pos, _ = inner.get_rope_index(ids, (ids == pad).int(), image_grid_thw=x["image_grid_thw"],
-                                      attention_mask=torch.ones_like(ids))
-        h = inner.language_model(inputs_embeds=emb, position_ids=pos).last_hidden_state
-        pred = head["dec"](h[:, -10:]).float() * 10
-        loss = ((pred - target) ** 2).sum(-1).sum(-1).mean()
+        loss = teacher_forced_loss(vlm.model, head, ids, x["pixel_values"].to(dtype), x["image_grid_thw"], pad, target,
+                                   train_vision=False)
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)

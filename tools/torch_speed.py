@@ -18,6 +18,8 @@ import time
 import torch
 from transformers import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
 
+from torch_planner import teacher_forced_loss, waypoint_head
+
 
 SIZES = {
     # name: (text, vision, image grid (h, w) in patches, prompt tokens) as the Rust benches see them.
@@ -75,10 +77,7 @@ def main():
     grid = torch.tensor([[1, gh, gw]])
     for attn in ["eager", "sdpa"]:
         model = Qwen2_5_VLForConditionalGeneration(config(attn, a.size)).eval()
-        head = torch.nn.ModuleDict({
-            "enc": torch.nn.Sequential(torch.nn.Linear(2, d), torch.nn.GELU(), torch.nn.Linear(d, d)),
-            "dec": torch.nn.Sequential(torch.nn.Linear(d, d), torch.nn.GELU(), torch.nn.Linear(d, 2)),
-        })
+        head = waypoint_head(d)
         with torch.no_grad():
             def prefill():
                 return model(input_ids=input_ids, pixel_values=pixel_values, image_grid_thw=grid, use_cache=True)
@@ -118,21 +117,7 @@ def main():
         target = torch.randn(b, 10, 2) * 10
 
         def train_step():
-            emb = model.model.get_input_embeddings()(tids)
-            prev = torch.cat([torch.zeros(b, 1, 2), target[:, :-1]], 1)
-            emb = torch.cat([emb[:, :-10], emb[:, -10:] + head["enc"](prev / 10)], 1)
-            # The image features are merged by the model when input_ids are given; with
-            # inputs_embeds we merge them here as transformers does.
-            img = model.model.get_image_features(pv, grids)
-            img = getattr(img, "pooler_output", img)
-            img = torch.cat(list(img) if isinstance(img, (list, tuple)) else [img], 0)
-            mask = (tids == 412).unsqueeze(-1).expand_as(emb)
-            emb = emb.masked_scatter(mask, img.to(emb.dtype))
-            mm = (tids == 412).int()
-            pos, _ = model.model.get_rope_index(tids, mm, image_grid_thw=grids, attention_mask=torch.ones_like(tids))
-            h = model.model.language_model(inputs_embeds=emb, position_ids=pos).last_hidden_state
-            pred = head["dec"](h[:, -10:]) * 10
-            loss = ((pred - target) ** 2).sum(-1).sum(-1).mean()
+            loss = teacher_forced_loss(model.model, head, tids, pv, grids, 412, target)
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, 1.0)

@@ -115,8 +115,9 @@ impl SaveDtype {
         width * shape.iter().product::<usize>() as u64
     }
 
-    /// Bytes of every tensor of `layout` stored in this precision.
-    fn size_of_layout(self, layout: &[(String, Vec<usize>)]) -> u64 {
+    /// Bytes of every tensor of `layout` (an [`ExportPart::layout`], [`hf_layout`]) stored in
+    /// this precision.
+    pub fn size_of_layout(self, layout: &[(String, Vec<usize>)]) -> u64 {
         layout.iter().map(|(_, shape)| self.size_of(shape)).sum()
     }
 

@@ -37,13 +37,12 @@ fn child_load() {
     println!("MEMORY {base} {peak} {}", bb.config.parameter_count());
     // Saving it again, the way a training run saves a checkpoint.
     let parts = bb.vlm.export_parts();
-    let largest: usize =
-        parts.iter().map(|p| p.layout().iter().map(|(_, s)| s.iter().product::<usize>()).sum()).max().unwrap();
+    let largest = parts.iter().map(|p| SaveDtype::F32.size_of_layout(&p.layout())).max().unwrap();
     let out = tempfile::tempdir().unwrap();
     std::fs::write("/proc/self/clear_refs", "5").expect("reset VmHWM");
     let base = status_bytes("VmRSS:");
     save_model(out.path(), &parts, SaveDtype::Bf16, 24 << 20).unwrap();
-    println!("SAVING {base} {} {}", status_bytes("VmHWM:"), largest * 4);
+    println!("SAVING {base} {} {largest}", status_bytes("VmHWM:"));
 }
 
 #[test]
