@@ -99,6 +99,21 @@ pub fn causal_attention(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, past: usize, s
     chunked(q, k, v, scale, Some(past))
 }
 
+/// One new token's attention under grouped-query attention: each query head attends every key
+/// of its key/value head (head `j` uses kv head `j / (heads / kv_heads)`). The query heads of a
+/// group are the rows of one product, so the keys and values are read as cached instead of
+/// repeated `heads / kv_heads` times per step.
+///
+/// # Shapes
+/// - `q`: `[heads, 1, hd]`; `k`, `v`: `[kv_heads, keys, hd]`
+/// - returns `[heads, hd]`, the heads in order
+pub fn decode_attention(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, scale: f64) -> Tensor<2> {
+    let [heads, _, d] = q.dims();
+    let kv_heads = k.dims()[0];
+    let q = q.reshape([kv_heads, heads / kv_heads, d]);
+    softmax(q.matmul(k.swap_dims(1, 2)).mul_scalar(scale), 2).matmul(v).reshape([heads, d])
+}
+
 /// Queries in blocks of [`query_chunk`]; with `causal = Some(past)`, block `c0..c0 + c` sees the
 /// first `past + c0 + c` keys, under a causal mask.
 fn chunked(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, scale: f64, causal: Option<usize>) -> Tensor<3> {
@@ -240,6 +255,20 @@ mod tests {
         for (x, y) in a.into_iter().zip(b) {
             let diff = (x - y).abs().max().into_scalar::<f32>();
             assert!(diff < 1e-5, "{device:?}: {diff}");
+        }
+    }
+
+    #[test]
+    fn a_decode_step_under_gqa_matches_the_attention_over_repeated_heads() {
+        for device in devices() {
+            // 6 query heads over 2 kv heads: heads 0-2 read kv head 0, heads 3-5 kv head 1.
+            let q = random([6, 1, 4], 15, &device);
+            let [k, v] = [16, 17].map(|s| random([2, 9, 4], s, &device));
+            let repeat = |t: Tensor<3>| t.unsqueeze_dim::<4>(1).repeat_dim(1, 3).reshape([6, 9, 4]);
+            let want = dense(q.clone(), repeat(k.clone()), repeat(v.clone()), |_, _| true, 0.5);
+            let got = decode_attention(q, k, v, 0.5).unsqueeze_dim::<3>(1);
+            let d = max_diff(got, want);
+            assert!(d < 1e-6, "{device:?}: {d}");
         }
     }
 

@@ -16,6 +16,63 @@ pub(crate) fn linear(d_in: usize, d_out: usize, bias: bool, device: &Device) -> 
     LinearConfig::new(d_in, d_out).with_bias(bias).init(device)
 }
 
+/// Tiles a one-row product is cut into on the flex backend (see [`project`]).
+const ROW_TILES: usize = 8;
+
+/// The smallest one-row product (`K x N` weights) worth cutting: smaller ones take longer as
+/// tiles than whole (measured on the mid preset's decode step, where none reaches it).
+const TILED_MIN: usize = 1 << 22;
+
+/// `x W + b`, as `Linear::forward`, with a decode step's single row spread over the cores.
+///
+/// On the flex backend a `[1, K] x [K, N]` product is a gemv that the `gemm` crate (0.19,
+/// `gemm-common` `gemm.rs`, the `m <= 1` branches) runs on the calling thread alone whatever
+/// parallelism it is handed, so one core streams all the weights of a decode step. Cut into
+/// [`ROW_TILES`] blocks of consecutive weight rows (`[T, K / T, N]`, a view, no copy), it is a
+/// batched product that burn-flex (0.22.1, `matmul_batched_gemm`) runs on rayon's workers, each
+/// block read front to back; the `T` partial rows are then summed. Row blocks rather than
+/// column tiles: a column tile reads short strided runs, which measured no faster than one
+/// core. The blocks are fixed by the shape, not the thread count, so the values do not depend
+/// on the machine; they differ from the uncut product by float summation order only.
+pub(crate) fn project(linear: &Linear, x: Tensor<2>) -> Tensor<2> {
+    let w = linear.weight.val();
+    let [k, n] = w.dims();
+    if !tiled(&x, k, k * n) {
+        return linear.forward(x);
+    }
+    let t = ROW_TILES;
+    let parts = x.reshape([1, t, k / t]).swap_dims(0, 1).matmul(w.reshape([t, k / t, n]));
+    let out = parts.sum_dim(0).reshape([1, n]);
+    match &linear.bias {
+        Some(b) => out + b.val().unsqueeze(),
+        None => out,
+    }
+}
+
+/// `x E^T` for `E: [N, K]` (the tied LM head), a single row spread over the cores as in
+/// [`project`]: here by blocks of consecutive rows of `E`, each a block of the outputs, so every
+/// output is the dot product the uncut product computes.
+pub(crate) fn times_transposed(x: Tensor<2>, e: Tensor<2>) -> Tensor<2> {
+    let [n, k] = e.dims();
+    if !tiled(&x, n, k * n) {
+        return x.matmul(e.transpose());
+    }
+    let t = ROW_TILES;
+    x.unsqueeze::<3>().matmul(e.reshape([t, n / t, k]).swap_dims(1, 2)).reshape([1, n])
+}
+
+/// Whether a product of `x` and `size` weights goes by tiles: one row (a decode step; training
+/// products have many) on flex without autodiff, at least [`TILED_MIN`] weights, `cut` rows
+/// divisible into the tiles.
+fn tiled(x: &Tensor<2>, cut: usize, size: usize) -> bool {
+    let device = x.device();
+    x.dims()[0] == 1
+        && size >= TILED_MIN
+        && cut.is_multiple_of(ROW_TILES)
+        && device == Device::flex()
+        && !device.is_autodiff()
+}
+
 /// RMSNorm in f32: `w * x / sqrt(mean(x^2) + eps)` (Qwen2.5-ViT hard-codes eps 1e-6).
 #[derive(Module, Debug)]
 pub struct RmsNorm {
@@ -67,7 +124,8 @@ impl Mlp {
     /// # Shapes
     /// `[L, d] -> [L, d]`
     pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
-        self.down_proj.forward(silu(self.gate_proj.forward(x.clone())) * self.up_proj.forward(x))
+        let inner = silu(project(&self.gate_proj, x.clone())) * project(&self.up_proj, x);
+        project(&self.down_proj, inner)
     }
 }
 
@@ -82,4 +140,54 @@ pub(crate) fn rotate_half(x: Tensor<3>) -> Tensor<3> {
 /// `x * cos + rotate_half(x) * sin`: a rotary embedding applied to `[L, heads, head_dim]`.
 pub(crate) fn apply_rotary(x: Tensor<3>, cos: &Tensor<3>, sin: &Tensor<3>) -> Tensor<3> {
     x.clone() * cos.clone() + rotate_half(x) * sin.clone()
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::TensorData;
+    use rand::SeedableRng;
+
+    use super::*;
+
+    fn random<const D: usize>(shape: [usize; D], seed: u64) -> Tensor<D> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let n = shape.iter().product();
+        Tensor::from_data(TensorData::new(crate::export::normal(&mut rng, n, 1.0), shape), &Device::flex())
+    }
+
+    fn max_diff(a: Tensor<2>, b: Tensor<2>) -> f32 {
+        (a - b).abs().max().into_scalar::<f32>()
+    }
+
+    #[test]
+    fn a_row_by_tiles_is_the_linear_layers_product() {
+        // 2048 x 2048 weights go by tiles; 2047 rows (not divisible), 1024 x 2048 (under the
+        // size) and 3 rows of input as Linear does.
+        for (rows, k, n, bias) in [
+            (1, 2048, 2048, true),
+            (1, 2048, 2048, false),
+            (1, 2047, 2048, true),
+            (1, 1024, 2048, true),
+            (3, 2048, 2048, true),
+        ] {
+            let mut layer = linear(k, n, bias, &Device::flex());
+            layer.weight = Param::from_tensor(random([k, n], 1));
+            layer.bias = bias.then(|| Param::from_tensor(random([n], 2)));
+            let x = random([rows, k], 3);
+            let want = layer.forward(x.clone());
+            let scale = want.clone().abs().max().into_scalar::<f32>();
+            let d = max_diff(project(&layer, x), want) / scale;
+            assert!(d < 1e-5, "{rows} x {k} x {n}, bias {bias}: {d}");
+        }
+    }
+
+    #[test]
+    fn a_row_times_a_transposed_table_by_tiles_is_the_plain_product() {
+        let e = random([4096, 1024], 4);
+        let x = random([1, 1024], 5);
+        let got = times_transposed(x.clone(), e.clone());
+        assert_eq!(got.dims(), [1, 4096]);
+        let d = max_diff(got, x.matmul(e.transpose()));
+        assert!(d < 1e-6, "{d}");
+    }
 }

@@ -15,7 +15,7 @@ use crate::config::{TextConfig, VisionConfig};
 use crate::error::Result;
 use crate::export::{ExportPart, NamedTensor, part};
 use crate::keys::StoredShapes;
-use crate::layers::linear;
+use crate::layers::{linear, project, times_transposed};
 use crate::preprocess::PixelValues;
 use crate::text::{KvCache, TextModel, TextOutput, argmax, read_back};
 use crate::vision::VisionTower;
@@ -127,8 +127,8 @@ impl QwenVl {
     /// The LM head (the tied embedding when there is no `lm_head`): `[L, D] -> [L, vocab rows]`.
     pub fn logits(&self, h: Tensor<2>) -> Tensor<2> {
         match &self.lm_head {
-            Some(head) => head.forward(h),
-            None => h.matmul(self.model.language_model.embedding().transpose()),
+            Some(head) => project(head, h),
+            None => times_transposed(h, self.model.language_model.embedding()),
         }
     }
 

@@ -8,12 +8,12 @@ use burn::module::Module;
 use burn::nn::{Embedding, EmbeddingConfig, Linear};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
-use crate::attention::causal_attention;
+use crate::attention::{causal_attention, decode_attention};
 use crate::config::TextConfig;
 use crate::error::{ModelError, Result};
 use crate::export::{ExportPart, part};
 use crate::keys::StoredShapes;
-use crate::layers::{Mlp, RmsNorm, apply_rotary, linear};
+use crate::layers::{Mlp, RmsNorm, apply_rotary, linear, project};
 
 /// A tensor's values on the host as f32 (any dtype), or a readback error naming `what`.
 pub(crate) fn read_back<const D: usize>(t: Tensor<D>, what: &str) -> Result<Vec<f32>> {
@@ -219,9 +219,9 @@ impl TextModel {
         let mut x = x;
         for (li, layer) in self.layers.iter().enumerate() {
             let (h, attn) = (layer.input_layernorm.forward(x.clone()), &layer.self_attn);
-            let q = attn.q_proj.forward(h.clone()).reshape([l, heads, hd]);
-            let k = attn.k_proj.forward(h.clone()).reshape([l, kvh, hd]);
-            let v = attn.v_proj.forward(h).reshape([l, kvh, hd]);
+            let q = project(&attn.q_proj, h.clone()).reshape([l, heads, hd]);
+            let k = project(&attn.k_proj, h.clone()).reshape([l, kvh, hd]);
+            let v = project(&attn.v_proj, h).reshape([l, kvh, hd]);
             let q = apply_rotary(q, &cos, &sin).swap_dims(0, 1);
             let k = apply_rotary(k, &cos, &sin).swap_dims(0, 1);
             let v = v.swap_dims(0, 1);
@@ -234,12 +234,17 @@ impl TextModel {
             } else {
                 cache.layers.push((k.clone(), v.clone()));
             }
-            // GQA: query head j uses kv head j / (heads / kv_heads).
-            let rep = heads / kvh;
-            let expand = |t: Tensor<3>| t.unsqueeze_dim::<4>(1).repeat_dim(1, rep).reshape([heads, total, hd]);
-            let (k, v) = (expand(k), expand(v));
-            let heads_out = causal_attention(q, k, v, past, (hd as f64).powf(-0.5)).swap_dims(0, 1).reshape([l, d]);
-            x = x + attn.o_proj.forward(heads_out);
+            let scale = (hd as f64).powf(-0.5);
+            let heads_out = if l == 1 {
+                decode_attention(q, k, v, scale).reshape([1, d])
+            } else {
+                // GQA: query head j uses kv head j / (heads / kv_heads).
+                let rep = heads / kvh;
+                let expand = |t: Tensor<3>| t.unsqueeze_dim::<4>(1).repeat_dim(1, rep).reshape([heads, total, hd]);
+                let (k, v) = (expand(k), expand(v));
+                causal_attention(q, k, v, past, scale).swap_dims(0, 1).reshape([l, d])
+            };
+            x = x + project(&attn.o_proj, heads_out);
             x = x.clone() + layer.mlp.forward(layer.post_attention_layernorm.forward(x));
             if all && li + 1 < self.layers.len() {
                 hidden.push(x.clone());
