@@ -29,7 +29,8 @@
 //! - [`planner`]: Max-V1 itself: waypoint tokens, the waypoint head, teacher-forced and
 //!   KV-cached waypoint decoding, the text baseline, RGB-D input;
 //! - [`export`]: writing checkpoints back in the HF layout (f32 or bf16), random initialisation;
-//! - [`presets`]: the built-in `tiny` model of the demo and the tests.
+//! - [`presets`]: the built-in `tiny` model of the demo and the tests;
+//! - [`huge_pages`]: the system allocator with 2 MiB pages for large blocks.
 //!
 //! ```
 //! use maxv1_model::preprocess::smart_resize;
@@ -45,6 +46,7 @@ pub mod device;
 pub mod error;
 pub mod export;
 pub mod hub;
+pub mod huge_pages;
 pub mod keys;
 pub mod layers;
 pub mod planner;

@@ -18,19 +18,22 @@
 //!
 //! Without it rendering behaves the same, with no memory bound.
 
-use std::alloc::{GlobalAlloc, Layout, System};
+use std::alloc::{GlobalAlloc, Layout};
 use std::cell::Cell;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
 use std::time::Duration;
 
+use crate::huge_pages::HugePageSystem;
+
 /// Bytes one rendering may hold at once. A driving prompt renders in a few kilobytes; the
 /// longest hub templates (tool schemas, many turns) in well under a megabyte.
 pub const CHAT_TEMPLATE_MEMORY: usize = 64 << 20;
 
-/// The global allocator that keeps [`CHAT_TEMPLATE_MEMORY`]: the system allocator, plus a
-/// thread-local meter that only rendering threads switch on.
+/// The global allocator that keeps [`CHAT_TEMPLATE_MEMORY`]: the system allocator (through
+/// [`HugePageSystem`], huge pages for large blocks), plus a thread-local meter that only
+/// rendering threads switch on.
 pub struct TemplateMemoryLimit;
 
 /// A rendering thread's account; `over` is shared with the thread waiting for it.
@@ -80,25 +83,25 @@ fn refund(bytes: usize) {
     });
 }
 
-// SAFETY: every call is forwarded to `System` with the caller's arguments; the meter only
+// SAFETY: every call is forwarded to `HugePageSystem` with the caller's arguments; the meter only
 // reads and writes a thread-local `Cell` and never allocates.
 unsafe impl GlobalAlloc for TemplateMemoryLimit {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
         charge(layout.size());
-        // SAFETY: the caller's contract is `System.alloc`'s.
-        unsafe { System.alloc(layout) }
+        // SAFETY: the caller's contract is `HugePageSystem.alloc`'s.
+        unsafe { HugePageSystem.alloc(layout) }
     }
 
     unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
         charge(layout.size());
         // SAFETY: as above.
-        unsafe { System.alloc_zeroed(layout) }
+        unsafe { HugePageSystem.alloc_zeroed(layout) }
     }
 
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
         refund(layout.size());
         // SAFETY: as above.
-        unsafe { System.dealloc(ptr, layout) }
+        unsafe { HugePageSystem.dealloc(ptr, layout) }
     }
 
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
@@ -108,7 +111,7 @@ unsafe impl GlobalAlloc for TemplateMemoryLimit {
             refund(layout.size() - new_size);
         }
         // SAFETY: as above.
-        unsafe { System.realloc(ptr, layout, new_size) }
+        unsafe { HugePageSystem.realloc(ptr, layout, new_size) }
     }
 }
 
