@@ -94,6 +94,10 @@ mod tests {
 
     #[test]
     fn a_large_block_is_advised_for_huge_pages_and_a_small_one_is_not() {
+        if !std::path::Path::new("/sys/kernel/mm/transparent_hugepage/enabled").exists() {
+            eprintln!("this kernel has no transparent huge pages: nothing to advise");
+            return;
+        }
         let advised = |alloc: &dyn GlobalAlloc, size: usize| {
             let layout = Layout::from_size_align(size, 64).unwrap();
             // SAFETY: a non-zero layout; the block is written within its size and freed with
