@@ -147,9 +147,9 @@ fn chunked(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, scale: f64, causal: Option<
 #[cfg(test)]
 mod tests {
     use burn::tensor::Device;
-    use rand::SeedableRng;
 
     use super::*;
+    use crate::test_support::{max_diff, random};
 
     /// The dense reference: all `[heads, N, N]` scores, masked.
     fn dense(
@@ -166,20 +166,10 @@ mod tests {
         softmax(q.matmul(k.swap_dims(1, 2)).mul_scalar(scale) + mask, 2).matmul(v)
     }
 
-    fn max_diff(a: Tensor<3>, b: Tensor<3>) -> f32 {
-        (a - b).abs().max().into_scalar::<f32>()
-    }
-
     /// A device of every backend under test (flex, ndarray; wgpu, cuda where their driver is:
     /// `Backend::under_test`): the attention is one code path over Burn's ops, checked on each.
     fn devices() -> Vec<Device> {
         crate::device::Backend::under_test().into_iter().map(|b| b.device(None).expect("a built backend")).collect()
-    }
-
-    fn random(shape: [usize; 3], seed: u64, device: &Device) -> Tensor<3> {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        let n = shape.iter().product();
-        Tensor::from_data(TensorData::new(crate::export::normal(&mut rng, n, 1.0), shape), device)
     }
 
     #[test]

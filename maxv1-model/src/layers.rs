@@ -16,32 +16,33 @@ pub(crate) fn linear(d_in: usize, d_out: usize, bias: bool, device: &Device) -> 
     LinearConfig::new(d_in, d_out).with_bias(bias).init(device)
 }
 
-/// Tiles a one-row product is cut into on the flex backend (see [`project`]).
-const ROW_TILES: usize = 8;
+/// Blocks a one-row product is cut into on the flex backend (see [`project`]).
+const ROW_BLOCKS: usize = 8;
 
-/// The smallest one-row product (`K x N` weights) worth cutting: smaller ones take longer as
-/// tiles than whole (measured on the mid preset's decode step, where none reaches it).
-const TILED_MIN: usize = 1 << 22;
+/// The smallest one-row product (`K x N` weights) worth cutting: smaller ones take longer in
+/// blocks than whole (measured on the mid preset's decode step, where none reaches it).
+const BLOCKED_MIN: usize = 1 << 22;
 
 /// `x W + b`, as `Linear::forward`, with a decode step's single row spread over the cores.
 ///
 /// On the flex backend a `[1, K] x [K, N]` product is a gemv that the `gemm` crate (0.19,
 /// `gemm-common` `gemm.rs`, the `m <= 1` branches) runs on the calling thread alone whatever
 /// parallelism it is handed, so one core streams all the weights of a decode step. Cut into
-/// [`ROW_TILES`] blocks of consecutive weight rows (`[T, K / T, N]`, a view, no copy), it is a
+/// [`ROW_BLOCKS`] blocks of consecutive weight rows (`[T, K / T, N]`, a view, no copy), it is a
 /// batched product that burn-flex (0.22.1, `matmul_batched_gemm`) runs on rayon's workers, each
 /// block read front to back; the `T` partial rows are then summed. Row blocks rather than
 /// column tiles: a column tile reads short strided runs, which measured no faster than one
 /// core. The blocks are fixed by the shape, not the thread count, so the values do not depend
 /// on the machine; they differ from the uncut product by float summation order only.
 pub(crate) fn project(linear: &Linear, x: Tensor<2>) -> Tensor<2> {
-    let w = linear.weight.val();
-    let [k, n] = w.dims();
-    if !tiled(&x, k, k * n) {
+    // The shape, not `val()`: under LoRA `val()` materialises `W + B A`, which the uncut path
+    // leaves to `Linear::forward` to do once.
+    let [k, n] = linear.weight.shape().dims();
+    if !by_blocks(&x, k, k * n) {
         return linear.forward(x);
     }
-    let t = ROW_TILES;
-    let parts = x.reshape([1, t, k / t]).swap_dims(0, 1).matmul(w.reshape([t, k / t, n]));
+    let t = ROW_BLOCKS;
+    let parts = x.reshape([1, t, k / t]).swap_dims(0, 1).matmul(linear.weight.val().reshape([t, k / t, n]));
     let out = parts.sum_dim(0).reshape([1, n]);
     match &linear.bias {
         Some(b) => out + b.val().unsqueeze(),
@@ -54,21 +55,21 @@ pub(crate) fn project(linear: &Linear, x: Tensor<2>) -> Tensor<2> {
 /// output is the dot product the uncut product computes.
 pub(crate) fn times_transposed(x: Tensor<2>, e: Tensor<2>) -> Tensor<2> {
     let [n, k] = e.dims();
-    if !tiled(&x, n, k * n) {
+    if !by_blocks(&x, n, k * n) {
         return x.matmul(e.transpose());
     }
-    let t = ROW_TILES;
+    let t = ROW_BLOCKS;
     x.unsqueeze::<3>().matmul(e.reshape([t, n / t, k]).swap_dims(1, 2)).reshape([1, n])
 }
 
-/// Whether a product of `x` and `size` weights goes by tiles: one row (a decode step; training
-/// products have many) on flex without autodiff, at least [`TILED_MIN`] weights, `cut` rows
-/// divisible into the tiles.
-fn tiled(x: &Tensor<2>, cut: usize, size: usize) -> bool {
+/// Whether a product of `x` and `size` weights goes by blocks: one row (a decode step; training
+/// products have many) on flex without autodiff, at least [`BLOCKED_MIN`] weights, `cut` rows
+/// divisible into the blocks.
+fn by_blocks(x: &Tensor<2>, cut: usize, size: usize) -> bool {
     let device = x.device();
     x.dims()[0] == 1
-        && size >= TILED_MIN
-        && cut.is_multiple_of(ROW_TILES)
+        && size >= BLOCKED_MIN
+        && cut.is_multiple_of(ROW_BLOCKS)
         && device == Device::flex()
         && !device.is_autodiff()
 }
@@ -144,24 +145,16 @@ pub(crate) fn apply_rotary(x: Tensor<3>, cos: &Tensor<3>, sin: &Tensor<3>) -> Te
 
 #[cfg(test)]
 mod tests {
-    use burn::tensor::TensorData;
-    use rand::SeedableRng;
-
     use super::*;
+    use crate::test_support::max_diff;
 
     fn random<const D: usize>(shape: [usize; D], seed: u64) -> Tensor<D> {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        let n = shape.iter().product();
-        Tensor::from_data(TensorData::new(crate::export::normal(&mut rng, n, 1.0), shape), &Device::flex())
-    }
-
-    fn max_diff(a: Tensor<2>, b: Tensor<2>) -> f32 {
-        (a - b).abs().max().into_scalar::<f32>()
+        crate::test_support::random(shape, seed, &Device::flex())
     }
 
     #[test]
-    fn a_row_by_tiles_is_the_linear_layers_product() {
-        // 2048 x 2048 weights go by tiles; 2047 rows (not divisible), 1024 x 2048 (under the
+    fn a_row_by_blocks_is_the_linear_layers_product() {
+        // 2048 x 2048 weights go by blocks; 2047 rows (not divisible), 1024 x 2048 (under the
         // size) and 3 rows of input as Linear does.
         for (rows, k, n, bias) in [
             (1, 2048, 2048, true),
@@ -182,7 +175,7 @@ mod tests {
     }
 
     #[test]
-    fn a_row_times_a_transposed_table_by_tiles_is_the_plain_product() {
+    fn a_row_times_a_transposed_table_by_blocks_is_the_plain_product() {
         let e = random([4096, 1024], 4);
         let x = random([1, 1024], 5);
         let got = times_transposed(x.clone(), e.clone());

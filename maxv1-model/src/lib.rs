@@ -58,4 +58,7 @@ pub mod text;
 pub mod vision;
 pub mod weights;
 
+#[cfg(test)]
+mod test_support;
+
 pub use error::{ModelError, Result};
