@@ -101,10 +101,15 @@ impl QwenVl {
         image_token_id: u32,
         device: &Device,
     ) -> Result<Tensor<2>> {
+        let features = self.vision_features(pixels, device);
+        self.model.language_model.embed(ids, image_token_id, Some(features))
+    }
+
+    /// The vision tower's features of one image: `[image tokens, D]`.
+    pub fn vision_features(&self, pixels: &PixelValues, device: &Device) -> Tensor<2> {
         let x =
             Tensor::<2>::from_data(TensorData::new(pixels.data.clone(), [pixels.patches(), pixels.row_len]), device);
-        let features = self.model.visual.forward(x, &[pixels.grid_thw]);
-        self.model.language_model.embed(ids, image_token_id, Some(features))
+        self.model.visual.forward(x, &[pixels.grid_thw])
     }
 
     /// Runs the decoder over `x` (new tokens) after the tokens in `cache`, appending to it:

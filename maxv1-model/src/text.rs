@@ -144,7 +144,7 @@ impl TextModel {
     }
 
     /// cos and sin `[L, 1, head_dim]` of M-RoPE for positions `[t, h, w]` per token.
-    fn rope(&self, positions: &[[i64; 3]], device: &Device) -> (Tensor<3>, Tensor<3>) {
+    pub fn rope(&self, positions: &[[i64; 3]], device: &Device) -> Rope {
         let half = self.head_dim / 2;
         // As transformers: inv_freq in f32 from an f32 power, products in f32.
         let inv: Vec<f32> =
@@ -172,7 +172,7 @@ impl TextModel {
         let l = positions.len();
         let t =
             |v: Vec<f32>| Tensor::<2>::from_data(TensorData::new(v, [l, self.head_dim]), device).unsqueeze_dim::<3>(1);
-        (t(cos), t(sin))
+        Rope { cos: t(cos), sin: t(sin) }
     }
 
     /// The final normalised hidden state `[L, D]` of `x` (new tokens) after the tokens in
@@ -206,52 +206,92 @@ impl TextModel {
 
     /// The decoder layers and the final norm; with `all`, the input of every layer too.
     fn run(&self, x: Tensor<2>, positions: &[[i64; 3]], cache: &mut KvCache, all: bool) -> Vec<Tensor<2>> {
-        let device = x.device();
-        let [l, d] = x.dims();
-        let (hd, heads, kvh) = (self.head_dim, self.heads, self.kv_heads);
-        let (cos, sin) = self.rope(positions, &device);
-        let past = cache.len;
-        let total = past + l;
+        let rope = self.rope(positions, &x.device());
+        let (past, l) = (cache.len, x.dims()[0]);
         let mut hidden = Vec::new();
         if all {
             hidden.push(x.clone());
         }
         let mut x = x;
-        for (li, layer) in self.layers.iter().enumerate() {
-            let (h, attn) = (layer.input_layernorm.forward(x.clone()), &layer.self_attn);
-            let q = project(&attn.q_proj, h.clone()).reshape([l, heads, hd]);
-            let k = project(&attn.k_proj, h.clone()).reshape([l, kvh, hd]);
-            let v = project(&attn.v_proj, h).reshape([l, kvh, hd]);
-            let q = apply_rotary(q, &cos, &sin).swap_dims(0, 1);
-            let k = apply_rotary(k, &cos, &sin).swap_dims(0, 1);
-            let v = v.swap_dims(0, 1);
-            let (k, v) = match cache.layers.get(li) {
-                Some((pk, pv)) => (Tensor::cat(vec![pk.clone(), k], 1), Tensor::cat(vec![pv.clone(), v], 1)),
-                None => (k, v),
-            };
+        for li in 0..self.layers.len() {
+            let (out, kv) = self.layer_forward(li, x, &rope, cache.layers.get(li), past);
+            x = out;
             if li < cache.layers.len() {
-                cache.layers[li] = (k.clone(), v.clone());
+                cache.layers[li] = kv;
             } else {
-                cache.layers.push((k.clone(), v.clone()));
+                cache.layers.push(kv);
             }
-            let scale = (hd as f64).powf(-0.5);
-            let heads_out = if l == 1 {
-                decode_attention(q, k, v, scale).reshape([1, d])
-            } else {
-                // GQA: query head j uses kv head j / (heads / kv_heads).
-                let rep = heads / kvh;
-                let expand = |t: Tensor<3>| t.unsqueeze_dim::<4>(1).repeat_dim(1, rep).reshape([heads, total, hd]);
-                let (k, v) = (expand(k), expand(v));
-                causal_attention(q, k, v, past, scale).swap_dims(0, 1).reshape([l, d])
-            };
-            x = x + project(&attn.o_proj, heads_out);
-            x = x.clone() + layer.mlp.forward(layer.post_attention_layernorm.forward(x));
             if all && li + 1 < self.layers.len() {
                 hidden.push(x.clone());
             }
         }
-        cache.len = total;
+        cache.len = past + l;
         hidden.push(self.norm.forward(x));
         hidden
     }
+
+    /// Decoder layer `li` over `x` (new tokens at `rope`'s positions) after `past` cached tokens
+    /// whose keys and values are `cached`: the layer's output and the keys and values of all
+    /// `past + L` tokens.
+    fn layer_forward(
+        &self,
+        li: usize,
+        x: Tensor<2>,
+        rope: &Rope,
+        cached: Option<&(Tensor<3>, Tensor<3>)>,
+        past: usize,
+    ) -> (Tensor<2>, (Tensor<3>, Tensor<3>)) {
+        let [l, d] = x.dims();
+        let (hd, heads, kvh) = (self.head_dim, self.heads, self.kv_heads);
+        let layer = &self.layers[li];
+        let (h, attn) = (layer.input_layernorm.forward(x.clone()), &layer.self_attn);
+        let q = project(&attn.q_proj, h.clone()).reshape([l, heads, hd]);
+        let k = project(&attn.k_proj, h.clone()).reshape([l, kvh, hd]);
+        let v = project(&attn.v_proj, h).reshape([l, kvh, hd]);
+        let q = apply_rotary(q, &rope.cos, &rope.sin).swap_dims(0, 1);
+        let k = apply_rotary(k, &rope.cos, &rope.sin).swap_dims(0, 1);
+        let v = v.swap_dims(0, 1);
+        let (k, v) = match cached {
+            Some((pk, pv)) => (Tensor::cat(vec![pk.clone(), k], 1), Tensor::cat(vec![pv.clone(), v], 1)),
+            None => (k, v),
+        };
+        let scale = (hd as f64).powf(-0.5);
+        let heads_out = if l == 1 {
+            decode_attention(q, k.clone(), v.clone(), scale).reshape([1, d])
+        } else {
+            // GQA: query head j uses kv head j / (heads / kv_heads).
+            let (rep, total) = (heads / kvh, past + l);
+            let expand = |t: Tensor<3>| t.unsqueeze_dim::<4>(1).repeat_dim(1, rep).reshape([heads, total, hd]);
+            causal_attention(q, expand(k.clone()), expand(v.clone()), past, scale).swap_dims(0, 1).reshape([l, d])
+        };
+        let x = x + project(&attn.o_proj, heads_out);
+        let x = x.clone() + layer.mlp.forward(layer.post_attention_layernorm.forward(x));
+        (x, (k, v))
+    }
+
+    /// Decoder layers in the model.
+    pub fn num_layers(&self) -> usize {
+        self.layers.len()
+    }
+
+    /// Decoder layer `li` over a whole sequence `x` at `rope`'s positions, no cache: the unit
+    /// that [`crate::layer_checkpointing`] recomputes in the backward pass.
+    ///
+    /// # Shapes
+    /// `x`: `[L, D]` -> `[L, D]`
+    pub fn layer(&self, li: usize, x: Tensor<2>, rope: &Rope) -> Tensor<2> {
+        self.layer_forward(li, x, rope, None, 0).0
+    }
+
+    /// The final norm (the state the heads read).
+    pub fn final_norm(&self, x: Tensor<2>) -> Tensor<2> {
+        self.norm.forward(x)
+    }
+}
+
+/// M-RoPE's cos and sin `[L, 1, head_dim]` for the positions of a sequence.
+#[derive(Debug, Clone)]
+pub struct Rope {
+    cos: Tensor<3>,
+    sin: Tensor<3>,
 }

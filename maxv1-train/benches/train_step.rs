@@ -71,6 +71,7 @@ fn bench(c: &mut Criterion) {
             step: 0,
             first: 2 * index,
             divisor: 2.0,
+            checkpointed: false,
         };
         for (what, executor) in [
             ("batch4_as_2x2_one_device", Executor::new(std::slice::from_ref(&device), MultiDeviceOptim::Main)),

@@ -148,8 +148,10 @@ pub struct TrainConfig {
     /// LoRA instead of full fine-tuning (`[lora]` table: rank, alpha, targets, vision); none:
     /// full fine-tuning, as the paper.
     pub lora: Option<LoraConfig>,
-    /// Recompute memory-bound activations in the backward pass instead of keeping them (Burn's
-    /// balanced gradient checkpointing): less memory, more compute, the same gradients.
+    /// Keep only each decoder layer's input in the forward pass and recompute the layers one at a
+    /// time in the backward pass (transformers' `gradient_checkpointing`): the graph of one
+    /// layer is held at a time, for one more forward pass of compute; the same gradients up to
+    /// float summation order.
     pub gradient_checkpointing: bool,
     /// Seed of the head initialisation, data order and scheduled sampling.
     pub seed: u64,

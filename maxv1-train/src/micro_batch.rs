@@ -5,9 +5,10 @@
 //! workers ([`crate::parallel`]) both run micro-batches through here.
 
 use burn::module::Module;
-use burn::optim::GradientsParams;
+use burn::optim::{GradientsAccumulator, GradientsParams};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use maxv1_loss::{IGNORE_INDEX, distance_loss, next_token_cross_entropy};
+use maxv1_model::planner::layer_checkpointing::CheckpointedPass;
 use maxv1_model::planner::{MaxV1, Mode, NUM_WAYPOINTS};
 
 use crate::error::Result;
@@ -33,6 +34,8 @@ pub struct MicroBatch {
     pub first: usize,
     /// The loss is divided by this before the backward pass (the micro-batches of the step).
     pub divisor: f32,
+    /// The backward pass a decoder layer at a time (`gradient_checkpointing`).
+    pub checkpointed: bool,
 }
 
 /// What a micro-batch reports besides its gradients.
@@ -54,6 +57,9 @@ pub fn micro_step(model: &MaxV1, b: &MicroBatch) -> Result<(GradientsParams, Mic
     if b.examples.is_empty() {
         return Ok((GradientsParams::new(), MicroOutcome { index: b.index, loss: 0.0, fed: 0, eligible: 0 }));
     }
+    if b.checkpointed {
+        return checkpointed_step(model, b);
+    }
     let (loss, outcome) = batch_loss(model, b)?;
     if !outcome.loss.is_finite() {
         return Ok((GradientsParams::new(), outcome));
@@ -62,60 +68,136 @@ pub fn micro_step(model: &MaxV1, b: &MicroBatch) -> Result<(GradientsParams, Mic
     Ok((GradientsParams::from_grads(grads, model), outcome))
 }
 
+/// [`micro_step`] with each sample's backward pass a decoder layer at a time
+/// ([`MaxV1::checkpointed_backward`]): the graph of one sample's layer is held at a time.
+fn checkpointed_step(model: &MaxV1, b: &MicroBatch) -> Result<(GradientsParams, MicroOutcome)> {
+    let inference = first_pass_model(model, b);
+    let n = b.examples.len();
+    let mut sum = GradientsAccumulator::new();
+    let mut outcome = MicroOutcome { index: b.index, loss: 0.0, fed: 0, eligible: 0 };
+    for (k, ex) in b.examples.iter().enumerate() {
+        let (loss, pass) = sample_loss(model, b, k, ex, inference.as_ref(), true, &mut outcome)?;
+        let value = loss.clone().into_scalar::<f64>();
+        outcome.loss += value / n as f64;
+        if let (true, Some(pass)) = (value.is_finite(), pass) {
+            let grads = loss.div_scalar(n as f32 * b.divisor).backward();
+            sum.accumulate(model, model.checkpointed_backward(pass, grads)?);
+        }
+    }
+    let grads = if outcome.loss.is_finite() { sum.grads() } else { GradientsParams::new() };
+    Ok((grads, outcome))
+}
+
 fn tensor2(rows: &[[f32; 2]; NUM_WAYPOINTS], device: &Device) -> Tensor<2> {
     Tensor::from_data(TensorData::new(rows.iter().flatten().copied().collect::<Vec<_>>(), [NUM_WAYPOINTS, 2]), device)
+}
+
+/// The model of scheduled sampling's first pass, without autodiff: it only supplies inputs.
+fn first_pass_model(model: &MaxV1, b: &MicroBatch) -> Option<MaxV1> {
+    (b.mode == Mode::Regression && b.p_ss > 0.0).then(|| model.valid())
 }
 
 /// Loss of one micro-batch (mean over its samples), and its outcome: the loss's value and the
 /// placeholders fed predictions / the placeholders that could have been.
 pub fn batch_loss(model: &MaxV1, b: &MicroBatch) -> Result<(Tensor<1>, MicroOutcome)> {
-    let (batch, mode, p_ss, seed, step, first) = (&b.examples[..], b.mode, b.p_ss, b.seed, b.step, b.first);
-    let device = model.device();
-    // The first pass of scheduled sampling runs without autodiff: it only supplies inputs.
-    let inference = (mode == Mode::Regression && p_ss > 0.0).then(|| model.valid());
-    let mut losses = Vec::with_capacity(batch.len());
-    let (mut fed, mut eligible) = (0, 0);
-    for (k, ex) in batch.iter().enumerate() {
-        let loss = match mode {
-            Mode::Regression => {
-                let tf = teacher_forcing(&ex.target);
-                let prev = match &inference {
-                    None => tf,
-                    Some(m) => {
-                        let first_pass = m.forward_waypoints(&ex.sample, tensor2(&tf, &m.device()))?;
-                        let v = first_pass.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| {
-                            maxv1_model::ModelError::Readback {
-                                what: format!("the first pass of {}", ex.token),
-                                reason: format!("{e:?}"),
-                            }
-                        })?;
-                        let pred: [[f32; 2]; NUM_WAYPOINTS] = std::array::from_fn(|t| [v[2 * t], v[2 * t + 1]]);
-                        let m = mix(&ex.target, &ex.valid, &pred, p_ss, &mut stream(seed, step, first + k));
-                        fed += m.from_prediction;
-                        m.prev
-                    }
-                };
-                eligible += ex.valid[..NUM_WAYPOINTS - 1].iter().filter(|v| **v).count();
-                let pred = model.forward_waypoints(&ex.sample, tensor2(&prev, &device))?;
-                let valid: Vec<f32> = ex.valid.iter().map(|&v| if v { 1.0 } else { 0.0 }).collect();
-                let valid = Tensor::<2>::from_data(TensorData::new(valid, [1, NUM_WAYPOINTS]), &device);
-                distance_loss(pred.unsqueeze_dim(0), tensor2(&ex.target, &device).unsqueeze_dim(0), valid, None)
-            }
-            Mode::Text => {
-                let logits = model.answer_logits(&ex.sample)?; // [n, V]: row r predicts ids[prompt_len + r]
-                let [n, v] = logits.dims();
-                // next_token_cross_entropy shifts by one: label r + 1 is scored at row r.
-                let mut labels = vec![IGNORE_INDEX];
-                labels.extend(ex.sample.ids[ex.sample.prompt_len..].iter().map(|&t| t as i64));
-                let padded = Tensor::cat(vec![logits, Tensor::zeros([1, v], &device)], 0).unsqueeze_dim(0);
-                let labels = Tensor::<2, Int>::from_data(TensorData::new(labels, [1, n + 1]), &device);
-                next_token_cross_entropy(padded, labels)
-            }
-        };
-        losses.push(loss);
+    let inference = first_pass_model(model, b);
+    let mut outcome = MicroOutcome { index: b.index, loss: 0.0, fed: 0, eligible: 0 };
+    let mut losses = Vec::with_capacity(b.examples.len());
+    for (k, ex) in b.examples.iter().enumerate() {
+        losses.push(sample_loss(model, b, k, ex, inference.as_ref(), false, &mut outcome)?.0);
     }
     let n = losses.len();
     let loss = Tensor::cat(losses, 0).sum().div_scalar(n as f32);
-    let value = loss.clone().into_scalar::<f64>();
-    Ok((loss, MicroOutcome { index: b.index, loss: value, fed, eligible }))
+    outcome.loss = loss.clone().into_scalar::<f64>();
+    Ok((loss, outcome))
+}
+
+/// The loss of sample `k` of the micro-batch (`[1]`), counting its scheduled-sampling draws into
+/// `outcome`; `checkpointed`: through [`MaxV1::checkpointed_waypoints`] /
+/// [`MaxV1::checkpointed_answer_logits`], with the pass their backward needs.
+fn sample_loss<'a>(
+    model: &MaxV1,
+    b: &MicroBatch,
+    k: usize,
+    ex: &'a Example,
+    inference: Option<&MaxV1>,
+    checkpointed: bool,
+    outcome: &mut MicroOutcome,
+) -> Result<(Tensor<1>, Option<CheckpointedPass<'a>>)> {
+    match b.mode {
+        Mode::Regression => waypoint_loss(model, b, k, ex, inference, checkpointed, outcome),
+        Mode::Text => text_loss(model, ex, checkpointed),
+    }
+}
+
+/// The distance loss of a waypoint sample, fed the waypoints scheduled sampling chose.
+fn waypoint_loss<'a>(
+    model: &MaxV1,
+    b: &MicroBatch,
+    k: usize,
+    ex: &'a Example,
+    inference: Option<&MaxV1>,
+    checkpointed: bool,
+    outcome: &mut MicroOutcome,
+) -> Result<(Tensor<1>, Option<CheckpointedPass<'a>>)> {
+    let device = model.device();
+    let tf = teacher_forcing(&ex.target);
+    // A frozen vision tower's features from the first pass serve the training pass too.
+    let mut features = None;
+    let prev = match inference {
+        None => tf,
+        Some(m) => {
+            let image = m.vision_features(&ex.sample);
+            if !model.vision_trains() {
+                features = Some(image.clone().autodiff());
+            }
+            let first_pass = m.forward_waypoints_from(&ex.sample, tensor2(&tf, &m.device()), image)?;
+            let v = first_pass.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| {
+                maxv1_model::ModelError::Readback {
+                    what: format!("the first pass of {}", ex.token),
+                    reason: format!("{e:?}"),
+                }
+            })?;
+            let pred: [[f32; 2]; NUM_WAYPOINTS] = std::array::from_fn(|t| [v[2 * t], v[2 * t + 1]]);
+            let m = mix(&ex.target, &ex.valid, &pred, b.p_ss, &mut stream(b.seed, b.step, b.first + k));
+            outcome.fed += m.from_prediction;
+            m.prev
+        }
+    };
+    outcome.eligible += ex.valid[..NUM_WAYPOINTS - 1].iter().filter(|v| **v).count();
+    let prev = tensor2(&prev, &device);
+    let (pred, pass) = if checkpointed {
+        let (pred, pass) = model.checkpointed_waypoints(&ex.sample, prev, features)?;
+        (pred, Some(pass))
+    } else {
+        let features = features.unwrap_or_else(|| model.vision_features(&ex.sample));
+        (model.forward_waypoints_from(&ex.sample, prev, features)?, None)
+    };
+    let valid: Vec<f32> = ex.valid.iter().map(|&v| if v { 1.0 } else { 0.0 }).collect();
+    let valid = Tensor::<2>::from_data(TensorData::new(valid, [1, NUM_WAYPOINTS]), &device);
+    let target = tensor2(&ex.target, &device).unsqueeze_dim(0);
+    Ok((distance_loss(pred.unsqueeze_dim(0), target, valid, None), pass))
+}
+
+/// The text baseline's cross-entropy over the answer tokens.
+fn text_loss<'a>(
+    model: &MaxV1,
+    ex: &'a Example,
+    checkpointed: bool,
+) -> Result<(Tensor<1>, Option<CheckpointedPass<'a>>)> {
+    let device = model.device();
+    // [n, V]: row r predicts ids[prompt_len + r].
+    let (logits, pass) = if checkpointed {
+        let (logits, pass) = model.checkpointed_answer_logits(&ex.sample)?;
+        (logits, Some(pass))
+    } else {
+        (model.answer_logits(&ex.sample)?, None)
+    };
+    let [n, v] = logits.dims();
+    // next_token_cross_entropy shifts by one: label r + 1 is scored at row r.
+    let mut labels = vec![IGNORE_INDEX];
+    labels.extend(ex.sample.ids[ex.sample.prompt_len..].iter().map(|&t| t as i64));
+    let padded = Tensor::cat(vec![logits, Tensor::zeros([1, v], &device)], 0).unsqueeze_dim(0);
+    let labels = Tensor::<2, Int>::from_data(TensorData::new(labels, [1, n + 1]), &device);
+    Ok((next_token_cross_entropy(padded, labels), pass))
 }

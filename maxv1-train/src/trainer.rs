@@ -268,7 +268,7 @@ fn prepare_run(cfg: &TrainConfig, resume: bool) -> Result<RunStart> {
         .into_iter()
         .map(|index| {
             let base = Placement { backend: cfg.backend, index, precision: cfg.precision }.device()?;
-            Ok(if cfg.gradient_checkpointing { base.autodiff().gradient_checkpointing() } else { base.autodiff() })
+            Ok(base.autodiff())
         })
         .collect::<Result<Vec<Device>>>()?;
     let executor = Executor::new(&devices, cfg.multi_device_optim);
@@ -591,6 +591,7 @@ impl<'a> Run<'a> {
                 step: self.state.step,
                 first: index * cfg.batch_size,
                 divisor: self.micro_per_step as f32,
+                checkpointed: cfg.gradient_checkpointing,
             });
         }
         self.skipped_total += skipped;

@@ -143,15 +143,49 @@ fn stop_flag_checkpoints_and_an_existing_run_is_not_overwritten() {
 
 #[test]
 fn gradient_checkpointing_gives_the_same_losses() {
+    // Full fine-tuning with scheduled sampling, LoRA, and the text baseline: each run with and
+    // without the layer-at-a-time backward, 3 steps, the losses after each update compared.
     let tmp = tempfile::tempdir().unwrap();
     let (root, index, _) = common::world(tmp.path(), 1, 12, 6);
-    let base = TrainConfig { max_steps: Some(3), epochs: 3, ..common::tiny_run(&root, &index, &tmp.path().join("a")) };
-    let ckpt = TrainConfig { gradient_checkpointing: true, out: tmp.path().join("b"), ..base.clone() };
+    let lora = maxv1_train::lora::LoraConfig {
+        rank: 4,
+        alpha: 8.0,
+        targets: vec!["v_proj".into(), "up_proj".into()],
+        vision: false,
+    };
+    let run = |name: &str| TrainConfig {
+        max_steps: Some(3),
+        epochs: 3,
+        ..common::tiny_run(&root, &index, &tmp.path().join(name))
+    };
+    let variants = [
+        ("full", run("full")),
+        ("lora", TrainConfig { lora: Some(lora), ..run("lora") }),
+        ("text", TrainConfig { mode: maxv1_model::planner::Mode::Text, ..run("text") }),
+    ];
     let no = AtomicBool::new(false);
-    train(&base, false, &mut Quiet, &no).unwrap();
-    train(&ckpt, false, &mut Quiet, &no).unwrap();
-    for (a, b) in steps(&base.out).iter().zip(steps(&ckpt.out).iter()) {
-        assert!((a.loss - b.loss).abs() <= 1e-5 * a.loss.abs().max(1.0), "step {}: {} vs {}", a.step, a.loss, b.loss);
+    for (what, base) in variants {
+        assert!(
+            base.scheduled_sampling.enabled && base.scheduled_sampling.start > 0.0,
+            "{what}: the first pass runs too"
+        );
+        let ckpt = TrainConfig { gradient_checkpointing: true, out: base.out.with_extension("ckpt"), ..base.clone() };
+        train(&base, false, &mut Quiet, &no).unwrap();
+        train(&ckpt, false, &mut Quiet, &no).unwrap();
+        let (a, b) = (steps(&base.out), steps(&ckpt.out));
+        assert_eq!(a.len(), 3, "{what}");
+        assert_eq!(a.len(), b.len(), "{what}");
+        for (a, b) in a.iter().zip(b.iter()) {
+            assert!(
+                (a.loss - b.loss).abs() <= 1e-5 * a.loss.abs().max(1.0),
+                "{what}, step {}: {} vs {}",
+                a.step,
+                a.loss,
+                b.loss
+            );
+        }
+        // The updates moved the model: a test of equal losses that a frozen model would pass is none.
+        assert_ne!(a[0].loss, a[2].loss, "{what}");
     }
 }
 

@@ -108,6 +108,7 @@ fn the_sharded_optimizer_spreads_the_sums_and_updates_like_the_main_device() {
         step: 0,
         first: index,
         divisor: 2.0,
+        checkpointed: false,
     };
     let executor = Executor::new(&[device.clone(), device.clone()], MultiDeviceOptim::Sharded);
     let tensors = burn::module::list_param_ids(&model).len();

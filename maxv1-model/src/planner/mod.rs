@@ -14,8 +14,10 @@
 //!   answers the trajectory as text through the LM head.
 //!
 //! Split by concept: [`processor`] (image and prompt to a [`Sample`]), [`waypoint_head`] (the
-//! head's two MLPs) and, here, the planner itself.
+//! head's two MLPs), [`layer_checkpointing`] (the training pass whose backward runs a decoder
+//! layer at a time) and, here, the planner itself.
 
+pub mod layer_checkpointing;
 pub mod processor;
 pub mod waypoint_head;
 
@@ -112,16 +114,45 @@ impl MaxV1 {
     /// # Shapes
     /// `prev`: `[10, 2]` -> `[10, 2]`
     pub fn forward_waypoints(&self, s: &Sample, prev: Tensor<2>) -> Result<Tensor<2>> {
-        let device = self.device();
+        self.forward_waypoints_from(s, prev, self.vision_features(s))
+    }
+
+    /// [`MaxV1::forward_waypoints`] from the image's vision features computed before
+    /// ([`MaxV1::vision_features`]): scheduled sampling's first pass and the training pass see
+    /// the same image, so a frozen vision tower need run once for both.
+    pub fn forward_waypoints_from(&self, s: &Sample, prev: Tensor<2>, features: Tensor<2>) -> Result<Tensor<2>> {
+        self.check_waypoint_sample(s)?;
+        let emb = self.waypoint_input(s, prev, features)?;
+        let h = self.vlm.hidden(emb, &s.positions, &mut KvCache::default());
+        Ok(self.waypoint_head.decode(h.narrow(0, s.prompt_len, NUM_WAYPOINTS)))
+    }
+
+    /// The vision tower's features of the sample's image: `[image tokens, D]`.
+    pub fn vision_features(&self, s: &Sample) -> Tensor<2> {
+        self.vlm.vision_features(&s.pixels, &self.device())
+    }
+
+    /// Whether any parameter of the vision tower trains (else its features need no graph).
+    pub fn vision_trains(&self) -> bool {
+        layer_checkpointing::trains(&self.vlm.model.visual)
+    }
+
+    /// Refuses a sample whose answer is not the 10 waypoint placeholders.
+    fn check_waypoint_sample(&self, s: &Sample) -> Result<()> {
         let n = s.ids.len() - s.prompt_len;
         if n != NUM_WAYPOINTS || s.ids[s.prompt_len..].iter().any(|&t| t as usize != self.waypoint_token_id) {
             return Err(ModelError::NotWaypointSample { answer_tokens: n });
         }
-        let emb = self.embed(s, &s.ids, &device)?;
-        let answer = emb.clone().narrow(0, s.prompt_len, n) + self.waypoint_head.encode(prev);
-        let emb = Tensor::cat(vec![emb.narrow(0, 0, s.prompt_len), answer], 0);
-        let h = self.vlm.hidden(emb, &s.positions, &mut KvCache::default());
-        Ok(self.waypoint_head.decode(h.narrow(0, s.prompt_len, n)))
+        Ok(())
+    }
+
+    /// The decoder's input for a waypoint sample: the token embeddings with the image's
+    /// `features` in its image rows, and each placeholder's row plus the encoding of the
+    /// waypoint fed to it (`prev`, `[10, 2]`).
+    fn waypoint_input(&self, s: &Sample, prev: Tensor<2>, features: Tensor<2>) -> Result<Tensor<2>> {
+        let emb = self.vlm.model.language_model.embed(&s.ids, self.image_token_id as u32, Some(features))?;
+        let answer = emb.clone().narrow(0, s.prompt_len, NUM_WAYPOINTS) + self.waypoint_head.encode(prev);
+        Ok(Tensor::cat(vec![emb.narrow(0, 0, s.prompt_len), answer], 0))
     }
 
     /// Prefills the prompt of `s` into `cache`; returns the final hidden state of its last token.
