@@ -112,8 +112,9 @@ pub fn batch_loss(model: &MaxV1, b: &MicroBatch) -> Result<(Tensor<1>, MicroOutc
     Ok((loss, outcome))
 }
 
-/// The loss of sample `k` of the micro-batch (`[1]`), counting its scheduled-sampling draws into
-/// `outcome`; `checkpointed`: through [`MaxV1::checkpointed_waypoints`] /
+/// The loss of sample `k` of the micro-batch (`[1]`): the distance loss of a waypoint sample fed
+/// the waypoints scheduled sampling chose (its draws counted into `outcome`), or the text
+/// baseline's cross-entropy; `checkpointed`: through [`MaxV1::checkpointed_waypoints`] /
 /// [`MaxV1::checkpointed_answer_logits`], with the pass their backward needs.
 fn sample_loss<'a>(
     model: &MaxV1,
@@ -124,22 +125,9 @@ fn sample_loss<'a>(
     checkpointed: bool,
     outcome: &mut MicroOutcome,
 ) -> Result<(Tensor<1>, Option<CheckpointedPass<'a>>)> {
-    match b.mode {
-        Mode::Regression => waypoint_loss(model, b, k, ex, inference, checkpointed, outcome),
-        Mode::Text => text_loss(model, ex, checkpointed),
+    if b.mode == Mode::Text {
+        return text_loss(model, ex, checkpointed);
     }
-}
-
-/// The distance loss of a waypoint sample, fed the waypoints scheduled sampling chose.
-fn waypoint_loss<'a>(
-    model: &MaxV1,
-    b: &MicroBatch,
-    k: usize,
-    ex: &'a Example,
-    inference: Option<&MaxV1>,
-    checkpointed: bool,
-    outcome: &mut MicroOutcome,
-) -> Result<(Tensor<1>, Option<CheckpointedPass<'a>>)> {
     let device = model.device();
     let tf = teacher_forcing(&ex.target);
     // A frozen vision tower's features from the first pass serve the training pass too.
