@@ -275,7 +275,7 @@ impl TextModel {
     }
 
     /// Decoder layer `li` over a whole sequence `x` at `rope`'s positions, no cache: the unit
-    /// that [`crate::layer_checkpointing`] recomputes in the backward pass.
+    /// that [`crate::planner::layer_checkpointing`] recomputes in the backward pass.
     ///
     /// # Shapes
     /// `x`: `[L, D]` -> `[L, D]`
