@@ -25,7 +25,7 @@ use burn::optim::{GradientsAccumulator, GradientsParams};
 use burn::tensor::{Gradients, Tensor};
 
 use super::{MaxV1, NUM_WAYPOINTS, Sample};
-use crate::error::{ModelError, Result};
+use crate::error::Result;
 use crate::text::Rope;
 
 /// What a checkpointed forward pass keeps for its backward pass.
@@ -78,10 +78,7 @@ impl MaxV1 {
 
     /// [`MaxV1::answer_logits`] checkpointed a layer at a time.
     pub fn checkpointed_answer_logits<'a>(&self, s: &'a Sample) -> Result<(Tensor<2>, CheckpointedPass<'a>)> {
-        let n = s.ids.len() - s.prompt_len;
-        if n == 0 {
-            return Err(ModelError::MissingAnswer);
-        }
+        let n = super::answer_tokens(s)?;
         let pass = self.checkpointed_forward(s, None, None)?;
         let h = self.vlm.model.language_model.final_norm(pass.top.clone());
         Ok((self.vlm.logits(h.narrow(0, s.prompt_len - 1, n)), pass))

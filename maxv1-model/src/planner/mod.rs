@@ -39,6 +39,14 @@ use crate::weights::Weights;
 /// Waypoints per trajectory (5 s at 2 Hz).
 pub const NUM_WAYPOINTS: usize = 10;
 
+/// The answer tokens of a text-baseline training sample (at least one), after its prompt.
+fn answer_tokens(s: &Sample) -> Result<usize> {
+    match s.ids.len() - s.prompt_len {
+        0 => Err(ModelError::MissingAnswer),
+        n => Ok(n),
+    }
+}
+
 /// The trainable Max-V1 model: the Qwen2.5-VL backbone and the waypoint head. Module paths
 /// are checkpoint keys below `vlm.` (`vlm.model.language_model.layers.0.self_attn.q_proj`) and
 /// in the head's file (`waypoint_head.enc1`).
@@ -194,10 +202,7 @@ impl MaxV1 {
     /// `ids[prompt_len + r]`. Only these rows go through the LM head.
     pub fn answer_logits(&self, s: &Sample) -> Result<Tensor<2>> {
         let device = self.device();
-        let n = s.ids.len() - s.prompt_len;
-        if n == 0 {
-            return Err(ModelError::MissingAnswer);
-        }
+        let n = answer_tokens(s)?;
         let emb = self.embed(s, &s.ids, &device)?;
         let h = self.vlm.hidden(emb, &s.positions, &mut KvCache::default());
         Ok(self.vlm.logits(h.narrow(0, s.prompt_len - 1, n)))
