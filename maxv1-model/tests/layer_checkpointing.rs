@@ -73,7 +73,11 @@ fn waypoint_gradients(model: &MaxV1, s: &Sample, device: &Device, features: Opti
     let (pred2, pass) = model.checkpointed_waypoints(s, prev, features).unwrap();
     let (p, q) =
         (pred.into_data().try_to_vec::<f32>().unwrap(), pred2.clone().into_data().try_to_vec::<f32>().unwrap());
-    assert!(p.iter().zip(&q).all(|(a, b)| (a - b).abs() <= 1e-5 * a.abs().max(1.0)), "{p:?} vs {q:?}");
+    // The forward pass without autodiff against the one with it: flex's kernels differ in the
+    // last bits between the two, and by how much depends on the CPU's kernels (AVX2 or AVX-512),
+    // so the bound is relative to the largest waypoint, not to each.
+    let scale = p.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+    assert!(p.iter().zip(&q).all(|(a, b)| (a - b).abs() <= 1e-5 * scale), "{p:?} vs {q:?}");
     let checkpointed = model.checkpointed_backward(pass, weighted_sum(pred2).backward()).unwrap();
     assert_same_gradients(model, &whole, &checkpointed)
 }

@@ -123,7 +123,9 @@ fn the_sharded_optimizer_spreads_the_sums_and_updates_like_the_main_device() {
     let replica = Replica { model: model.clone() };
     let eval = InferenceStep::step(&replica, micro(0)).0.unwrap();
     assert!(losses.len() == 2 && losses[0] == losses[1] && losses[0] > 0.0, "{losses:?}");
-    assert_eq!(eval.loss, losses[0]);
+    // To the last bits: the step without autodiff runs flex's kernels in another order (on
+    // AVX2 cores it comes out one f32 ulp away, on AVX-512 ones equal).
+    assert!((eval.loss - losses[0]).abs() <= 1e-6 * losses[0].abs(), "{} vs {}", eval.loss, losses[0]);
     // A micro-batch a worker cannot run comes back as an error naming the cause (a sample
     // without its waypoint placeholders), and the step stops.
     let bad = MicroBatch {
