@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::Args;
 use maxv1_data::waypoints::HeadingCategory;
-use maxv1_eval::report::{Report, table_header, table_row};
+use maxv1_eval::report::{GroupL2, Report, table_header, table_row};
 use maxv1_train::demo::{DemoConfig, DemoEvent, DemoObserver, DemoReport, run_demo};
 use maxv1_train::trainer::Observer;
 
@@ -167,7 +167,10 @@ fn print_table(r: &DemoReport) {
             m.rescaled.as_ref().map_or(f64::NAN, |r| r.l2_avg.avg)
         );
     }
-    println!("{}", per_category(&[("mean", &b.mean), ("Max-V1", m), ("oracle", &b.oracle_world)]));
+    let by_category = [("mean", &b.mean), ("Max-V1", m), ("oracle", &b.oracle_world)];
+    println!("{}", per_category("L2_avg by category (m):", &by_category, |g| Some(g.l2_avg.avg)));
+    // The lateral part is where a model that reads the speed but not the road's course shows.
+    println!("{}", per_category("along y (left), 3 s (m):", &by_category, |g| g.axes.map(|a| a.y.at_3s)));
     for (name, r) in &rows {
         if let Some(c) = &r.collision {
             println!(
@@ -180,10 +183,10 @@ fn print_table(r: &DemoReport) {
     }
 }
 
-/// L2_avg (avg of 1/2/3 s) per heading category of the held-out set, one column per report,
-/// with the number of samples in each category.
-fn per_category(reports: &[(&str, &Report)]) -> String {
-    let mut s = format!("    L2_avg by category (m):  {:>8}", "n");
+/// A figure of each heading category's group of the held-out set (`NaN` where a report has
+/// none), one column per report, with the number of samples in each category.
+fn per_category(title: &str, reports: &[(&str, &Report)], figure: impl Fn(&GroupL2) -> Option<f64>) -> String {
+    let mut s = format!("    {title:<24} {:>8}", "n");
     for (n, _) in reports {
         s += &format!(" {n:>8}");
     }
@@ -191,7 +194,7 @@ fn per_category(reports: &[(&str, &Report)]) -> String {
         let Some(g) = reports[0].1.by_category.get(c.name()) else { continue };
         s += &format!("\n    {:<24} {:>8}", c.name(), g.n);
         for (_, r) in reports {
-            let v = r.by_category.get(c.name()).map_or(f64::NAN, |g| g.l2_avg.avg);
+            let v = r.by_category.get(c.name()).and_then(&figure).unwrap_or(f64::NAN);
             s += &format!(" {v:>8.2}");
         }
     }

@@ -81,7 +81,36 @@ pub struct L2Table {
 
 /// `e_ik` for one sample.
 pub fn step_errors(pred: &Prediction, gt: &Trajectory) -> [f64; NUM_WAYPOINTS] {
-    std::array::from_fn(|k| (pred.points[k][0] - gt.points[k][0]).hypot(pred.points[k][1] - gt.points[k][1]))
+    ErrorPart::Distance.of(pred, gt)
+}
+
+/// What of a waypoint's error is averaged: the distance `e_ik` (the L2 of the paper's tables),
+/// or the absolute error along one axis of the trajectories' frame. In the ego frame x points
+/// forward and y left, so they split the L2 into speed and steering: a model that reads the
+/// speed but not the road's course has a small x part and a y part no smaller than the mean
+/// trajectory's.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ErrorPart {
+    /// `||w_hat - w||`.
+    Distance,
+    /// `|x_hat - x|`.
+    AlongX,
+    /// `|y_hat - y|`.
+    AlongY,
+}
+
+impl ErrorPart {
+    /// This part of each step's error of one sample.
+    pub fn of(self, pred: &Prediction, gt: &Trajectory) -> [f64; NUM_WAYPOINTS] {
+        std::array::from_fn(|k| {
+            let (dx, dy) = (pred.points[k][0] - gt.points[k][0], pred.points[k][1] - gt.points[k][1]);
+            match self {
+                ErrorPart::Distance => dx.hypot(dy),
+                ErrorPart::AlongX => dx.abs(),
+                ErrorPart::AlongY => dy.abs(),
+            }
+        })
+    }
 }
 
 /// Per-step means of `e_ik` under `protocol`, with their sample counts.
@@ -90,11 +119,21 @@ pub fn per_step_means(
     gts: &[Trajectory],
     protocol: Protocol,
 ) -> ([Option<f64>; NUM_WAYPOINTS], [usize; NUM_WAYPOINTS]) {
+    per_step_means_of(ErrorPart::Distance, preds, gts, protocol)
+}
+
+/// Per-step means of one part of the error under `protocol`, with their sample counts.
+pub fn per_step_means_of(
+    part: ErrorPart,
+    preds: &[Prediction],
+    gts: &[Trajectory],
+    protocol: Protocol,
+) -> ([Option<f64>; NUM_WAYPOINTS], [usize; NUM_WAYPOINTS]) {
     assert_eq!(preds.len(), gts.len(), "one prediction per ground-truth sample");
     let mut sum = [0.0; NUM_WAYPOINTS];
     let mut n = [0usize; NUM_WAYPOINTS];
     for (p, g) in preds.iter().zip(gts) {
-        let e = step_errors(p, g);
+        let e = part.of(p, g);
         for k in 0..NUM_WAYPOINTS {
             match (protocol, g.valid[k]) {
                 (_, true) => {
@@ -130,6 +169,22 @@ pub fn evaluate(preds: &[Prediction], gts: &[Trajectory], protocol: Protocol) ->
     let (per_step, n_per_step) = per_step_means(preds, gts, protocol);
     let (l2_avg, l2_max) = conventions(&per_step);
     L2Table { l2_avg, l2_max, per_step, n_per_step }
+}
+
+/// The error split along the frame's two axes, in the ST-P3 convention (the mean over the steps
+/// up to T of each step's mean absolute error along the axis).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct AxisErrors {
+    /// Along x (forward in the ego frame).
+    pub x: Horizons,
+    /// Along y (left in the ego frame).
+    pub y: Horizons,
+}
+
+/// [`AxisErrors`] of predictions against ground truth (same order, same length).
+pub fn axis_errors(preds: &[Prediction], gts: &[Trajectory], protocol: Protocol) -> AxisErrors {
+    let st_p3 = |part| conventions(&per_step_means_of(part, preds, gts, protocol).0).0;
+    AxisErrors { x: st_p3(ErrorPart::AlongX), y: st_p3(ErrorPart::AlongY) }
 }
 
 #[cfg(test)]
@@ -191,6 +246,24 @@ mod tests {
         assert_eq!(t.per_step[9], None);
         assert_eq!(t.l2_max.at_5s, None);
         assert_eq!(t.l2_max.at_3s, 1.0);
+    }
+
+    #[test]
+    fn the_axes_split_the_error_into_forward_and_lateral_parts() {
+        // Sample A's error is all lateral (k + 1 m in y), sample B's all forward (10 m in x,
+        // two valid steps): steps 0, 1 average both, later steps sample A only.
+        let (p, g) = two_samples();
+        let a = axis_errors(&p, &g, Protocol::Valid);
+        // x: 5, 5, then 0 (A has none); ST-P3 1 s = mean(5, 5), 2 s = mean(5, 5, 0, 0).
+        assert_eq!((a.x.at_1s, a.x.at_2s, a.x.at_3s), (5.0, 2.5, 10.0 / 6.0));
+        // y: 0.5, 1 (A's 1, 2 m halved by B's zeros), then 3, 4, 5, 6.
+        assert_eq!((a.y.at_1s, a.y.at_2s), (0.75, 8.5 / 4.0));
+        assert!((a.y.at_3s - 19.5 / 6.0).abs() < 1e-12);
+        // The distance is never below either part, and equals the one part that is non-zero.
+        let d = evaluate(&p, &g, Protocol::Valid).l2_avg;
+        assert!(d.at_3s >= a.x.at_3s.max(a.y.at_3s));
+        assert_eq!(ErrorPart::AlongY.of(&p[0], &g[0]), step_errors(&p[0], &g[0]));
+        assert_eq!(ErrorPart::AlongX.of(&p[1], &g[1]), [10.0; 10]);
     }
 
     #[test]

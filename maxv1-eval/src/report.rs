@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::collision::{CollisionReport, FutureAgents, collision_rates};
 use crate::error::{EvalError, Result};
-use crate::l2::{Horizons, L2Table, Prediction, Protocol, evaluate};
+use crate::l2::{AxisErrors, Horizons, L2Table, Prediction, Protocol, axis_errors, evaluate};
 use crate::predictions::{Joined, PredictionRecord, join};
 use crate::rescale::{LambdaSpread, lambda_star, per_trajectory};
 use crate::text::FailureKind;
@@ -83,6 +83,9 @@ pub struct GroupL2 {
     pub l2_avg: Horizons,
     /// UniAD convention.
     pub l2_max: Horizons,
+    /// The error along x and y (ST-P3 convention); `null` in reports written before it was.
+    #[serde(default)]
+    pub axes: Option<AxisErrors>,
 }
 
 /// The report of `maxv1 metrics`.
@@ -115,6 +118,10 @@ pub struct Report {
     pub l2_max: Horizons,
     /// Per-step mean error.
     pub per_step: [Option<f64>; NUM_WAYPOINTS],
+    /// The error along x (forward in the ego frame) and y (left), ST-P3 convention: whether a
+    /// model's L2 is speed or steering; `null` in reports written before it was.
+    #[serde(default)]
+    pub axes: Option<AxisErrors>,
     /// Horizon (s) of the lambda* fit.
     pub horizon_s: usize,
     /// Optimal speed scale (`null` if the predictions are all zero).
@@ -137,7 +144,7 @@ pub struct Report {
 
 fn group(preds: &[Prediction], gts: &[Trajectory], protocol: Protocol) -> GroupL2 {
     let t: L2Table = evaluate(preds, gts, protocol);
-    GroupL2 { n: preds.len(), l2_avg: t.l2_avg, l2_max: t.l2_max }
+    GroupL2 { n: preds.len(), l2_avg: t.l2_avg, l2_max: t.l2_max, axes: Some(axis_errors(preds, gts, protocol)) }
 }
 
 fn grouped(
@@ -229,6 +236,7 @@ pub fn build_report(
         l2_avg: table.l2_avg,
         l2_max: table.l2_max,
         per_step: table.per_step,
+        axes: Some(axis_errors(&j.preds, &gts, opts.protocol)),
         horizon_s: opts.horizon_s,
         lambda_star: lambda,
         lambda_deviation: lambda.map(|l| (l - 1.0).abs()),
@@ -347,6 +355,16 @@ impl Report {
             ));
         }
         s.push('.');
+        if let Some(a) = &self.axes {
+            let (x, y) = match self.frame {
+                TrajectoryFrame::Ego => ("x (forward)", "y (left)"),
+                TrajectoryFrame::Lidar => ("x", "y"),
+            };
+            s.push_str(&format!(
+                "\nMean absolute error (m, ST-P3) along {x}: 1s {:.2} | 2s {:.2} | 3s {:.2}; along {y}: 1s {:.2} | 2s {:.2} | 3s {:.2}.",
+                a.x.at_1s, a.x.at_2s, a.x.at_3s, a.y.at_1s, a.y.at_2s, a.y.at_3s
+            ));
+        }
         if let Some(c) = &self.collision {
             s.push_str(&format!(
                 "\nCollision rate (%): 1s {:.2} | 2s {:.2} | 3s {:.2} | Avg. {:.2} ({} sample-steps skipped where the ground truth collides; {} colliding sample-steps in {} samples, listed in report.json's collision.hits).",

@@ -53,6 +53,20 @@ fn failed_predictions_are_counted_and_not_scored() {
     let md = r.markdown("text baseline", false);
     assert!(md.contains("| text baseline | 2.00 | 2.00 |"), "{md}");
     assert!(md.contains("2 failed to parse (50.0 %: incomplete 1, invalid_chars 1, malformed 0)"), "{md}");
+    // The two scored predictions are off sideways only (1 m and 3 m): all the error is along y.
+    let axes = r.axes.unwrap();
+    assert_eq!((axes.x.at_3s, axes.y.at_1s, axes.y.at_3s), (0.0, 2.0, 2.0));
+    assert_eq!(r.by_category["left"].axes.unwrap().y.avg, 3.0);
+    assert!(
+        md.contains("along x (forward): 1s 0.00 | 2s 0.00 | 3s 0.00; along y (left): 1s 2.00 | 2s 2.00 | 3s 2.00."),
+        "{md}"
+    );
+    // A report written before the split existed still reads.
+    let mut old = serde_json::to_value(&r).unwrap();
+    old.as_object_mut().unwrap().remove("axes");
+    old["by_category"]["left"].as_object_mut().unwrap().remove("axes");
+    let back: maxv1_eval::report::Report = serde_json::from_value(old).unwrap();
+    assert!(back.axes.is_none() && back.by_category["left"].axes.is_none());
 }
 
 #[test]
