@@ -295,3 +295,10 @@ pub struct Rope {
     cos: Tensor<3>,
     sin: Tensor<3>,
 }
+
+impl Rope {
+    /// The same tables without autodiff (for a forward pass on the model's `valid()` twin).
+    pub fn inner(&self) -> Rope {
+        Rope { cos: self.cos.clone().inner(), sin: self.sin.clone().inner() }
+    }
+}

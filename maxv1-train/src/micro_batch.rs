@@ -71,7 +71,7 @@ pub fn micro_step(model: &MaxV1, b: &MicroBatch) -> Result<(GradientsParams, Mic
 /// [`micro_step`] with each sample's backward pass a decoder layer at a time
 /// ([`MaxV1::checkpointed_backward`]): the graph of one sample's layer is held at a time.
 fn checkpointed_step(model: &MaxV1, b: &MicroBatch) -> Result<(GradientsParams, MicroOutcome)> {
-    let inference = first_pass_model(model, b);
+    let inference = first_pass(model, b);
     let n = b.examples.len();
     let mut sum = GradientsAccumulator::new();
     let mut outcome = MicroOutcome { index: b.index, loss: 0.0, fed: 0, eligible: 0 };
@@ -92,15 +92,23 @@ fn tensor2(rows: &[[f32; 2]; NUM_WAYPOINTS], device: &Device) -> Tensor<2> {
     Tensor::from_data(TensorData::new(rows.iter().flatten().copied().collect::<Vec<_>>(), [NUM_WAYPOINTS, 2]), device)
 }
 
-/// The model of scheduled sampling's first pass, without autodiff: it only supplies inputs.
-fn first_pass_model(model: &MaxV1, b: &MicroBatch) -> Option<MaxV1> {
-    (b.mode == Mode::Regression && b.p_ss > 0.0).then(|| model.valid())
+/// Scheduled sampling's first pass: the model without autodiff (it only supplies inputs), and
+/// whether its vision features serve the training pass too (no vision parameter trains).
+struct FirstPass {
+    model: MaxV1,
+    reuse_features: bool,
+}
+
+/// The first pass of a micro-batch, when scheduled sampling feeds it predictions.
+fn first_pass(model: &MaxV1, b: &MicroBatch) -> Option<FirstPass> {
+    (b.mode == Mode::Regression && b.p_ss > 0.0)
+        .then(|| FirstPass { model: model.valid(), reuse_features: !model.vision_trains() })
 }
 
 /// Loss of one micro-batch (mean over its samples), and its outcome: the loss's value and the
 /// placeholders fed predictions / the placeholders that could have been.
 pub fn batch_loss(model: &MaxV1, b: &MicroBatch) -> Result<(Tensor<1>, MicroOutcome)> {
-    let inference = first_pass_model(model, b);
+    let inference = first_pass(model, b);
     let mut outcome = MicroOutcome { index: b.index, loss: 0.0, fed: 0, eligible: 0 };
     let mut losses = Vec::with_capacity(b.examples.len());
     for (k, ex) in b.examples.iter().enumerate() {
@@ -121,7 +129,7 @@ fn sample_loss<'a>(
     b: &MicroBatch,
     k: usize,
     ex: &'a Example,
-    inference: Option<&MaxV1>,
+    inference: Option<&FirstPass>,
     checkpointed: bool,
     outcome: &mut MicroOutcome,
 ) -> Result<(Tensor<1>, Option<CheckpointedPass<'a>>)> {
@@ -134,9 +142,9 @@ fn sample_loss<'a>(
     let mut features = None;
     let prev = match inference {
         None => tf,
-        Some(m) => {
+        Some(FirstPass { model: m, reuse_features }) => {
             let image = m.vision_features(&ex.sample);
-            if !model.vision_trains() {
+            if *reuse_features {
                 features = Some(image.clone().autodiff());
             }
             let first_pass = m.forward_waypoints_from(&ex.sample, tensor2(&tf, &m.device()), image)?;

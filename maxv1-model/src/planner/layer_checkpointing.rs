@@ -92,20 +92,21 @@ impl MaxV1 {
         features: Option<Tensor<2>>,
     ) -> Result<CheckpointedPass<'a>> {
         let plain = self.valid();
-        let device = plain.device();
         let features = match features {
             Some(f) => f.inner(),
             None => plain.vision_features(s),
         };
         let mut x = plain.decoder_input(s, prev.clone().map(Tensor::inner), features.clone())?;
+        // Built once on the autodiff device, for the backward's recomputed layers; the forward
+        // pass takes the same tables without autodiff.
+        let rope = self.vlm.model.language_model.rope(&s.positions, &self.device());
+        let plain_rope = rope.inner();
         let lm = &plain.vlm.model.language_model;
-        let rope = lm.rope(&s.positions, &device);
         let mut inputs = Vec::with_capacity(lm.num_layers());
         for li in 0..lm.num_layers() {
             inputs.push(x.clone());
-            x = lm.layer(li, x, &rope);
+            x = lm.layer(li, x, &plain_rope);
         }
-        let rope = self.vlm.model.language_model.rope(&s.positions, &self.device());
         Ok(CheckpointedPass { sample: s, prev, features, inputs, top: x.autodiff().require_grad(), rope })
     }
 
@@ -126,10 +127,12 @@ impl MaxV1 {
         let mut sum = GradientsAccumulator::new();
         let mut from_above = pass.top.grad_remove(&mut grads);
         sum.accumulate(self, GradientsParams::from_grads(grads, self));
-        for li in (0..pass.inputs.len()).rev() {
+        let mut inputs = pass.inputs;
+        // Each layer's input is dropped once its layer's backward is done.
+        while let Some(input) = inputs.pop() {
             let Some(g) = from_above else { break };
-            let x = pass.inputs[li].clone().autodiff().require_grad();
-            let out = lm.layer(li, x.clone(), &pass.rope);
+            let x = input.autodiff().require_grad();
+            let out = lm.layer(inputs.len(), x.clone(), &pass.rope);
             let mut grads = (out * g.autodiff()).sum().backward();
             from_above = x.grad_remove(&mut grads);
             sum.accumulate(self, GradientsParams::from_grads(grads, self));
