@@ -42,12 +42,13 @@ pub fn run(a: InspectArgs) -> Result<()> {
     let bb = Backbone::load(&dir, &device).with_context(|| format!("loading {}", dir.display()))?;
     let (c, v) = (&bb.config.text, &bb.config.vision);
     println!(
-        "{} from {} in {:.2} s on {} ({}): {:.3} B parameters; LLM {} layers x {} (heads {}, kv {}, head_dim {}), vocab rows {}, {} head; ViT {} blocks x {} (full attention {:?})",
+        "{} from {} in {:.2} s on {} ({}{}): {:.3} B parameters; LLM {} layers x {} (heads {}, kv {}, head_dim {}), vocab rows {}, {} head; ViT {} blocks x {} (full attention {:?})",
         bb.config.model_type,
         a.model.display(),
         t.elapsed().as_secs_f64(),
         placement.backend,
         placement.precision,
+        maxv1_model::blas::opened().map(|b| format!(", products through {}", b.name)).unwrap_or_default(),
         bb.config.parameter_count() as f64 / 1e9,
         c.num_hidden_layers,
         c.hidden_size,

@@ -120,7 +120,11 @@ impl Backend {
             Some(i) => Err(ModelError::Backend(format!("{what} has one device (0), not device {i}"))),
         };
         match self {
-            Backend::Flex => single("flex").map(|_| Device::flex()),
+            Backend::Flex => {
+                single("flex")?;
+                crate::blas::from_env()?;
+                Ok(Device::flex())
+            }
             Backend::Ndarray => single("ndarray").and_then(|_| ndarray_device()),
             Backend::Wgpu => wgpu_device(index),
             Backend::Cuda => cuda_device(index.unwrap_or(0)),

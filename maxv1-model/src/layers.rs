@@ -34,10 +34,15 @@ const BLOCKED_MIN: usize = 1 << 22;
 /// column tiles: a column tile reads short strided runs, which measured no faster than one
 /// core. The blocks are fixed by the shape, not the thread count, so the values do not depend
 /// on the machine; they differ from the uncut product by float summation order only.
+///
+/// Products of several rows go to a system BLAS where one is open ([`crate::blas`]).
 pub(crate) fn project(linear: &Linear, x: Tensor<2>) -> Tensor<2> {
     // The shape, not `val()`: under LoRA `val()` materialises `W + B A`, which the uncut path
     // leaves to `Linear::forward` to do once.
     let [k, n] = linear.weight.shape().dims();
+    if let Some(blas) = crate::blas::for_product(&x, k, n) {
+        return blas.linear(linear, x);
+    }
     if !by_blocks(&x, k, k * n) {
         return linear.forward(x);
     }
@@ -55,6 +60,9 @@ pub(crate) fn project(linear: &Linear, x: Tensor<2>) -> Tensor<2> {
 /// output is the dot product the uncut product computes.
 pub(crate) fn times_transposed(x: Tensor<2>, e: Tensor<2>) -> Tensor<2> {
     let [n, k] = e.dims();
+    if let Some(blas) = crate::blas::for_product(&x, k, n) {
+        return blas.product(x, e.transpose(), None);
+    }
     if !by_blocks(&x, n, k * n) {
         return x.matmul(e.transpose());
     }

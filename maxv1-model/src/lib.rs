@@ -17,6 +17,7 @@
 //!   (`get_rope_index`).
 //!
 //! - [`device`]: the backend (flex, ndarray, wgpu, cuda), device and precision chosen at run time;
+//! - [`blas`]: inference's large f32 products through a system BLAS opened at run time (opt-in);
 //! - [`weights`]: checkpoint tensors (single file or shards, both key spellings, bf16 / f32);
 //! - [`attention`]: attention within segments (vision windows, images) and causal attention,
 //!   in bounded blocks of scores;
@@ -40,6 +41,7 @@
 
 pub mod attention;
 pub mod backbone;
+pub mod blas;
 pub mod chat;
 pub mod config;
 pub mod device;

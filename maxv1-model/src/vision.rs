@@ -13,7 +13,7 @@ use crate::attention::segment_attention;
 use crate::config::VisionConfig;
 use crate::export::{ExportPart, part};
 use crate::keys::{PATCH_EMBED, StoredShapes};
-use crate::layers::{Mlp, RmsNorm, apply_rotary, linear};
+use crate::layers::{Mlp, RmsNorm, apply_rotary, linear, project};
 use crate::positions::{vision_rotary_ids, window_layout};
 use crate::weights::{contiguous_transpose, param};
 
@@ -54,7 +54,7 @@ impl PatchMerger {
     /// `[M, hidden * merge^2] -> [M, out_hidden_size]`
     fn project(&self, x: Tensor<2>) -> Tensor<2> {
         let [Some(fc1), None, Some(fc2)] = &self.mlp[..] else { unreachable!("built as [Linear, GELU, Linear]") };
-        fc2.forward(gelu(fc1.forward(x)))
+        project(fc2, gelu(project(fc1, x)))
     }
 }
 
@@ -189,12 +189,12 @@ impl VisionTower {
         let sin = Tensor::<2>::from_data(TensorData::new(sin, [n, hd]), &device)
             .select(0, order.clone())
             .unsqueeze_dim::<3>(1);
-        let mut x = self.patch_embed.proj.forward(pixel_values).select(0, order);
+        let mut x = project(&self.patch_embed.proj, pixel_values).select(0, order);
         let scale = (hd as f64).powf(-0.5);
         for (b, blk) in self.blocks.iter().enumerate() {
             let segments =
                 if self.full_attention.contains(&b) { &layout.cu_seqlens } else { &layout.cu_window_seqlens };
-            let qkv = blk.attn.qkv.forward(blk.norm1.forward(x.clone())).reshape([n, 3, self.heads, hd]);
+            let qkv = project(&blk.attn.qkv, blk.norm1.forward(x.clone())).reshape([n, 3, self.heads, hd]);
             let q = qkv.clone().narrow(1, 0, 1).reshape([n, self.heads, hd]);
             let k = qkv.clone().narrow(1, 1, 1).reshape([n, self.heads, hd]);
             let v = qkv.narrow(1, 2, 1).reshape([n, self.heads, hd]);
@@ -202,7 +202,7 @@ impl VisionTower {
             // [heads, N, hd]
             let (q, k, v) = (q.swap_dims(0, 1), k.swap_dims(0, 1), v.swap_dims(0, 1));
             let attn = segment_attention(q, k, v, segments, scale).swap_dims(0, 1).reshape([n, self.hidden]);
-            x = x + blk.attn.proj.forward(attn);
+            x = x + project(&blk.attn.proj, attn);
             x = x.clone() + blk.mlp.forward(blk.norm2.forward(x));
         }
         let m = n / unit;
