@@ -2,7 +2,8 @@
 //! each) against the text baseline (the same prefill + 60 greedy tokens through the LM head),
 //! on the same random model: the `tiny` preset and a mid-size config. CPU, flex, f32.
 //!
-//! `cargo bench -p maxv1-model --bench trajectory`
+//! `cargo bench -p maxv1-model --bench trajectory` (with `MAXV1_BLAS=libopenblas.so.0`, the
+//! prefill's products go through that library: `maxv1_model::blas`)
 
 use burn::tensor::Device;
 use criterion::{Criterion, criterion_group, criterion_main};
@@ -12,6 +13,7 @@ const PROMPT: &str = "You are given a description of the current scene: Syntheti
 responsible driver, you need to follow the rules of the road and stay safe as efficiently as possible.";
 
 fn bench(c: &mut Criterion) {
+    maxv1_model::blas::from_env().unwrap();
     let device = Device::flex();
     for name in ["tiny", "mid"] {
         let tmp = tempfile::tempdir().unwrap();
