@@ -24,8 +24,9 @@ use rayon::prelude::*;
 use burn::backend::Flex;
 use burn::backend::flex::FlexTensor;
 use burn::nn::Linear;
-use burn::tensor::{DType, Device, Tensor, TensorData};
+use burn::tensor::{DType, Tensor, TensorData};
 
+use crate::device::plain_flex;
 use crate::error::{ModelError, Result};
 
 /// The environment variable naming the shared library (a soname the loader finds, or a path).
@@ -114,15 +115,17 @@ fn load(name: &str) -> std::result::Result<Blas, String> {
 /// (see the module docs).
 pub(crate) fn for_product(x: &Tensor<2>, k: usize, n: usize) -> Option<&'static Blas> {
     let [m, _] = x.dims();
-    let device = x.device();
-    let fits = [m, k, n].iter().all(|&d| i32::try_from(d).is_ok());
     let qualifies = m > 1
-        && fits
+        && sizes_fit([m, k, n])
         && m.saturating_mul(k).saturating_mul(n) >= MIN_FLOPS
         && x.dtype() == DType::F32
-        && device == Device::flex()
-        && !device.is_autodiff();
+        && plain_flex(&x.device());
     opened().filter(|_| qualifies)
+}
+
+/// Every size of a product from 1 to CBLAS's `i32` bound.
+fn sizes_fit(dims: [usize; 3]) -> bool {
+    dims.iter().all(|&d| d > 0 && i32::try_from(d).is_ok())
 }
 
 /// A 2-D f32 operand in flex's storage: its values from `offset` with `lead` between rows,
@@ -136,7 +139,9 @@ struct Operand {
 
 impl Operand {
     fn of(t: Tensor<2>) -> Operand {
-        let tensor = t.try_into_primitive::<Flex>().expect("a flex tensor without autodiff (checked by `qualifies`)");
+        let tensor = t
+            .try_into_primitive::<Flex>()
+            .expect("a flex tensor without autodiff (checked by `for_product` / `matmul`)");
         let (rows, cols, s0, s1) = tensor.layout().as_2d_strides().expect("a 2-D tensor");
         let offset = tensor.layout().start_offset();
         let stored = tensor.storage::<f32>().len();
@@ -176,11 +181,11 @@ impl Blas {
         }
         let tensors = [("x", x.dtype(), x.device()), ("w", w.dtype(), w.device())];
         for (name, dtype, device) in tensors.into_iter().chain(bias.as_ref().map(|b| ("bias", b.dtype(), b.device()))) {
-            if dtype != DType::F32 || device != Device::flex() || device.is_autodiff() {
+            if dtype != DType::F32 || !plain_flex(&device) {
                 return bad(format!("{name} is {dtype:?} on {device:?}; f32 on flex without autodiff only"));
             }
         }
-        if ![m, k, n].iter().all(|&d| i32::try_from(d).is_ok() && d > 0) {
+        if !sizes_fit([m, k, n]) {
             return bad(format!("[{m}, {k}] x [{k}, {n}]: every size from 1 to {}", i32::MAX));
         }
         Ok(self.product(x, w, bias))

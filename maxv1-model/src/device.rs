@@ -15,6 +15,12 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result};
 
+/// Whether `device` is flex without autodiff: where maxv1's own CPU paths for products apply
+/// (the row blocks of `layers::project`, [`crate::blas`]), reading flex's buffers directly.
+pub(crate) fn plain_flex(device: &Device) -> bool {
+    *device == Device::flex() && !device.is_autodiff()
+}
+
 /// A compute backend of Burn.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]

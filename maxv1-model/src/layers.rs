@@ -74,12 +74,7 @@ pub(crate) fn times_transposed(x: Tensor<2>, e: Tensor<2>) -> Tensor<2> {
 /// products have many) on flex without autodiff, at least [`BLOCKED_MIN`] weights, `cut` rows
 /// divisible into the blocks.
 fn by_blocks(x: &Tensor<2>, cut: usize, size: usize) -> bool {
-    let device = x.device();
-    x.dims()[0] == 1
-        && size >= BLOCKED_MIN
-        && cut.is_multiple_of(ROW_BLOCKS)
-        && device == Device::flex()
-        && !device.is_autodiff()
+    x.dims()[0] == 1 && size >= BLOCKED_MIN && cut.is_multiple_of(ROW_BLOCKS) && crate::device::plain_flex(&x.device())
 }
 
 /// RMSNorm in f32: `w * x / sqrt(mean(x^2) + eps)` (Qwen2.5-ViT hard-codes eps 1e-6).

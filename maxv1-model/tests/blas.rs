@@ -114,7 +114,7 @@ fn a_product_the_library_cannot_take_is_an_error_naming_it() {
 }
 
 #[test]
-fn a_library_that_is_missing_or_has_no_sgemm_is_named_in_the_error() {
+fn a_library_that_is_missing_is_named_in_the_error() {
     let e = blas::open("libmaxv1-no-such-blas.so").err().unwrap().to_string();
     assert!(e.starts_with("MAXV1_BLAS=libmaxv1-no-such-blas.so: "), "{e}");
     // Either it cannot be opened, or (once another test opened a BLAS) it is not the one in use.
