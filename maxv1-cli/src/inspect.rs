@@ -65,7 +65,7 @@ pub fn run(a: InspectArgs) -> Result<()> {
         println!("resolved to {}", dir.display());
     }
     println!("chat template: {}", bb.tokenizer.template_source());
-    let image = image::open(&a.image).with_context(|| format!("reading {}", a.image.display()))?.to_rgb8();
+    let image = maxv1_data::camera_image::read_rgb(&a.image)?;
     let p = bb.prepare(&image, &a.prompt)?;
     let [_, gh, gw] = p.pixels.grid_thw;
     println!(

@@ -58,7 +58,8 @@ impl IndexRecord {
         crate::waypoints::Trajectory { points: self.waypoints, valid: self.valid }
     }
 
-    /// The front image as the model sees it: `dataroot/image` decoded, and for RobotCar (raw
+    /// The front image as the model sees it: `dataroot/image` decoded (JPEG as Pillow decodes it,
+    /// [`crate::camera_image`]), and for RobotCar (raw
     /// GBRG Bayer frames) demosaiced and cropped to 16:9 as Max-V1 does
     /// ([`crate::robotcar::load_image`]). Training, evaluation and the pictures all read images
     /// through here.
@@ -67,8 +68,7 @@ impl IndexRecord {
         if self.dataset == crate::Dataset::Robotcar {
             return crate::robotcar::load_image(&path, &crate::robotcar::Crop::default());
         }
-        let img = image::open(&path).map_err(|e| DataError::BadImage { path: path.clone(), message: e.to_string() })?;
-        Ok(img.to_rgb8())
+        crate::camera_image::read_rgb(&path)
     }
 }
 

@@ -27,6 +27,7 @@
 //! ```
 #![deny(missing_docs)]
 
+pub mod camera_image;
 pub mod dataset;
 pub use maxv1_durable as durable;
 pub mod error;

@@ -49,7 +49,7 @@ impl SampleSweep {
     /// an image of another size than the calibration says is refused.
     pub fn overlay(&self, min_depth: f64, d_max: f64) -> Result<RgbImage> {
         let io = |message: String| FusionError::Io { path: self.image.clone(), message };
-        let img = image::open(&self.image).map_err(|e| io(e.to_string()))?.to_rgb8();
+        let img = maxv1_data::camera_image::read_rgb(&self.image).map_err(|e| io(e.to_string()))?;
         let (w, h) = (self.camera.width, self.camera.height);
         if img.dimensions() != (w, h) {
             return Err(io(format!("{}x{} but sample_data says {w}x{h}", img.width(), img.height())));
