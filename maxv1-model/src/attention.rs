@@ -11,15 +11,23 @@
 //!   padding and no mask; the scores held are `sum_s L_s^2` per head instead of `N^2`.
 //! - [`causal_attention`]: query `i` of `l` new tokens attends keys `0..=past + i`.
 //!
-//! Both take queries in chunks so that no block of scores has more than [`SCORE_BUDGET`]
-//! elements, and are plain tensor operations, so autodiff differentiates them as it does the
-//! dense computation (the values are the same up to float summation order: the keys a mask
-//! would have removed contribute exact zeros there).
+//! Under autodiff both take queries in chunks so that no block of scores has more than
+//! [`SCORE_BUDGET`] elements, as plain tensor operations, so autodiff differentiates them as it
+//! does the dense computation (the values are the same up to float summation order: the keys a
+//! mask would have removed contribute exact zeros there). Without autodiff (inference, and the
+//! forward passes of scheduled sampling and layer checkpointing) on flex, wgpu and cuda they go
+//! through Burn's fused `attention` op instead, which never holds more than a tile of scores:
+//! flex's kernel (online softmax over tiles of 64 keys) is 2.3x faster than the blocks on a
+//! full-attention vision block at 1596x896 (`benches/attention.rs`). Burn differentiates that op
+//! through the dense scores, which is why training keeps the blocks; ndarray's op is the dense
+//! computation, so ndarray keeps them too.
 
 use std::collections::BTreeMap;
 
 use burn::tensor::activation::softmax;
-use burn::tensor::{Int, Tensor, TensorData};
+use burn::tensor::module::attention;
+use burn::tensor::ops::AttentionModuleOptions;
+use burn::tensor::{Device, Int, Tensor, TensorData};
 
 /// The most score elements (over all heads) one block holds: 2^24, 64 MiB in f32.
 pub const SCORE_BUDGET: usize = 1 << 24;
@@ -32,12 +40,40 @@ fn query_chunk(heads: usize, keys: usize) -> usize {
 /// softmax(q k^T * scale + mask) v for `[B, heads, Lq, hd]` queries and `[B, heads, Lk, hd]`
 /// keys and values; `mask` `[Lq, Lk]` is added to every batch and head.
 fn sdpa(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, scale: f64, mask: Option<Tensor<2>>) -> Tensor<4> {
+    if mask.is_none() && fused(&q.device()) {
+        let head_dim = q.dims()[3];
+        return attention(q, k, v, None, None, options(scale, false, head_dim));
+    }
     let scores = q.matmul(k.swap_dims(2, 3)).mul_scalar(scale);
     let scores = match mask {
         Some(m) => scores + m.unsqueeze_dims::<4>(&[0, 1]),
         None => scores,
     };
     softmax(scores, 3).matmul(v)
+}
+
+/// Whether `device` runs attention through Burn's fused op: without autodiff, on a backend whose
+/// op is a tiled kernel (flex, wgpu, cuda; not ndarray, whose op forms the dense scores).
+fn fused(device: &Device) -> bool {
+    !device.is_autodiff() && !is_ndarray(device)
+}
+
+#[cfg(feature = "ndarray")]
+#[allow(deprecated)] // burn 0.22 deprecates ndarray in favour of flex; the issue asks for both.
+fn is_ndarray(device: &Device) -> bool {
+    *device == Device::ndarray()
+}
+#[cfg(not(feature = "ndarray"))]
+fn is_ndarray(_: &Device) -> bool {
+    false
+}
+
+/// The fused op's options for queries of `head_dim` values. The scale is left to its default
+/// where it is `head_dim^-0.5` (always, for Qwen2.5-VL), since CubeCL's flash kernel gives way
+/// to the dense computation for any custom scale.
+fn options(scale: f64, is_causal: bool, head_dim: usize) -> AttentionModuleOptions {
+    let default = (scale * (head_dim as f64).sqrt() - 1.0).abs() < 1e-12;
+    AttentionModuleOptions { scale: (!default).then_some(scale), softcap: None, is_causal }
 }
 
 /// Attention within segments: query `i` in `cu[s]..cu[s + 1]` attends keys of that segment only.
@@ -120,6 +156,11 @@ fn chunked(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, scale: f64, causal: Option<
     let [h, l, d] = q.dims();
     let total = k.dims()[1];
     let device = q.device();
+    if fused(&device) {
+        // Burn's causal mask is aligned bottom-right: query `i` sees keys `0..=total - l + i`.
+        let [q, k, v] = [q, k, v].map(|t| t.unsqueeze_dim::<4>(0));
+        return attention(q, k, v, None, None, options(scale, causal.is_some(), d)).reshape([h, l, d]);
+    }
     let step = query_chunk(h, total);
     let mut outs = Vec::with_capacity(l.div_ceil(step));
     for c0 in (0..l).step_by(step) {
@@ -172,15 +213,21 @@ mod tests {
         crate::device::Backend::under_test().into_iter().map(|b| b.device(None).expect("a built backend")).collect()
     }
 
+    /// Each device without autodiff (Burn's fused op, but on ndarray) and with it (the blocks).
+    fn both_paths() -> Vec<Device> {
+        devices().into_iter().flat_map(|d| [d.clone(), d.autodiff()]).collect()
+    }
+
     #[test]
     fn segments_of_ragged_lengths_match_the_masked_dense_attention() {
-        for device in devices() {
+        let scale = 8f64.powf(-0.5);
+        for device in both_paths() {
             // Windows of 16 and 9 and 6 and 16 and 1 and an empty one, as an image's edge windows are.
             let cu = [0, 16, 25, 31, 47, 48, 48];
             let seg = |i: usize| cu.windows(2).position(|w| (w[0]..w[1]).contains(&i)).unwrap();
             let [q, k, v] = [1, 2, 3].map(|s| random([3, 48, 8], s, &device));
-            let want = dense(q.clone(), k.clone(), v.clone(), |i, j| seg(i) == seg(j), 0.35);
-            let got = segment_attention(q, k, v, &cu, 0.35);
+            let want = dense(q.clone(), k.clone(), v.clone(), |i, j| seg(i) == seg(j), scale);
+            let got = segment_attention(q, k, v, &cu, scale);
             let d = max_diff(got, want);
             assert!(d < 1e-6, "{device:?}: {d}");
         }
@@ -188,7 +235,7 @@ mod tests {
 
     #[test]
     fn causal_blocks_match_the_dense_causal_attention_with_a_cache() {
-        for device in devices() {
+        for device in both_paths() {
             causal_blocks_on(&device);
         }
     }
@@ -267,9 +314,19 @@ mod tests {
         // 1 head x 4200 keys: a block holds 3994 queries, so 4200 queries take two blocks.
         assert_eq!(query_chunk(1, 4200), SCORE_BUDGET / 4200);
         assert!(query_chunk(1, 4200) < 4200);
-        let device = Device::flex();
-        let [q, k, v] = [12, 13, 14].map(|s| random([1, 4200, 2], s, &device));
-        let want = dense(q.clone(), k.clone(), v.clone(), |_, _| true, 0.7);
-        assert!(max_diff(segment_attention(q, k, v, &[0, 4200], 0.7), want) < 1e-5);
+        for device in [Device::flex().autodiff(), Device::flex()] {
+            let [q, k, v] = [12, 13, 14].map(|s| random([1, 4200, 2], s, &device));
+            let want = dense(q.clone(), k.clone(), v.clone(), |_, _| true, 0.7);
+            assert!(max_diff(segment_attention(q, k, v, &[0, 4200], 0.7), want) < 1e-5, "{device:?}");
+        }
+    }
+
+    #[test]
+    fn the_fused_op_keeps_its_default_scale_where_it_is_the_head_dims() {
+        assert_eq!(options(80f64.powf(-0.5), false, 80).scale, None);
+        assert_eq!(options(1.0 / 128f64.sqrt(), true, 128).scale, None);
+        assert_eq!(options(0.7, false, 2).scale, Some(0.7));
+        assert!(options(0.5, true, 4).is_causal && options(0.5, true, 4).scale.is_none());
+        assert!(fused(&Device::flex()) && !fused(&Device::flex().autodiff()));
     }
 }
