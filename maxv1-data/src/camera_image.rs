@@ -24,7 +24,7 @@ use std::path::Path;
 /// limit), ~179 M pixels; a nuScenes frame is 1.44 M.
 pub const MAX_RGB_BYTES: u64 = 512 << 20;
 
-/// The largest file read: a JPEG above this would decode past [`MAX_RGB_BYTES`] anyway.
+/// The largest file read, far above any camera frame (the 1600x900 JPEGs made here: 61-167 KB).
 pub const MAX_FILE_BYTES: u64 = 256 << 20;
 
 /// The frame at `path` as 8-bit RGB (greyscale replicated), JPEG decoded as libjpeg-turbo does.
