@@ -29,12 +29,15 @@ pub const MAX_FILE_BYTES: u64 = 256 << 20;
 
 /// The frame at `path` as 8-bit RGB (greyscale replicated), JPEG decoded as libjpeg-turbo does.
 pub fn read_rgb(path: &Path) -> Result<RgbImage> {
+    use std::io::Read;
     let bad = |message: String| DataError::BadImage { path: path.to_path_buf(), message };
-    let len = std::fs::metadata(path).map_err(|e| bad(e.to_string()))?.len();
-    if len > MAX_FILE_BYTES {
-        return Err(bad(format!("{len} bytes, above the {MAX_FILE_BYTES}-byte bound for a camera frame")));
+    // One open and a bounded read: a file that grows while it is read cannot pass the bound.
+    let mut bytes = Vec::new();
+    let file = std::fs::File::open(path).map_err(|e| bad(e.to_string()))?;
+    file.take(MAX_FILE_BYTES + 1).read_to_end(&mut bytes).map_err(|e| bad(e.to_string()))?;
+    if bytes.len() as u64 > MAX_FILE_BYTES {
+        return Err(bad(format!("above the {MAX_FILE_BYTES}-byte bound for a camera frame")));
     }
-    let bytes = std::fs::read(path).map_err(|e| bad(e.to_string()))?;
     decode_rgb(&bytes).map_err(bad)
 }
 

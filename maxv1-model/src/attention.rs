@@ -55,17 +55,7 @@ fn sdpa(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, scale: f64, mask: Option<Tenso
 /// Whether `device` runs attention through Burn's fused op: without autodiff, on a backend whose
 /// op is a tiled kernel (flex, wgpu, cuda; not ndarray, whose op forms the dense scores).
 fn fused(device: &Device) -> bool {
-    !device.is_autodiff() && !is_ndarray(device)
-}
-
-#[cfg(feature = "ndarray")]
-#[allow(deprecated)] // burn 0.22 deprecates ndarray in favour of flex; the issue asks for both.
-fn is_ndarray(device: &Device) -> bool {
-    *device == Device::ndarray()
-}
-#[cfg(not(feature = "ndarray"))]
-fn is_ndarray(_: &Device) -> bool {
-    false
+    !device.is_autodiff() && !crate::device::is_ndarray(device)
 }
 
 /// The fused op's options for queries of `head_dim` values. The scale is left to its default

@@ -148,6 +148,16 @@ fn ndarray_device() -> Result<Device> {
     unreachable!("checked by Backend::compiled")
 }
 
+/// Whether `device` is ndarray's (never, in a build without it).
+#[cfg(feature = "ndarray")]
+pub(crate) fn is_ndarray(device: &Device) -> bool {
+    ndarray_device().is_ok_and(|d| *device == d)
+}
+#[cfg(not(feature = "ndarray"))]
+pub(crate) fn is_ndarray(_: &Device) -> bool {
+    false
+}
+
 /// The wgpu device, its adapter acquired here the first time (once per process and index), so
 /// that a machine without a usable driver gets an error instead of a panic at the first tensor.
 #[cfg(feature = "wgpu")]
