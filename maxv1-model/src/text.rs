@@ -54,6 +54,15 @@ pub struct KvCache {
     pub len: usize,
 }
 
+impl KvCache {
+    /// The same keys and values without the autodiff graph, for a pass of the model's inner
+    /// (inference) copy ([`burn::module::Module::valid`]).
+    pub fn without_autodiff(&self) -> KvCache {
+        let layers = self.layers.iter().map(|(k, v)| (k.clone().without_autodiff(), v.clone().without_autodiff()));
+        KvCache { layers: layers.collect(), len: self.len }
+    }
+}
+
 /// The language model.
 #[derive(Module, Debug)]
 pub struct TextModel {

@@ -4,6 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
+use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 use maxv1_model::export::{SaveDtype, hf_layout};
 use maxv1_model::planner::{Answer, MaxV1, Mode, NUM_WAYPOINTS, Processor};
@@ -65,6 +66,38 @@ fn cached_decoding_equals_the_teacher_forced_pass_fed_its_own_predictions() {
     assert_eq!(again.decode_waypoints(&s).unwrap(), decoded);
     let other = MaxV1::load(&tied(), &proc, 8, &device).unwrap();
     assert_ne!(other.decode_waypoints(&s).unwrap(), decoded);
+}
+
+#[test]
+fn scheduled_samplings_two_passes_share_one_prompt_pass() {
+    let device = Device::flex().autodiff();
+    let proc = Processor::from_dir(&tied(), Mode::Regression, false).unwrap();
+    let model = MaxV1::load(&tied(), &proc, 7, &device).unwrap();
+    let s = proc.encode(&image(), PROMPT, Answer::Waypoints).unwrap();
+    let prev = |scale: f32, device: &Device| {
+        let v: Vec<f32> = (0..2 * NUM_WAYPOINTS).map(|i| i as f32 * scale).collect();
+        Tensor::<2>::from_data(TensorData::new(v, [NUM_WAYPOINTS, 2]), device)
+    };
+    let cache = model.prompt_cache(&s, model.vision_features(&s)).unwrap();
+    assert_eq!(cache.len, s.prompt_len);
+    // The first pass: the inference copy of the model over the cache without its graph, equal to
+    // the same placeholders through the graph (flex's kernels with and without autodiff differ
+    // in the last bits).
+    let inference = model.valid();
+    let first = vec2(inference.waypoints_after(&s, prev(0.3, &inference.device()), &cache.without_autodiff()).unwrap());
+    let through_graph = vec2(model.waypoints_after(&s, prev(0.3, &device), &cache).unwrap());
+    assert!(rel_diff(&first, &through_graph) <= 1e-5, "{first:?} vs {through_graph:?}");
+    // The cache is left as it was: the training pass, fed other waypoints, equals a pass over a
+    // prompt of its own.
+    let trained = vec2(model.waypoints_after(&s, prev(-0.2, &device), &cache).unwrap());
+    let fresh = vec2(model.forward_waypoints(&s, prev(-0.2, &device)).unwrap());
+    assert_eq!(trained, fresh);
+    assert!(rel_diff(&trained, &through_graph) > 1e-4, "the fed waypoints must matter");
+    // A cache of another prompt's length is refused.
+    let short = proc.encode(&image(), "Go.", Answer::Waypoints).unwrap();
+    let other = model.prompt_cache(&short, model.vision_features(&short)).unwrap();
+    let e = model.waypoints_after(&s, prev(0.3, &device), &other).unwrap_err().to_string();
+    assert!(e.contains(&format!("{}", other.len)) && e.contains(&format!("{}", s.prompt_len)), "{e}");
 }
 
 #[test]

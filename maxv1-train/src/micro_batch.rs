@@ -92,8 +92,9 @@ fn tensor2(rows: &[[f32; 2]; NUM_WAYPOINTS], device: &Device) -> Tensor<2> {
     Tensor::from_data(TensorData::new(rows.iter().flatten().copied().collect::<Vec<_>>(), [NUM_WAYPOINTS, 2]), device)
 }
 
-/// Scheduled sampling's first pass: the model without autodiff (it only supplies inputs), and
-/// whether its vision features serve the training pass too (no vision parameter trains).
+/// Scheduled sampling's first pass: the model without autodiff (it only supplies inputs), and,
+/// for the pass a layer at a time, whether its vision features serve the training pass too (no
+/// vision parameter trains). Without checkpointing both passes share the training pass's prompt.
 struct FirstPass {
     model: MaxV1,
     reuse_features: bool,
@@ -138,7 +139,35 @@ fn sample_loss<'a>(
     }
     let device = model.device();
     let tf = teacher_forcing(&ex.target);
-    // A frozen vision tower's features from the first pass serve the training pass too.
+    // Scheduled sampling's inputs: the teacher's waypoints mixed with the first pass's.
+    let fed = |first_pass: Tensor<2>, outcome: &mut MicroOutcome| -> Result<[[f32; 2]; NUM_WAYPOINTS]> {
+        let v = first_pass.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| {
+            maxv1_model::ModelError::Readback {
+                what: format!("the first pass of {}", ex.token),
+                reason: format!("{e:?}"),
+            }
+        })?;
+        let pred: [[f32; 2]; NUM_WAYPOINTS] = std::array::from_fn(|t| [v[2 * t], v[2 * t + 1]]);
+        let m = mix(&ex.target, &ex.valid, &pred, b.p_ss, &mut stream(b.seed, b.step, b.first + k));
+        outcome.fed += m.from_prediction;
+        Ok(m.prev)
+    };
+    outcome.eligible += ex.valid[..NUM_WAYPOINTS - 1].iter().filter(|v| **v).count();
+    if !checkpointed {
+        // One prompt pass under the graph serves both passes: the first reads its keys and
+        // values without the graph.
+        let cache = model.prompt_cache(&ex.sample, model.vision_features(&ex.sample))?;
+        let prev = match inference {
+            None => tf,
+            Some(FirstPass { model: m, .. }) => {
+                fed(m.waypoints_after(&ex.sample, tensor2(&tf, &m.device()), &cache.without_autodiff())?, outcome)?
+            }
+        };
+        let pred = model.waypoints_after(&ex.sample, tensor2(&prev, &device), &cache)?;
+        return Ok((waypoint_loss(pred, ex, &device), None));
+    }
+    // A layer at a time: the first pass runs whole, and a frozen vision tower's features from
+    // it serve the training pass too.
     let mut features = None;
     let prev = match inference {
         None => tf,
@@ -147,32 +176,19 @@ fn sample_loss<'a>(
             if *reuse_features {
                 features = Some(image.clone().autodiff());
             }
-            let first_pass = m.forward_waypoints_from(&ex.sample, tensor2(&tf, &m.device()), image)?;
-            let v = first_pass.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| {
-                maxv1_model::ModelError::Readback {
-                    what: format!("the first pass of {}", ex.token),
-                    reason: format!("{e:?}"),
-                }
-            })?;
-            let pred: [[f32; 2]; NUM_WAYPOINTS] = std::array::from_fn(|t| [v[2 * t], v[2 * t + 1]]);
-            let m = mix(&ex.target, &ex.valid, &pred, b.p_ss, &mut stream(b.seed, b.step, b.first + k));
-            outcome.fed += m.from_prediction;
-            m.prev
+            fed(m.forward_waypoints_from(&ex.sample, tensor2(&tf, &m.device()), image)?, outcome)?
         }
     };
-    outcome.eligible += ex.valid[..NUM_WAYPOINTS - 1].iter().filter(|v| **v).count();
-    let prev = tensor2(&prev, &device);
-    let (pred, pass) = if checkpointed {
-        let (pred, pass) = model.checkpointed_waypoints(&ex.sample, prev, features)?;
-        (pred, Some(pass))
-    } else {
-        let features = features.unwrap_or_else(|| model.vision_features(&ex.sample));
-        (model.forward_waypoints_from(&ex.sample, prev, features)?, None)
-    };
+    let (pred, pass) = model.checkpointed_waypoints(&ex.sample, tensor2(&prev, &device), features)?;
+    Ok((waypoint_loss(pred, ex, &device), Some(pass)))
+}
+
+/// The distance loss of a sample's 10 predicted waypoints (`[1]`).
+fn waypoint_loss(pred: Tensor<2>, ex: &Example, device: &Device) -> Tensor<1> {
     let valid: Vec<f32> = ex.valid.iter().map(|&v| if v { 1.0 } else { 0.0 }).collect();
-    let valid = Tensor::<2>::from_data(TensorData::new(valid, [1, NUM_WAYPOINTS]), &device);
-    let target = tensor2(&ex.target, &device).unsqueeze_dim(0);
-    Ok((distance_loss(pred.unsqueeze_dim(0), target, valid, None), pass))
+    let valid = Tensor::<2>::from_data(TensorData::new(valid, [1, NUM_WAYPOINTS]), device);
+    let target = tensor2(&ex.target, device).unsqueeze_dim(0);
+    distance_loss(pred.unsqueeze_dim(0), target, valid, None)
 }
 
 /// The text baseline's cross-entropy over the answer tokens.

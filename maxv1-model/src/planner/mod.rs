@@ -6,8 +6,11 @@
 //!   previous waypoint `w_{t-1}` (`w_0 = (0, 0)`), so token t is conditioned on the trajectory so
 //!   far: `p(w_t | w_0 .. w_{t-1}, image, prompt)`.
 //! - Output side: a small MLP maps the final hidden state at placeholder t to `w_t = (x_t, y_t)`.
-//! - Training ([`MaxV1::forward_waypoints`]): the whole sequence in one pass (teacher forcing, or
-//!   any mixture of inputs for scheduled sampling). Inference ([`MaxV1::decode_waypoints`]):
+//! - Training ([`MaxV1::forward_waypoints`]): the prompt prefilled once ([`MaxV1::prompt_cache`]),
+//!   then the 10 placeholders together over its cache ([`MaxV1::waypoints_after`]), fed the
+//!   teacher's waypoints or any mixture for scheduled sampling: one causal pass over the whole
+//!   sequence, split where scheduled sampling's two passes can share the prompt's part.
+//!   Inference ([`MaxV1::decode_waypoints`]):
 //!   prefill once, then 10 cached steps, each fed the waypoint just predicted. Always exactly 10
 //!   finite waypoints: there is nothing to parse and nothing to fail.
 //! - The text baseline ([`MaxV1::answer_logits`], [`MaxV1::generate_text`]): the same backbone
@@ -129,10 +132,39 @@ impl MaxV1 {
     /// ([`MaxV1::vision_features`]): scheduled sampling's first pass and the training pass see
     /// the same image, so a frozen vision tower need run once for both.
     pub fn forward_waypoints_from(&self, s: &Sample, prev: Tensor<2>, features: Tensor<2>) -> Result<Tensor<2>> {
+        let cache = self.prompt_cache(s, features)?;
+        self.waypoints_after(s, prev, &cache)
+    }
+
+    /// The prompt of a waypoint sample (its image as `features`) prefilled into a fresh cache,
+    /// under the model's own graph: the keys and values its placeholders attend to in
+    /// [`MaxV1::waypoints_after`]. The prompt does not see the placeholders (causal attention),
+    /// so scheduled sampling's two passes, which feed the placeholders different waypoints, share
+    /// one prompt pass (the first through [`KvCache::without_autodiff`]).
+    pub fn prompt_cache(&self, s: &Sample, features: Tensor<2>) -> Result<KvCache> {
         self.check_waypoint_sample(s)?;
-        let emb = self.waypoint_input(s, prev, features)?;
-        let h = self.vlm.hidden(emb, &s.positions, &mut KvCache::default());
-        Ok(self.waypoint_head.decode(h.narrow(0, s.prompt_len, NUM_WAYPOINTS)))
+        let ids = &s.ids[..s.prompt_len];
+        let emb = self.vlm.model.language_model.embed(ids, self.image_token_id as u32, Some(features))?;
+        let mut cache = KvCache::default();
+        self.vlm.hidden(emb, &s.positions[..s.prompt_len], &mut cache);
+        Ok(cache)
+    }
+
+    /// The 10 waypoints (metres) of the placeholders fed `prev` (`[10, 2]`, `prev[0] = (0, 0)`)
+    /// after the prompt held in `cache` ([`MaxV1::prompt_cache`]; it is left as it was).
+    pub fn waypoints_after(&self, s: &Sample, prev: Tensor<2>, cache: &KvCache) -> Result<Tensor<2>> {
+        self.check_waypoint_sample(s)?;
+        if cache.len != s.prompt_len {
+            return Err(ModelError::Backend(format!(
+                "a prompt cache of {} tokens for a prompt of {}",
+                cache.len, s.prompt_len
+            )));
+        }
+        let ids = &s.ids[s.prompt_len..];
+        let token = self.vlm.model.language_model.embed(ids, self.image_token_id as u32, None)?;
+        let emb = token + self.waypoint_head.encode(prev);
+        let h = self.vlm.hidden(emb, &s.positions[s.prompt_len..], &mut cache.clone());
+        Ok(self.waypoint_head.decode(h))
     }
 
     /// The vision tower's features of the sample's image: `[image tokens, D]`.
