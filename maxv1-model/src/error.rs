@@ -129,6 +129,14 @@ pub enum ModelError {
         /// Tokens after the prompt.
         answer_tokens: usize,
     },
+    /// Placeholders run over a prompt cache that is not their sample's prompt.
+    #[error("a prompt cache of {cached} tokens for a sample whose prompt has {prompt}")]
+    PromptCache {
+        /// Tokens in the cache.
+        cached: usize,
+        /// Tokens in the sample's prompt.
+        prompt: usize,
+    },
     /// A text-baseline training sample without an answer.
     #[error("a text-baseline training sample needs an answer")]
     MissingAnswer,

@@ -143,8 +143,7 @@ impl MaxV1 {
     /// one prompt pass (the first through [`KvCache::without_autodiff`]).
     pub fn prompt_cache(&self, s: &Sample, features: Tensor<2>) -> Result<KvCache> {
         self.check_waypoint_sample(s)?;
-        let ids = &s.ids[..s.prompt_len];
-        let emb = self.vlm.model.language_model.embed(ids, self.image_token_id as u32, Some(features))?;
+        let emb = self.prompt_input(s, features)?;
         let mut cache = KvCache::default();
         self.vlm.hidden(emb, &s.positions[..s.prompt_len], &mut cache);
         Ok(cache)
@@ -155,14 +154,9 @@ impl MaxV1 {
     pub fn waypoints_after(&self, s: &Sample, prev: Tensor<2>, cache: &KvCache) -> Result<Tensor<2>> {
         self.check_waypoint_sample(s)?;
         if cache.len != s.prompt_len {
-            return Err(ModelError::Backend(format!(
-                "a prompt cache of {} tokens for a prompt of {}",
-                cache.len, s.prompt_len
-            )));
+            return Err(ModelError::PromptCache { cached: cache.len, prompt: s.prompt_len });
         }
-        let ids = &s.ids[s.prompt_len..];
-        let token = self.vlm.model.language_model.embed(ids, self.image_token_id as u32, None)?;
-        let emb = token + self.waypoint_head.encode(prev);
+        let emb = self.placeholder_input(s, prev)?;
         let h = self.vlm.hidden(emb, &s.positions[s.prompt_len..], &mut cache.clone());
         Ok(self.waypoint_head.decode(h))
     }
@@ -190,9 +184,22 @@ impl MaxV1 {
     /// `features` in its image rows, and each placeholder's row plus the encoding of the
     /// waypoint fed to it (`prev`, `[10, 2]`).
     fn waypoint_input(&self, s: &Sample, prev: Tensor<2>, features: Tensor<2>) -> Result<Tensor<2>> {
-        let emb = self.vlm.model.language_model.embed(&s.ids, self.image_token_id as u32, Some(features))?;
-        let answer = emb.clone().narrow(0, s.prompt_len, NUM_WAYPOINTS) + self.waypoint_head.encode(prev);
-        Ok(Tensor::cat(vec![emb.narrow(0, 0, s.prompt_len), answer], 0))
+        Ok(Tensor::cat(vec![self.prompt_input(s, features)?, self.placeholder_input(s, prev)?], 0))
+    }
+
+    /// The prompt's rows of [`MaxV1::waypoint_input`]: its token embeddings with the image's
+    /// `features` in the image rows.
+    fn prompt_input(&self, s: &Sample, features: Tensor<2>) -> Result<Tensor<2>> {
+        let ids = &s.ids[..s.prompt_len];
+        self.vlm.model.language_model.embed(ids, self.image_token_id as u32, Some(features))
+    }
+
+    /// The placeholders' rows of [`MaxV1::waypoint_input`]: each placeholder's embedding plus
+    /// the encoding of the waypoint fed to it.
+    fn placeholder_input(&self, s: &Sample, prev: Tensor<2>) -> Result<Tensor<2>> {
+        let ids = &s.ids[s.prompt_len..];
+        let token = self.vlm.model.language_model.embed(ids, self.image_token_id as u32, None)?;
+        Ok(token + self.waypoint_head.encode(prev))
     }
 
     /// Prefills the prompt of `s` into `cache`; returns the final hidden state of its last token.
