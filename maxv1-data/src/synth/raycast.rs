@@ -58,43 +58,61 @@ pub fn hit_ground(o: &Vector3<f64>, d: &Vector3<f64>) -> Option<f64> {
     (d.z < -1e-9).then(|| -o.z / d.z).filter(|&t| t > 0.0)
 }
 
-/// Distance to an oriented box and the outward normal (global frame) of the face hit.
-pub fn hit_box(b: &BoxObj, o: &Vector3<f64>, d: &Vector3<f64>) -> Option<(f64, Vector3<f64>)> {
-    // Into the box frame: x along the heading (length), y across (width), z up.
-    let (sy, cy) = b.yaw.sin_cos();
-    let rel = o - Vector3::new(b.center[0], b.center[1], b.center[2]);
-    let lo = Vector3::new(cy * rel.x + sy * rel.y, -sy * rel.x + cy * rel.y, rel.z);
-    let ld = Vector3::new(cy * d.x + sy * d.y, -sy * d.x + cy * d.y, d.z);
-    let half = [b.size[1] / 2.0, b.size[0] / 2.0, b.size[2] / 2.0];
-    let (mut t0, mut t1, mut axis) = (0.0f64, f64::INFINITY, usize::MAX);
-    for a in 0..3 {
-        if ld[a].abs() < 1e-12 {
-            if lo[a].abs() > half[a] {
+/// A box with its heading's sine and cosine, computed once per frame rather than once per ray.
+#[derive(Debug, Clone, Copy)]
+pub struct OrientedBox {
+    /// The box.
+    pub obj: BoxObj,
+    sin: f64,
+    cos: f64,
+}
+
+impl OrientedBox {
+    /// `obj` with its heading's sine and cosine.
+    pub fn new(obj: BoxObj) -> OrientedBox {
+        let (sin, cos) = obj.yaw.sin_cos();
+        OrientedBox { obj, sin, cos }
+    }
+
+    /// Distance along a ray (origin `o`, unit direction `d`) to the box and the outward normal
+    /// (global frame) of the face hit.
+    pub fn hit(&self, o: &Vector3<f64>, d: &Vector3<f64>) -> Option<(f64, Vector3<f64>)> {
+        let (b, sy, cy) = (&self.obj, self.sin, self.cos);
+        // Into the box frame: x along the heading (length), y across (width), z up.
+        let rel = o - Vector3::new(b.center[0], b.center[1], b.center[2]);
+        let lo = Vector3::new(cy * rel.x + sy * rel.y, -sy * rel.x + cy * rel.y, rel.z);
+        let ld = Vector3::new(cy * d.x + sy * d.y, -sy * d.x + cy * d.y, d.z);
+        let half = [b.size[1] / 2.0, b.size[0] / 2.0, b.size[2] / 2.0];
+        let (mut t0, mut t1, mut axis) = (0.0f64, f64::INFINITY, usize::MAX);
+        for a in 0..3 {
+            if ld[a].abs() < 1e-12 {
+                if lo[a].abs() > half[a] {
+                    return None;
+                }
+                continue;
+            }
+            let inv = 1.0 / ld[a];
+            let (mut ta, mut tb) = ((-half[a] - lo[a]) * inv, (half[a] - lo[a]) * inv);
+            if ta > tb {
+                std::mem::swap(&mut ta, &mut tb);
+            }
+            if ta > t0 {
+                t0 = ta;
+                axis = a;
+            }
+            t1 = t1.min(tb);
+            if t0 > t1 {
                 return None;
             }
-            continue;
         }
-        let inv = 1.0 / ld[a];
-        let (mut ta, mut tb) = ((-half[a] - lo[a]) * inv, (half[a] - lo[a]) * inv);
-        if ta > tb {
-            std::mem::swap(&mut ta, &mut tb);
+        if axis == usize::MAX {
+            return None; // origin inside the box
         }
-        if ta > t0 {
-            t0 = ta;
-            axis = a;
-        }
-        t1 = t1.min(tb);
-        if t0 > t1 {
-            return None;
-        }
+        let mut n_local = Vector3::zeros();
+        n_local[axis] = -ld[axis].signum();
+        let n = Vector3::new(cy * n_local.x - sy * n_local.y, sy * n_local.x + cy * n_local.y, n_local.z);
+        Some((t0, n))
     }
-    if axis == usize::MAX {
-        return None; // origin inside the box
-    }
-    let mut n_local = Vector3::zeros();
-    n_local[axis] = -ld[axis].signum();
-    let n = Vector3::new(cy * n_local.x - sy * n_local.y, sy * n_local.x + cy * n_local.y, n_local.z);
-    Some((t0, n))
 }
 
 #[cfg(test)]
@@ -112,10 +130,11 @@ mod tests {
             material: Material::Car,
             agent: None,
         };
-        let (t, n) = hit_box(&b, &Vector3::new(0.0, 0.0, 1.0), &Vector3::x()).unwrap();
+        let b = OrientedBox::new(b);
+        let (t, n) = b.hit(&Vector3::new(0.0, 0.0, 1.0), &Vector3::x()).unwrap();
         assert!((t - 9.0).abs() < 1e-9, "{t}");
         assert!((n - Vector3::new(-1.0, 0.0, 0.0)).norm() < 1e-9, "{n:?}");
-        assert!(hit_box(&b, &Vector3::new(0.0, 3.0, 1.0), &Vector3::x()).is_none());
+        assert!(b.hit(&Vector3::new(0.0, 3.0, 1.0), &Vector3::x()).is_none());
         assert!(
             (hit_ground(&Vector3::new(0.0, 0.0, 2.0), &Vector3::new(1.0, 0.0, -1.0).normalize()).unwrap()
                 - 8f64.sqrt())

@@ -1,8 +1,6 @@
 //! Road geometry of the synthetic world: reference polylines (the centre of the lane a car drives
 //! in) sampled every [`DS`] metres, and a grid for Frenet look-ups of ground points.
 
-use std::collections::HashMap;
-
 /// Most road lines in one scene (ego road, straight-on stub, cross road).
 pub const MAX_LINES: usize = 8;
 
@@ -30,12 +28,16 @@ pub struct RoadLine {
     pub curvature: Vec<f64>,
     /// Arc length of a stop line on this road (ego lane only), if any.
     pub stop_line: Option<f64>,
+    /// `(cos, sin)` of each vertex's heading, computed once per line: every rendered ground pixel
+    /// makes a Frenet look-up that needs them.
+    axes: Vec<(f64, f64)>,
 }
 
 impl RoadLine {
     /// Builds a line from a start pose and pieces.
     pub fn from_pieces(start: [f64; 2], yaw: f64, pieces: &[Piece]) -> RoadLine {
-        let mut line = RoadLine { xy: vec![start], heading: vec![yaw], curvature: vec![0.0], stop_line: None };
+        let mut line =
+            RoadLine { xy: vec![start], heading: vec![yaw], curvature: vec![0.0], stop_line: None, axes: Vec::new() };
         let (mut x, mut y, mut h) = (start[0], start[1], yaw);
         for p in pieces {
             let (len, k) = match *p {
@@ -56,6 +58,7 @@ impl RoadLine {
                 line.curvature.push(k);
             }
         }
+        line.axes = line.heading.iter().map(|h| (h.cos(), h.sin())).collect();
         line
     }
 
@@ -89,12 +92,31 @@ impl RoadLine {
     }
 }
 
-/// Uniform grid over the vertices of several lines, for nearest-vertex queries.
+/// Uniform grid over the vertices of several lines, for nearest-vertex queries: a dense array of
+/// cells over the lines' bounding box, since every rendered ground pixel makes a look-up.
 #[derive(Debug)]
 pub struct RoadGrid {
     cell: f64,
     reach: f64,
-    cells: HashMap<(i64, i64), Vec<(u16, u32)>>,
+    /// Cell coordinates (x, y) of `cells[0]`.
+    origin: (i64, i64),
+    /// Cells along y (a column of the array) and along x.
+    rows: usize,
+    cols: usize,
+    cells: Vec<Vec<Vertex>>,
+}
+
+/// A vertex indexed in a cell, its position beside it (one memory read per candidate).
+#[derive(Debug, Clone, Copy)]
+struct Vertex {
+    line: u16,
+    index: u32,
+    xy: [f64; 2],
+}
+
+/// The grid cell holding `p`.
+fn cell_key(p: [f64; 2], cell: f64) -> (i64, i64) {
+    ((p[0] / cell).floor() as i64, (p[1] / cell).floor() as i64)
 }
 
 impl RoadGrid {
@@ -102,30 +124,57 @@ impl RoadGrid {
     pub fn new(lines: &[RoadLine], reach: f64) -> RoadGrid {
         assert!(lines.len() <= MAX_LINES, "the synthetic world builds at most {MAX_LINES} road lines");
         let cell = 4.0;
-        let mut cells: HashMap<(i64, i64), Vec<(u16, u32)>> = HashMap::new();
         let r = (reach / cell).ceil() as i64;
-        for (li, l) in lines.iter().enumerate() {
-            for (vi, p) in l.xy.iter().enumerate().step_by(2) {
-                let (cx, cy) = ((p[0] / cell).floor() as i64, (p[1] / cell).floor() as i64);
-                for dx in -r..=r {
-                    for dy in -r..=r {
-                        cells.entry((cx + dx, cy + dy)).or_default().push((li as u16, vi as u32));
+        let indexed = || {
+            lines
+                .iter()
+                .enumerate()
+                .flat_map(|(li, l)| l.xy.iter().enumerate().step_by(2).map(move |(vi, p)| (li, vi, p)))
+        };
+        let (mut lo, mut hi) = ((i64::MAX, i64::MAX), (i64::MIN, i64::MIN));
+        for (_, _, p) in indexed() {
+            let (cx, cy) = cell_key(*p, cell);
+            lo = (lo.0.min(cx - r), lo.1.min(cy - r));
+            hi = (hi.0.max(cx + r), hi.1.max(cy + r));
+        }
+        let (cols, rows) = if lo.0 > hi.0 { (0, 0) } else { ((hi.0 - lo.0 + 1) as usize, (hi.1 - lo.1 + 1) as usize) };
+        let mut cells = vec![Vec::new(); cols * rows];
+        // A vertex goes into the cells it is within `reach` of (a hundredth of a metre spare): a
+        // vertex farther from every point of a cell can never be the one `frenet` keeps there.
+        let gap = |v: f64, c: i64| (c as f64 * cell - v).max(v - (c + 1) as f64 * cell).max(0.0);
+        for (li, vi, p) in indexed() {
+            let (cx, cy) = cell_key(*p, cell);
+            for dx in -r..=r {
+                for dy in -r..=r {
+                    let (gx, gy) = (gap(p[0], cx + dx), gap(p[1], cy + dy));
+                    if gx * gx + gy * gy > (reach + 0.01) * (reach + 0.01) {
+                        continue;
                     }
+                    let (i, j) = ((cx + dx - lo.0) as usize, (cy + dy - lo.1) as usize);
+                    cells[i * rows + j].push(Vertex { line: li as u16, index: vi as u32, xy: *p });
                 }
             }
         }
-        RoadGrid { cell, reach, cells }
+        RoadGrid { cell, reach, origin: lo, rows, cols, cells }
+    }
+
+    /// The vertices indexed in the cell holding `p` (none outside the grid).
+    fn cell_of(&self, p: [f64; 2]) -> &[Vertex] {
+        let (cx, cy) = cell_key(p, self.cell);
+        let (i, j) = (cx - self.origin.0, cy - self.origin.1);
+        if i < 0 || j < 0 || i as usize >= self.cols || j as usize >= self.rows {
+            return &[];
+        }
+        &self.cells[i as usize * self.rows + j as usize]
     }
 
     /// For each line near `p`: `(line, s, d)` of `p` relative to that line's nearest vertex.
     pub fn frenet(&self, lines: &[RoadLine], p: [f64; 2], out: &mut Vec<(usize, f64, f64)>) {
         out.clear();
-        let key = ((p[0] / self.cell).floor() as i64, (p[1] / self.cell).floor() as i64);
-        let Some(cands) = self.cells.get(&key) else { return };
+        let cands = self.cell_of(p);
         // Nearest candidate vertex per line.
         let mut best = [(f64::INFINITY, 0u32); MAX_LINES];
-        for &(li, vi) in cands {
-            let q = lines[li as usize].xy[vi as usize];
+        for &Vertex { line: li, index: vi, xy: q } in cands {
             let d2 = (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2);
             if (li as usize) < best.len() && d2 < best[li as usize].0 {
                 best[li as usize] = (d2, vi);
@@ -146,10 +195,10 @@ impl RoadGrid {
                     da.total_cmp(&db)
                 })
                 .unwrap_or(vi as usize);
-            let (q, h) = (l.xy[vi], l.heading[vi]);
+            let (q, (cos, sin)) = (l.xy[vi], l.axes[vi]);
             let (dx, dy) = (p[0] - q[0], p[1] - q[1]);
-            let s = vi as f64 * DS + dx * h.cos() + dy * h.sin();
-            let d = -dx * h.sin() + dy * h.cos();
+            let s = vi as f64 * DS + dx * cos + dy * sin;
+            let d = -dx * sin + dy * cos;
             if s >= -1.0 && s <= l.length() + 1.0 {
                 out.push((li, s, d));
             }
@@ -182,5 +231,58 @@ mod tests {
             let (_, s2, d2) = out[0];
             assert!((s2 - s).abs() < 0.05 && (d2 - d).abs() < 0.05, "{s} {d} -> {s2} {d2}");
         }
+    }
+
+    /// What `frenet` means, by brute force: per line, the first even-indexed vertex nearest to
+    /// `p` if it is within `reach`, refined with its two neighbours.
+    fn frenet_by_brute_force(lines: &[RoadLine], reach: f64, p: [f64; 2]) -> Vec<(usize, f64, f64)> {
+        let d2 = |q: [f64; 2]| (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2);
+        let mut out = Vec::new();
+        for (li, l) in lines.iter().enumerate() {
+            let mut best = (f64::INFINITY, 0);
+            for vi in (0..l.xy.len()).step_by(2) {
+                if d2(l.xy[vi]) < best.0 {
+                    best = (d2(l.xy[vi]), vi);
+                }
+            }
+            if best.0 > reach * reach {
+                continue;
+            }
+            let (lo, hi) = (best.1.saturating_sub(1), (best.1 + 1).min(l.xy.len() - 1));
+            let vi = (lo..=hi).min_by(|&a, &b| d2(l.xy[a]).total_cmp(&d2(l.xy[b]))).unwrap();
+            let (q, h) = (l.xy[vi], l.heading[vi]);
+            let (dx, dy) = (p[0] - q[0], p[1] - q[1]);
+            let (s, d) = (vi as f64 * DS + dx * h.cos() + dy * h.sin(), -dx * h.sin() + dy * h.cos());
+            if s >= -1.0 && s <= l.length() + 1.0 {
+                out.push((li, s, d));
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn frenet_equals_the_brute_force_search_bit_for_bit() {
+        let lines = vec![
+            RoadLine::from_pieces(
+                [0.0, 0.0],
+                0.2,
+                &[Piece::Straight(40.0), Piece::Arc(25.0, 1.2), Piece::Straight(30.0)],
+            ),
+            RoadLine::from_pieces([30.0, -40.0], 1.7, &[Piece::Straight(90.0)]),
+            RoadLine::from_pieces([-20.0, 35.0], -0.4, &[Piece::Arc(60.0, -0.9)]),
+        ];
+        let reach = 21.0;
+        let grid = RoadGrid::new(&lines, reach);
+        let (mut out, mut near) = (Vec::new(), 0);
+        // Every 0.37 m over the lines' surroundings and beyond them, cell edges included.
+        for i in 0..400 {
+            for j in 0..400 {
+                let p = [-60.0 + 0.37 * i as f64, -70.0 + 0.37 * j as f64];
+                grid.frenet(&lines, p, &mut out);
+                assert_eq!(out, frenet_by_brute_force(&lines, reach, p), "at {p:?}");
+                near += usize::from(!out.is_empty());
+            }
+        }
+        assert!(near > 40_000, "the points reach the roads ({near})");
     }
 }

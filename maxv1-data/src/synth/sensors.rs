@@ -4,7 +4,7 @@
 use image::RgbImage;
 use nalgebra::{Matrix3, Point3, Vector3};
 
-use super::raycast::{Surface, hit_box, hit_ground, surface};
+use super::raycast::{OrientedBox, Surface, hit_ground, surface};
 use super::world::{BoxObj, Material, SceneWorld};
 use crate::geometry::Pose;
 
@@ -44,7 +44,7 @@ fn texture(p: [f64; 2]) -> f32 {
 }
 
 /// Boxes that can appear in the image, with their pixel bounding rectangle.
-fn visible_boxes(boxes: &[BoxObj], cam: &Camera) -> Vec<(BoxObj, [f64; 4])> {
+fn visible_boxes(boxes: &[BoxObj], cam: &Camera) -> Vec<(OrientedBox, [f64; 4])> {
     let cam_from_global = cam.global_from_cam.inverse();
     let (w, h) = (cam.width as f64, cam.height as f64);
     boxes
@@ -73,8 +73,9 @@ fn visible_boxes(boxes: &[BoxObj], cam: &Camera) -> Vec<(BoxObj, [f64; 4])> {
             }
             match behind {
                 8 => None,
-                0 => (rect[2] >= 0.0 && rect[0] < w && rect[3] >= 0.0 && rect[1] < h).then_some((*b, rect)),
-                _ => Some((*b, [0.0, 0.0, w, h])), // straddles the image plane: test every pixel
+                0 => (rect[2] >= 0.0 && rect[0] < w && rect[3] >= 0.0 && rect[1] < h)
+                    .then(|| (OrientedBox::new(*b), rect)),
+                _ => Some((OrientedBox::new(*b), [0.0, 0.0, w, h])), // straddles the image plane: test every pixel
             }
         })
         .collect()
@@ -97,10 +98,10 @@ pub fn render(world: &SceneWorld, t: f64, cam: &Camera) -> RgbImage {
             if uf < r[0] || uf > r[2] || vf < r[1] || vf > r[3] {
                 continue;
             }
-            if let Some((tb, n)) = hit_box(b, &o, &d)
+            if let Some((tb, n)) = b.hit(&o, &d)
                 && best.is_none_or(|(tg, _)| tb < tg)
             {
-                best = Some((tb, Some((b, n))));
+                best = Some((tb, Some((&b.obj, n))));
             }
         }
         let sky = {
@@ -161,8 +162,12 @@ fn intensity(hit: Option<&BoxObj>, ground: Surface) -> f32 {
 pub fn lidar_sweep(world: &SceneWorld, t: f64, global_from_lidar: &Pose, azimuth_steps: usize) -> (Vec<f32>, Vec<u32>) {
     let o = global_from_lidar.translation.vector;
     let rot = global_from_lidar.rotation;
-    let boxes: Vec<BoxObj> =
-        world.boxes(t).into_iter().filter(|b| (Vector3::from(b.center) - o).norm() < LIDAR_RANGE + 30.0).collect();
+    let boxes: Vec<OrientedBox> = world
+        .boxes(t)
+        .into_iter()
+        .filter(|b| (Vector3::from(b.center) - o).norm() < LIDAR_RANGE + 30.0)
+        .map(OrientedBox::new)
+        .collect();
     let mut pts = Vec::with_capacity(32 * azimuth_steps * 5);
     let mut per_agent = vec![0u32; world.agents.len()];
     let mut scratch = Vec::new();
@@ -174,10 +179,10 @@ pub fn lidar_sweep(world: &SceneWorld, t: f64, global_from_lidar: &Pose, azimuth
             let d = rot * dl;
             let mut best: Option<(f64, Option<&BoxObj>)> = hit_ground(&o, &d).map(|t| (t, None));
             for b in &boxes {
-                if let Some((tb, _)) = hit_box(b, &o, &d)
+                if let Some((tb, _)) = b.hit(&o, &d)
                     && best.is_none_or(|(tg, _)| tb < tg)
                 {
-                    best = Some((tb, Some(b)));
+                    best = Some((tb, Some(&b.obj)));
                 }
             }
             let Some((range, hit)) = best.filter(|(r, _)| *r <= LIDAR_RANGE) else { continue };
