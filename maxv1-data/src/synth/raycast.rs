@@ -74,6 +74,11 @@ impl OrientedBox {
         OrientedBox { obj, sin, cos }
     }
 
+    /// The heading's `(sin, cos)`.
+    pub fn sin_cos(&self) -> (f64, f64) {
+        (self.sin, self.cos)
+    }
+
     /// Distance along a ray (origin `o`, unit direction `d`) to the box and the outward normal
     /// (global frame) of the face hit.
     pub fn hit(&self, o: &Vector3<f64>, d: &Vector3<f64>) -> Option<(f64, Vector3<f64>)> {

@@ -100,9 +100,8 @@ pub struct RoadGrid {
     reach: f64,
     /// Cell coordinates (x, y) of `cells[0]`.
     origin: (i64, i64),
-    /// Cells along y (a column of the array) and along x.
+    /// Cells along y: `cells[i * rows + j]` is cell `origin + (i, j)`.
     rows: usize,
-    cols: usize,
     cells: Vec<Vec<Vertex>>,
 }
 
@@ -155,17 +154,17 @@ impl RoadGrid {
                 }
             }
         }
-        RoadGrid { cell, reach, origin: lo, rows, cols, cells }
+        RoadGrid { cell, reach, origin: lo, rows, cells }
     }
 
     /// The vertices indexed in the cell holding `p` (none outside the grid).
     fn cell_of(&self, p: [f64; 2]) -> &[Vertex] {
         let (cx, cy) = cell_key(p, self.cell);
         let (i, j) = (cx - self.origin.0, cy - self.origin.1);
-        if i < 0 || j < 0 || i as usize >= self.cols || j as usize >= self.rows {
+        if i < 0 || j < 0 || j as usize >= self.rows {
             return &[];
         }
-        &self.cells[i as usize * self.rows + j as usize]
+        self.cells.get(i as usize * self.rows + j as usize).map_or(&[], Vec::as_slice)
     }
 
     /// For each line near `p`: `(line, s, d)` of `p` relative to that line's nearest vertex.

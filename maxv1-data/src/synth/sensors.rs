@@ -54,7 +54,8 @@ fn visible_boxes(boxes: &[BoxObj], cam: &Camera) -> Vec<(OrientedBox, [f64; 4])>
             if c.coords.norm() > 200.0 {
                 return None;
             }
-            let (sy, cy) = b.yaw.sin_cos();
+            let ob = OrientedBox::new(*b);
+            let (sy, cy) = ob.sin_cos();
             let mut rect = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
             let mut behind = 0;
             for corner in 0..8 {
@@ -73,9 +74,8 @@ fn visible_boxes(boxes: &[BoxObj], cam: &Camera) -> Vec<(OrientedBox, [f64; 4])>
             }
             match behind {
                 8 => None,
-                0 => (rect[2] >= 0.0 && rect[0] < w && rect[3] >= 0.0 && rect[1] < h)
-                    .then(|| (OrientedBox::new(*b), rect)),
-                _ => Some((OrientedBox::new(*b), [0.0, 0.0, w, h])), // straddles the image plane: test every pixel
+                0 => (rect[2] >= 0.0 && rect[0] < w && rect[3] >= 0.0 && rect[1] < h).then_some((ob, rect)),
+                _ => Some((ob, [0.0, 0.0, w, h])), // straddles the image plane: test every pixel
             }
         })
         .collect()
