@@ -137,6 +137,9 @@ pub enum ModelError {
         /// Tokens in the sample's prompt.
         prompt: usize,
     },
+    /// Packed sequences whose rows, positions or cache do not agree.
+    #[error("a packed pass: {0}")]
+    Pack(String),
     /// A text-baseline training sample without an answer.
     #[error("a text-baseline training sample needs an answer")]
     MissingAnswer,

@@ -12,7 +12,7 @@ use burn::nn::Linear;
 use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::config::{TextConfig, VisionConfig};
-use crate::error::Result;
+use crate::error::{ModelError, Result};
 use crate::export::{ExportPart, NamedTensor, part};
 use crate::keys::StoredShapes;
 use crate::layers::{linear, project, times_transposed};
@@ -110,6 +110,22 @@ impl QwenVl {
         let x =
             Tensor::<2>::from_data(TensorData::new(pixels.data.clone(), [pixels.patches(), pixels.row_len]), device);
         self.model.visual.forward(x, &[pixels.grid_thw])
+    }
+
+    /// The vision tower's features of several images in one pass, their image tokens one image
+    /// after the other (`[sum of image tokens, D]`), as transformers runs a batch's images
+    /// (`pixel_values` concatenated, one `image_grid_thw` row each). Every image attends to its
+    /// own patches only, so each image's rows are its [`QwenVl::vision_features`].
+    pub fn packed_vision_features(&self, pixels: &[&PixelValues], device: &Device) -> Result<Tensor<2>> {
+        let row_len = pixels.first().map_or(0, |p| p.row_len);
+        if let Some(p) = pixels.iter().find(|p| p.row_len != row_len) {
+            return Err(ModelError::Pack(format!("pixel rows of {} and {row_len} values in one pass", p.row_len)));
+        }
+        let patches: usize = pixels.iter().map(|p| p.patches()).sum();
+        let data: Vec<f32> = pixels.iter().flat_map(|p| p.data.iter().copied()).collect();
+        let grids: Vec<[u32; 3]> = pixels.iter().map(|p| p.grid_thw).collect();
+        let x = Tensor::<2>::from_data(TensorData::new(data, [patches, row_len]), device);
+        Ok(self.model.visual.forward(x, &grids))
     }
 
     /// Runs the decoder over `x` (new tokens) after the tokens in `cache`, appending to it:

@@ -58,9 +58,35 @@ impl KvCache {
     /// The same keys and values without the autodiff graph, for a pass of the model's inner
     /// (inference) copy ([`burn::module::Module::valid`]).
     pub fn without_autodiff(&self) -> KvCache {
-        let layers = self.layers.iter().map(|(k, v)| (k.clone().without_autodiff(), v.clone().without_autodiff()));
-        KvCache { layers: layers.collect(), len: self.len }
+        KvCache { layers: layers_without_autodiff(&self.layers), len: self.len }
     }
+}
+
+/// The keys and values of several sequences packed along the token axis, per layer:
+/// `[kv_heads, sum of lengths, head_dim]`, sequence after sequence. A training micro-batch runs
+/// as one such pack, so every projection and MLP is one product over all its tokens while each
+/// sequence attends only to its own tokens (as flash-attention's varlen kernels with
+/// `cu_seqlens` do; nothing is padded).
+#[derive(Debug, Clone, Default)]
+pub struct PackedKvCache {
+    layers: Vec<(Tensor<3>, Tensor<3>)>,
+    seqs: Vec<usize>,
+}
+
+impl PackedKvCache {
+    /// Cached tokens of each sequence (empty before the first pass).
+    pub fn seq_lens(&self) -> &[usize] {
+        &self.seqs
+    }
+
+    /// As [`KvCache::without_autodiff`].
+    pub fn without_autodiff(&self) -> PackedKvCache {
+        PackedKvCache { layers: layers_without_autodiff(&self.layers), seqs: self.seqs.clone() }
+    }
+}
+
+fn layers_without_autodiff(layers: &[(Tensor<3>, Tensor<3>)]) -> Vec<(Tensor<3>, Tensor<3>)> {
+    layers.iter().map(|(k, v)| (k.clone().without_autodiff(), v.clone().without_autodiff())).collect()
 }
 
 /// The language model.
@@ -190,13 +216,50 @@ impl TextModel {
     /// # Shapes
     /// `x`: `[L, D]`, `positions`: L -> `[L, D]`
     pub fn hidden(&self, x: Tensor<2>, positions: &[[i64; 3]], cache: &mut KvCache) -> Tensor<2> {
-        self.run(x, positions, cache, false).pop().expect("the final state")
+        self.hidden_states_of(x, positions, cache, false).pop().expect("the final state")
     }
 
     /// As [`TextModel::hidden`], with the input of every layer before the final state (as
     /// transformers' `output_hidden_states`): `layers + 1` tensors `[L, D]`.
     pub fn hidden_states(&self, x: Tensor<2>, positions: &[[i64; 3]], cache: &mut KvCache) -> Vec<Tensor<2>> {
-        self.run(x, positions, cache, true)
+        self.hidden_states_of(x, positions, cache, true)
+    }
+
+    fn hidden_states_of(&self, x: Tensor<2>, positions: &[[i64; 3]], cache: &mut KvCache, all: bool) -> Vec<Tensor<2>> {
+        let new = [x.dims()[0]];
+        let out = self.run(x, positions, &[cache.len], &new, &mut cache.layers, all);
+        cache.len += new[0];
+        out
+    }
+
+    /// [`TextModel::hidden`] over several sequences packed along the rows: `new[s]` rows of
+    /// sequence `s`, in order, each after its own tokens in `cache` (an empty cache: none), each
+    /// attending to its own tokens only. Appends to the cache.
+    ///
+    /// # Shapes
+    /// `x`: `[sum of new, D]`, `positions`: one per row -> `[sum of new, D]`
+    pub fn hidden_packed(
+        &self,
+        x: Tensor<2>,
+        positions: &[[i64; 3]],
+        new: &[usize],
+        cache: &mut PackedKvCache,
+    ) -> Result<Tensor<2>> {
+        let rows = x.dims()[0];
+        if new.iter().sum::<usize>() != rows || positions.len() != rows || new.contains(&0) {
+            return Err(ModelError::Pack(format!(
+                "{rows} rows and {} positions for sequences of {new:?} new tokens (each at least 1)",
+                positions.len()
+            )));
+        }
+        let past = match cache.seqs.len() {
+            0 => vec![0; new.len()],
+            n if n == new.len() => cache.seqs.clone(),
+            n => return Err(ModelError::Pack(format!("a cache of {n} sequences for {} sequences", new.len()))),
+        };
+        let out = self.run(x, positions, &past, new, &mut cache.layers, false).pop().expect("the final state");
+        cache.seqs = past.iter().zip(new).map(|(p, n)| p + n).collect();
+        Ok(out)
     }
 
     /// This model's export parts under `prefix`, a layer each (see [`crate::qwen_vl::QwenVl::export_parts`]).
@@ -213,42 +276,51 @@ impl TextModel {
         out.push(part(&self.norm, format!("{prefix}norm."), stored));
     }
 
-    /// The decoder layers and the final norm; with `all`, the input of every layer too.
-    fn run(&self, x: Tensor<2>, positions: &[[i64; 3]], cache: &mut KvCache, all: bool) -> Vec<Tensor<2>> {
+    /// The decoder layers and the final norm over packed sequences (`past[s]` cached and `new[s]`
+    /// new tokens each) whose keys and values are `layers`, updated; with `all`, the input of
+    /// every layer too.
+    fn run(
+        &self,
+        x: Tensor<2>,
+        positions: &[[i64; 3]],
+        past: &[usize],
+        new: &[usize],
+        layers: &mut Vec<(Tensor<3>, Tensor<3>)>,
+        all: bool,
+    ) -> Vec<Tensor<2>> {
         let rope = self.rope(positions, &x.device());
-        let (past, l) = (cache.len, x.dims()[0]);
         let mut hidden = Vec::new();
         if all {
             hidden.push(x.clone());
         }
         let mut x = x;
         for li in 0..self.layers.len() {
-            let (out, kv) = self.layer_forward(li, x, &rope, cache.layers.get(li), past);
+            let (out, kv) = self.layer_forward(li, x, &rope, layers.get(li), past, new);
             x = out;
-            if li < cache.layers.len() {
-                cache.layers[li] = kv;
+            if li < layers.len() {
+                layers[li] = kv;
             } else {
-                cache.layers.push(kv);
+                layers.push(kv);
             }
             if all && li + 1 < self.layers.len() {
                 hidden.push(x.clone());
             }
         }
-        cache.len = past + l;
         hidden.push(self.norm.forward(x));
         hidden
     }
 
-    /// Decoder layer `li` over `x` (new tokens at `rope`'s positions) after `past` cached tokens
-    /// whose keys and values are `cached`: the layer's output and the keys and values of all
-    /// `past + L` tokens.
+    /// Decoder layer `li` over `x` (new tokens at `rope`'s positions) of packed sequences,
+    /// sequence `s` with `new[s]` rows after its `past[s]` cached tokens, whose keys and values
+    /// are `cached`: the layer's output and the keys and values of all tokens, packed.
     fn layer_forward(
         &self,
         li: usize,
         x: Tensor<2>,
         rope: &Rope,
         cached: Option<&(Tensor<3>, Tensor<3>)>,
-        past: usize,
+        past: &[usize],
+        new: &[usize],
     ) -> (Tensor<2>, (Tensor<3>, Tensor<3>)) {
         let [l, d] = x.dims();
         let (hd, heads, kvh) = (self.head_dim, self.heads, self.kv_heads);
@@ -260,22 +332,59 @@ impl TextModel {
         let q = apply_rotary(q, &rope.cos, &rope.sin).swap_dims(0, 1);
         let k = apply_rotary(k, &rope.cos, &rope.sin).swap_dims(0, 1);
         let v = v.swap_dims(0, 1);
-        let (k, v) = match cached {
-            Some((pk, pv)) => (Tensor::cat(vec![pk.clone(), k], 1), Tensor::cat(vec![pv.clone(), v], 1)),
-            None => (k, v),
-        };
         let scale = (hd as f64).powf(-0.5);
-        let heads_out = if l == 1 {
-            decode_attention(q, k.clone(), v.clone(), scale).reshape([1, d])
+        let (heads_out, kv) = if let ([1], Some((pk, pv))) = (new, cached) {
+            let (k, v) = (Tensor::cat(vec![pk.clone(), k], 1), Tensor::cat(vec![pv.clone(), v], 1));
+            (decode_attention(q, k.clone(), v.clone(), scale).reshape([1, d]), (k, v))
         } else {
-            // GQA: query head j uses kv head j / (heads / kv_heads).
-            let (rep, total) = (heads / kvh, past + l);
-            let expand = |t: Tensor<3>| t.unsqueeze_dim::<4>(1).repeat_dim(1, rep).reshape([heads, total, hd]);
-            causal_attention(q, expand(k.clone()), expand(v.clone()), past, scale).swap_dims(0, 1).reshape([l, d])
+            let (out, kv) = self.packed_causal_attention(q, k, v, cached, past, new, scale);
+            (out.swap_dims(0, 1).reshape([l, d]), kv)
         };
         let x = x + project(&attn.o_proj, heads_out);
         let x = x.clone() + layer.mlp.forward(layer.post_attention_layernorm.forward(x));
-        (x, (k, v))
+        (x, kv)
+    }
+
+    /// Causal attention of each packed sequence's new queries over its cached and new keys
+    /// (`[heads, rows, hd]` queries, `[kv_heads, rows, hd]` new keys and values): the output
+    /// `[heads, rows, hd]` and every sequence's keys and values, packed.
+    #[allow(clippy::too_many_arguments)]
+    fn packed_causal_attention(
+        &self,
+        q: Tensor<3>,
+        k: Tensor<3>,
+        v: Tensor<3>,
+        cached: Option<&(Tensor<3>, Tensor<3>)>,
+        past: &[usize],
+        new: &[usize],
+        scale: f64,
+    ) -> (Tensor<3>, (Tensor<3>, Tensor<3>)) {
+        let (heads, kvh, hd) = (self.heads, self.kv_heads, self.head_dim);
+        // GQA: query head j uses kv head j / (heads / kv_heads).
+        let expand =
+            |t: Tensor<3>, total: usize| t.unsqueeze_dim::<4>(1).repeat_dim(1, heads / kvh).reshape([heads, total, hd]);
+        let (mut outs, mut keys, mut values) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut at_past, mut at_new) = (0, 0);
+        for (&p, &n) in past.iter().zip(new) {
+            let (ks, vs) = match cached {
+                Some((pk, pv)) if p > 0 => (
+                    Tensor::cat(vec![pk.clone().narrow(1, at_past, p), k.clone().narrow(1, at_new, n)], 1),
+                    Tensor::cat(vec![pv.clone().narrow(1, at_past, p), v.clone().narrow(1, at_new, n)], 1),
+                ),
+                _ => (k.clone().narrow(1, at_new, n), v.clone().narrow(1, at_new, n)),
+            };
+            let qs = q.clone().narrow(1, at_new, n);
+            outs.push(causal_attention(qs, expand(ks.clone(), p + n), expand(vs.clone(), p + n), p, scale));
+            keys.push(ks);
+            values.push(vs);
+            (at_past, at_new) = (at_past + p, at_new + n);
+        }
+        let one = |mut parts: Vec<Tensor<3>>| {
+            if parts.len() == 1 { parts.pop().expect("one") } else { Tensor::cat(parts, 1) }
+        };
+        // Nothing was cached: the new keys are already packed sequence after sequence.
+        let kv = if at_past == 0 { (k, v) } else { (one(keys), one(values)) };
+        (one(outs), kv)
     }
 
     /// Decoder layers in the model.
@@ -289,7 +398,8 @@ impl TextModel {
     /// # Shapes
     /// `x`: `[L, D]` -> `[L, D]`
     pub fn layer(&self, li: usize, x: Tensor<2>, rope: &Rope) -> Tensor<2> {
-        self.layer_forward(li, x, rope, None, 0).0
+        let l = x.dims()[0];
+        self.layer_forward(li, x, rope, None, &[0], &[l]).0
     }
 
     /// The final norm (the state the heads read).

@@ -1,8 +1,9 @@
 //! One training step on CPU (flex, f32): batch 4, teacher forcing, the L2 distance loss,
-//! backward, global-norm clipping and AdamW, on the `tiny` preset and on the mid-size config of
+//! backward and AdamW, on the `tiny` preset and on the mid-size config of
 //! `tools/torch_speed.py` (the PyTorch side of docs/benchmarks.md). Samples/s = 4 / time.
-//! Then the same 4 samples as two micro-batches of 2 through the trainer's executor: one after
-//! the other on one device, and side by side on two CPU replicas (data parallelism).
+//! First one sample's graph after the other, then through the trainer's executor (which clips
+//! the global norm too): one micro-batch of 4 packed into one pass, two micro-batches of 2 one
+//! after the other on one device, and side by side on two CPU replicas (data parallelism).
 //!
 //! `cargo bench -p maxv1-train --bench train_step`
 
@@ -34,7 +35,7 @@ fn bench(c: &mut Criterion) {
         let mut optim = AdamWConfig::new().with_weight_decay(0.0).init();
         let mut g = c.benchmark_group(format!("train_step_{name}"));
         g.sample_size(10);
-        g.bench_function("batch4_teacher_forcing_l2_adamw", |b| {
+        g.bench_function("batch4_one_sample_at_a_time", |b| {
             b.iter(|| {
                 let m = model.take().unwrap();
                 let mut losses = Vec::new();
@@ -62,25 +63,29 @@ fn bench(c: &mut Criterion) {
             target,
             valid: [true; NUM_WAYPOINTS],
         };
-        let micro = |index: usize| MicroBatch {
+        // Micro-batch `index` of `n` samples in a step of `of` micro-batches.
+        let micro = |index: usize, n: usize, of: usize| MicroBatch {
             index,
-            examples: vec![example.clone(), example.clone()],
+            examples: vec![example.clone(); n],
             mode: Mode::Regression,
             p_ss: 0.0,
             seed: 0,
             step: 0,
-            first: 2 * index,
-            divisor: 2.0,
+            first: n * index,
+            divisor: of as f32,
             checkpointed: false,
         };
-        for (what, executor) in [
-            ("batch4_as_2x2_one_device", Executor::new(std::slice::from_ref(&device), MultiDeviceOptim::Main)),
-            ("batch4_as_2x2_two_replicas", Executor::new(&[device.clone(), device.clone()], MultiDeviceOptim::Main)),
+        let one = Executor::new(std::slice::from_ref(&device), MultiDeviceOptim::Main);
+        let two = Executor::new(&[device.clone(), device.clone()], MultiDeviceOptim::Main);
+        for (what, executor, batches) in [
+            ("batch4_packed", &one, vec![micro(0, 4, 1)]),
+            ("batch4_as_2x2_one_device", &one, vec![micro(0, 2, 2), micro(1, 2, 2)]),
+            ("batch4_as_2x2_two_replicas", &two, vec![micro(0, 2, 2), micro(1, 2, 2)]),
         ] {
             g.bench_function(what, |b| {
                 b.iter(|| {
                     let m = model.take().unwrap();
-                    let grads = executor.run(&m, vec![micro(0), micro(1)], &mut |_| Ok(())).unwrap();
+                    let grads = executor.run(&m, batches.clone(), &mut |_| Ok(())).unwrap();
                     model = Some(grads.apply(&mut optim, 1e-5, m));
                 })
             });

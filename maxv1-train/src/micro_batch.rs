@@ -9,14 +9,14 @@ use burn::optim::{GradientsAccumulator, GradientsParams};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use maxv1_loss::{IGNORE_INDEX, distance_loss, next_token_cross_entropy};
 use maxv1_model::planner::layer_checkpointing::CheckpointedPass;
-use maxv1_model::planner::{MaxV1, Mode, NUM_WAYPOINTS};
+use maxv1_model::planner::{MaxV1, Mode, NUM_WAYPOINTS, Sample};
 
 use crate::error::Result;
 use crate::examples::Example;
 use crate::scheduled_sampling::{mix, stream, teacher_forcing};
 
 /// One micro-batch and what its loss needs to know.
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct MicroBatch {
     /// Position in the step (0-based), in the single-device order.
     pub index: usize,
@@ -76,10 +76,10 @@ fn checkpointed_step(model: &MaxV1, b: &MicroBatch) -> Result<(GradientsParams, 
     let mut sum = GradientsAccumulator::new();
     let mut outcome = MicroOutcome { index: b.index, loss: 0.0, fed: 0, eligible: 0 };
     for (k, ex) in b.examples.iter().enumerate() {
-        let (loss, pass) = sample_loss(model, b, k, ex, inference.as_ref(), true, &mut outcome)?;
+        let (loss, pass) = checkpointed_sample_loss(model, b, k, ex, inference.as_ref(), &mut outcome)?;
         let value = loss.clone().into_scalar::<f64>();
         outcome.loss += value / n as f64;
-        if let (true, Some(pass)) = (value.is_finite(), pass) {
+        if value.is_finite() {
             let grads = loss.div_scalar(n as f32 * b.divisor).backward();
             sum.accumulate(model, model.checkpointed_backward(pass, grads)?);
         }
@@ -107,65 +107,107 @@ fn first_pass(model: &MaxV1, b: &MicroBatch) -> Option<FirstPass> {
 }
 
 /// Loss of one micro-batch (mean over its samples), and its outcome: the loss's value and the
-/// placeholders fed predictions / the placeholders that could have been.
+/// placeholders fed predictions / the placeholders that could have been. A regression
+/// micro-batch runs as one packed pass ([`packed_waypoint_loss`]), a text one a sample at a time.
 pub fn batch_loss(model: &MaxV1, b: &MicroBatch) -> Result<(Tensor<1>, MicroOutcome)> {
-    let inference = first_pass(model, b);
-    let mut outcome = MicroOutcome { index: b.index, loss: 0.0, fed: 0, eligible: 0 };
-    let mut losses = Vec::with_capacity(b.examples.len());
-    for (k, ex) in b.examples.iter().enumerate() {
-        losses.push(sample_loss(model, b, k, ex, inference.as_ref(), false, &mut outcome)?.0);
+    if b.mode == Mode::Regression {
+        return packed_waypoint_loss(model, b);
     }
+    let mut outcome = MicroOutcome { index: b.index, loss: 0.0, fed: 0, eligible: 0 };
+    let samples: Vec<&Sample> = b.examples.iter().map(|ex| &ex.sample).collect();
+    let logits = model.packed_answer_logits(&samples)?;
+    let losses: Vec<_> = logits.into_iter().zip(&b.examples).map(|(l, ex)| text_loss(l, ex)).collect();
     let n = losses.len();
     let loss = Tensor::cat(losses, 0).sum().div_scalar(n as f32);
     outcome.loss = loss.clone().into_scalar::<f64>();
     Ok((loss, outcome))
 }
 
-/// The loss of sample `k` of the micro-batch (`[1]`): the distance loss of a waypoint sample fed
-/// the waypoints scheduled sampling chose (its draws counted into `outcome`), or the text
-/// baseline's cross-entropy; `checkpointed`: through [`MaxV1::checkpointed_waypoints`] /
-/// [`MaxV1::checkpointed_answer_logits`], with the pass their backward needs.
-fn sample_loss<'a>(
+/// The distance loss of a regression micro-batch, its samples packed into one pass
+/// ([`MaxV1::packed_prompt_cache`]): the prompts' pass under the graph serves both of scheduled
+/// sampling's passes, the first reading its keys and values without the graph.
+fn packed_waypoint_loss(model: &MaxV1, b: &MicroBatch) -> Result<(Tensor<1>, MicroOutcome)> {
+    let device = model.device();
+    let mut outcome = MicroOutcome { index: b.index, loss: 0.0, fed: 0, eligible: 0 };
+    let samples: Vec<&Sample> = b.examples.iter().map(|ex| &ex.sample).collect();
+    let cache = model.packed_prompt_cache(&samples, model.packed_vision_features(&samples)?)?;
+    let teacher: Vec<_> = b.examples.iter().map(|ex| teacher_forcing(&ex.target)).collect();
+    let prev = match first_pass(model, b) {
+        None => teacher,
+        Some(FirstPass { model: m, .. }) => {
+            let first =
+                m.packed_waypoints_after(&samples, tensor3(&teacher, &m.device()), &cache.without_autodiff())?;
+            let first = read_back(first, "the first pass of the micro-batch")?;
+            let each = first.chunks_exact(2 * NUM_WAYPOINTS);
+            let mut mixed = Vec::with_capacity(samples.len());
+            for (k, (ex, pred)) in b.examples.iter().zip(each).enumerate() {
+                mixed.push(scheduled_inputs(b, k, ex, pred, &mut outcome));
+            }
+            mixed
+        }
+    };
+    for ex in &b.examples {
+        outcome.eligible += eligible(ex);
+    }
+    let pred = model.packed_waypoints_after(&samples, tensor3(&prev, &device), &cache)?;
+    let targets: Vec<_> = b.examples.iter().map(|ex| ex.target).collect();
+    let valid: Vec<f32> = b.examples.iter().flat_map(|ex| ex.valid.map(|v| if v { 1.0 } else { 0.0 })).collect();
+    let valid = Tensor::<2>::from_data(TensorData::new(valid, [samples.len(), NUM_WAYPOINTS]), &device);
+    let loss = distance_loss(pred, tensor3(&targets, &device), valid, None);
+    outcome.loss = loss.clone().into_scalar::<f64>();
+    Ok((loss, outcome))
+}
+
+/// Placeholders of `ex` that scheduled sampling could feed a prediction.
+fn eligible(ex: &Example) -> usize {
+    ex.valid[..NUM_WAYPOINTS - 1].iter().filter(|v| **v).count()
+}
+
+/// Scheduled sampling's inputs of sample `k` of the micro-batch: the teacher's waypoints mixed
+/// with the first pass's prediction `pred` (20 values), the draws counted into `outcome`.
+fn scheduled_inputs(
+    b: &MicroBatch,
+    k: usize,
+    ex: &Example,
+    pred: &[f32],
+    outcome: &mut MicroOutcome,
+) -> [[f32; 2]; NUM_WAYPOINTS] {
+    let pred: [[f32; 2]; NUM_WAYPOINTS] = std::array::from_fn(|t| [pred[2 * t], pred[2 * t + 1]]);
+    let m = mix(&ex.target, &ex.valid, &pred, b.p_ss, &mut stream(b.seed, b.step, b.first + k));
+    outcome.fed += m.from_prediction;
+    m.prev
+}
+
+/// A tensor's values on the host, or a readback error naming `what`.
+fn read_back<const D: usize>(t: Tensor<D>, what: &str) -> Result<Vec<f32>> {
+    let reason = |e| maxv1_model::ModelError::Readback { what: what.into(), reason: format!("{e:?}") };
+    Ok(t.into_data().convert::<f32>().try_into_vec::<f32>().map_err(reason)?)
+}
+
+/// `[B, 10, 2]` waypoints.
+fn tensor3(rows: &[[[f32; 2]; NUM_WAYPOINTS]], device: &Device) -> Tensor<3> {
+    let v: Vec<f32> = rows.iter().flatten().flatten().copied().collect();
+    Tensor::from_data(TensorData::new(v, [rows.len(), NUM_WAYPOINTS, 2]), device)
+}
+
+/// The loss of sample `k` of the micro-batch (`[1]`) checkpointed a layer at a time (through
+/// [`MaxV1::checkpointed_waypoints`] / [`MaxV1::checkpointed_answer_logits`]), with the pass
+/// their backward needs: the distance loss of a waypoint sample fed the waypoints scheduled
+/// sampling chose (its draws counted into `outcome`), or the text baseline's cross-entropy.
+fn checkpointed_sample_loss<'a>(
     model: &MaxV1,
     b: &MicroBatch,
     k: usize,
     ex: &'a Example,
     inference: Option<&FirstPass>,
-    checkpointed: bool,
     outcome: &mut MicroOutcome,
-) -> Result<(Tensor<1>, Option<CheckpointedPass<'a>>)> {
+) -> Result<(Tensor<1>, CheckpointedPass<'a>)> {
     if b.mode == Mode::Text {
-        return text_loss(model, ex, checkpointed);
+        return checkpointed_text_loss(model, ex);
     }
     let device = model.device();
     let tf = teacher_forcing(&ex.target);
-    // Scheduled sampling's inputs: the teacher's waypoints mixed with the first pass's.
-    let fed = |first_pass: Tensor<2>, outcome: &mut MicroOutcome| -> Result<[[f32; 2]; NUM_WAYPOINTS]> {
-        let v = first_pass.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| {
-            maxv1_model::ModelError::Readback {
-                what: format!("the first pass of {}", ex.token),
-                reason: format!("{e:?}"),
-            }
-        })?;
-        let pred: [[f32; 2]; NUM_WAYPOINTS] = std::array::from_fn(|t| [v[2 * t], v[2 * t + 1]]);
-        let m = mix(&ex.target, &ex.valid, &pred, b.p_ss, &mut stream(b.seed, b.step, b.first + k));
-        outcome.fed += m.from_prediction;
-        Ok(m.prev)
-    };
-    outcome.eligible += ex.valid[..NUM_WAYPOINTS - 1].iter().filter(|v| **v).count();
-    if !checkpointed {
-        // One prompt pass under the graph serves both passes: the first reads its keys and
-        // values without the graph.
-        let cache = model.prompt_cache(&ex.sample, model.vision_features(&ex.sample))?;
-        let prev = match inference {
-            None => tf,
-            Some(FirstPass { model: m, .. }) => {
-                fed(m.waypoints_after(&ex.sample, tensor2(&tf, &m.device()), &cache.without_autodiff())?, outcome)?
-            }
-        };
-        let pred = model.waypoints_after(&ex.sample, tensor2(&prev, &device), &cache)?;
-        return Ok((waypoint_loss(pred, ex, &device), None));
-    }
+    outcome.eligible += eligible(ex);
     // A layer at a time: the first pass runs whole, and a frozen vision tower's features from
     // it serve the training pass too.
     let mut features = None;
@@ -176,11 +218,13 @@ fn sample_loss<'a>(
             if *reuse_features {
                 features = Some(image.clone().autodiff());
             }
-            fed(m.forward_waypoints_from(&ex.sample, tensor2(&tf, &m.device()), image)?, outcome)?
+            let first = m.forward_waypoints_from(&ex.sample, tensor2(&tf, &m.device()), image)?;
+            let first = read_back(first, &format!("the first pass of {}", ex.token))?;
+            scheduled_inputs(b, k, ex, &first, outcome)
         }
     };
     let (pred, pass) = model.checkpointed_waypoints(&ex.sample, tensor2(&prev, &device), features)?;
-    Ok((waypoint_loss(pred, ex, &device), Some(pass)))
+    Ok((waypoint_loss(pred, ex, &device), pass))
 }
 
 /// The distance loss of a sample's 10 predicted waypoints (`[1]`).
@@ -191,25 +235,22 @@ fn waypoint_loss(pred: Tensor<2>, ex: &Example, device: &Device) -> Tensor<1> {
     distance_loss(pred.unsqueeze_dim(0), target, valid, None)
 }
 
-/// The text baseline's cross-entropy over the answer tokens.
-fn text_loss<'a>(
-    model: &MaxV1,
-    ex: &'a Example,
-    checkpointed: bool,
-) -> Result<(Tensor<1>, Option<CheckpointedPass<'a>>)> {
-    let device = model.device();
-    // [n, V]: row r predicts ids[prompt_len + r].
-    let (logits, pass) = if checkpointed {
-        let (logits, pass) = model.checkpointed_answer_logits(&ex.sample)?;
-        (logits, Some(pass))
-    } else {
-        (model.answer_logits(&ex.sample)?, None)
-    };
+/// The text baseline's cross-entropy over the answer tokens of `ex`, checkpointed a layer at a
+/// time with the pass its backward needs.
+fn checkpointed_text_loss<'a>(model: &MaxV1, ex: &'a Example) -> Result<(Tensor<1>, CheckpointedPass<'a>)> {
+    let (logits, pass) = model.checkpointed_answer_logits(&ex.sample)?;
+    Ok((text_loss(logits, ex), pass))
+}
+
+/// The text baseline's cross-entropy of `ex` from its answer rows' logits (`[n, V]`: row r
+/// predicts `ids[prompt_len + r]`).
+fn text_loss(logits: Tensor<2>, ex: &Example) -> Tensor<1> {
+    let device = logits.device();
     let [n, v] = logits.dims();
     // next_token_cross_entropy shifts by one: label r + 1 is scored at row r.
     let mut labels = vec![IGNORE_INDEX];
     labels.extend(ex.sample.ids[ex.sample.prompt_len..].iter().map(|&t| t as i64));
     let padded = Tensor::cat(vec![logits, Tensor::zeros([1, v], &device)], 0).unsqueeze_dim(0);
     let labels = Tensor::<2, Int>::from_data(TensorData::new(labels, [1, n + 1]), &device);
-    Ok((next_token_cross_entropy(padded, labels), pass))
+    next_token_cross_entropy(padded, labels)
 }

@@ -18,9 +18,11 @@
 //!
 //! Split by concept: [`processor`] (image and prompt to a [`Sample`]), [`waypoint_head`] (the
 //! head's two MLPs), [`layer_checkpointing`] (the training pass whose backward runs a decoder
-//! layer at a time) and, here, the planner itself.
+//! layer at a time), `packing` (a micro-batch as one pass: [`MaxV1::packed_prompt_cache`],
+//! [`MaxV1::packed_waypoints_after`]) and, here, the planner itself.
 
 pub mod layer_checkpointing;
+mod packing;
 pub mod processor;
 pub mod waypoint_head;
 

@@ -1,0 +1,121 @@
+//! A training micro-batch as one packed pass: the vision tower over all its images at once,
+//! then the decoder over all its samples together (waypoint samples: their prompts prefilled
+//! together, then all their placeholders over the prompts' cache; text-baseline samples: their
+//! whole sequences). The samples' tokens are packed one sequence after the other
+//! ([`PackedKvCache`]), nothing padded, each sample attending to its own tokens only, so every
+//! sample's result is its own ([`MaxV1::forward_waypoints`], [`MaxV1::answer_logits`]) up to float summation order,
+//! while each projection and MLP is one product over the whole micro-batch instead of one per
+//! sample (transformers trains a batch as one `[B, L]` pass the same way).
+
+use burn::tensor::Tensor;
+
+use super::{MaxV1, NUM_WAYPOINTS, Sample};
+use crate::error::{ModelError, Result};
+use crate::text::PackedKvCache;
+
+impl MaxV1 {
+    /// The vision features of each sample's image (`[image tokens, D]` each), from one pass of
+    /// the vision tower over all the images.
+    pub fn packed_vision_features(&self, samples: &[&Sample]) -> Result<Vec<Tensor<2>>> {
+        let pixels: Vec<_> = samples.iter().map(|s| &s.pixels).collect();
+        let all = self.vlm.packed_vision_features(&pixels, &self.device())?;
+        let mut at = 0;
+        let mut out = Vec::with_capacity(samples.len());
+        for s in samples {
+            let n = s.ids[..s.prompt_len].iter().filter(|&&t| t as usize == self.image_token_id).count();
+            if at + n > all.dims()[0] {
+                return Err(ModelError::PromptImages(format!(
+                    "{n} image tokens after {at} of the pass's {} vision features",
+                    all.dims()[0]
+                )));
+            }
+            out.push(all.clone().narrow(0, at, n));
+            at += n;
+        }
+        Ok(out)
+    }
+
+    /// The prompts of `samples` (their images as `features`, one per sample) prefilled together
+    /// into a fresh packed cache: [`MaxV1::prompt_cache`] for a micro-batch.
+    pub fn packed_prompt_cache(&self, samples: &[&Sample], features: Vec<Tensor<2>>) -> Result<PackedKvCache> {
+        if features.len() != samples.len() {
+            return Err(ModelError::Pack(format!("{} images' features for {} samples", features.len(), samples.len())));
+        }
+        let mut rows = Vec::with_capacity(samples.len());
+        for (s, f) in samples.iter().zip(features) {
+            self.check_waypoint_sample(s)?;
+            rows.push(self.prompt_input(s, f)?);
+        }
+        let positions: Vec<[i64; 3]> =
+            samples.iter().flat_map(|s| s.positions[..s.prompt_len].iter().copied()).collect();
+        let lens: Vec<usize> = samples.iter().map(|s| s.prompt_len).collect();
+        let mut cache = PackedKvCache::default();
+        self.vlm.model.language_model.hidden_packed(Tensor::cat(rows, 0), &positions, &lens, &mut cache)?;
+        Ok(cache)
+    }
+
+    /// The waypoints (metres, `[B, 10, 2]`) of each sample's placeholders fed `prev[b]`
+    /// (`[B, 10, 2]`, `prev[b, 0] = (0, 0)`) after the prompts held in `cache`
+    /// ([`MaxV1::packed_prompt_cache`] of the same samples; it is left as it was):
+    /// [`MaxV1::waypoints_after`] for a micro-batch.
+    pub fn packed_waypoints_after(
+        &self,
+        samples: &[&Sample],
+        prev: Tensor<3>,
+        cache: &PackedKvCache,
+    ) -> Result<Tensor<3>> {
+        let b = samples.len();
+        let prompts: Vec<usize> = samples.iter().map(|s| s.prompt_len).collect();
+        if cache.seq_lens() != prompts {
+            return Err(ModelError::Pack(format!(
+                "a cache of {:?} tokens for prompts of {prompts:?}",
+                cache.seq_lens()
+            )));
+        }
+        if prev.dims() != [b, NUM_WAYPOINTS, 2] {
+            return Err(ModelError::Pack(format!("fed waypoints {:?} for {b} samples", prev.dims())));
+        }
+        let mut ids = Vec::with_capacity(b * NUM_WAYPOINTS);
+        let mut positions = Vec::with_capacity(b * NUM_WAYPOINTS);
+        for s in samples {
+            self.check_waypoint_sample(s)?;
+            ids.extend_from_slice(&s.ids[s.prompt_len..]);
+            positions.extend_from_slice(&s.positions[s.prompt_len..]);
+        }
+        let token = self.vlm.model.language_model.embed(&ids, self.image_token_id as u32, None)?;
+        let emb = token + self.waypoint_head.encode(prev.reshape([b * NUM_WAYPOINTS, 2]));
+        let new = vec![NUM_WAYPOINTS; b];
+        let h = self.vlm.model.language_model.hidden_packed(emb, &positions, &new, &mut cache.clone())?;
+        Ok(self.waypoint_head.decode(h).reshape([b, NUM_WAYPOINTS, 2]))
+    }
+
+    /// [`MaxV1::answer_logits`] of each text-baseline sample of a micro-batch, from one packed
+    /// pass over their whole sequences (the LM head over all their answer rows at once).
+    pub fn packed_answer_logits(&self, samples: &[&Sample]) -> Result<Vec<Tensor<2>>> {
+        let answers = samples.iter().map(|s| super::answer_tokens(s)).collect::<Result<Vec<_>>>()?;
+        let features = self.packed_vision_features(samples)?;
+        let mut rows = Vec::with_capacity(samples.len());
+        for (s, f) in samples.iter().zip(features) {
+            rows.push(self.vlm.model.language_model.embed(&s.ids, self.image_token_id as u32, Some(f))?);
+        }
+        let positions: Vec<[i64; 3]> = samples.iter().flat_map(|s| s.positions.iter().copied()).collect();
+        let lens: Vec<usize> = samples.iter().map(|s| s.ids.len()).collect();
+        let lm = &self.vlm.model.language_model;
+        let h = lm.hidden_packed(Tensor::cat(rows, 0), &positions, &lens, &mut PackedKvCache::default())?;
+        // Row r of sample s's answer block predicts ids[prompt_len + r].
+        let mut at = 0;
+        let mut picked = Vec::with_capacity(samples.len());
+        for (s, &n) in samples.iter().zip(&answers) {
+            picked.push(h.clone().narrow(0, at + s.prompt_len - 1, n));
+            at += s.ids.len();
+        }
+        let logits = self.vlm.logits(Tensor::cat(picked, 0));
+        let mut out = Vec::with_capacity(samples.len());
+        let mut row = 0;
+        for n in answers {
+            out.push(logits.clone().narrow(0, row, n));
+            row += n;
+        }
+        Ok(out)
+    }
+}
