@@ -85,6 +85,14 @@ impl PackedKvCache {
     }
 }
 
+/// The sequences of a pass, packed along the rows: sequence `s` has `past[s]` cached tokens and
+/// `new[s]` new rows, in order.
+#[derive(Debug, Clone, Copy)]
+struct Packing<'a> {
+    past: &'a [usize],
+    new: &'a [usize],
+}
+
 fn layers_without_autodiff(layers: &[(Tensor<3>, Tensor<3>)]) -> Vec<(Tensor<3>, Tensor<3>)> {
     layers.iter().map(|(k, v)| (k.clone().without_autodiff(), v.clone().without_autodiff())).collect()
 }
@@ -226,9 +234,9 @@ impl TextModel {
     }
 
     fn hidden_states_of(&self, x: Tensor<2>, positions: &[[i64; 3]], cache: &mut KvCache, all: bool) -> Vec<Tensor<2>> {
-        let new = [x.dims()[0]];
-        let out = self.run(x, positions, &[cache.len], &new, &mut cache.layers, all);
-        cache.len += new[0];
+        let l = x.dims()[0];
+        let out = self.run(x, positions, Packing { past: &[cache.len], new: &[l] }, &mut cache.layers, all);
+        cache.len += l;
         out
     }
 
@@ -257,7 +265,8 @@ impl TextModel {
             n if n == new.len() => cache.seqs.clone(),
             n => return Err(ModelError::Pack(format!("a cache of {n} sequences for {} sequences", new.len()))),
         };
-        let out = self.run(x, positions, &past, new, &mut cache.layers, false).pop().expect("the final state");
+        let packing = Packing { past: &past, new };
+        let out = self.run(x, positions, packing, &mut cache.layers, false).pop().expect("the final state");
         cache.seqs = past.iter().zip(new).map(|(p, n)| p + n).collect();
         Ok(out)
     }
@@ -276,15 +285,13 @@ impl TextModel {
         out.push(part(&self.norm, format!("{prefix}norm."), stored));
     }
 
-    /// The decoder layers and the final norm over packed sequences (`past[s]` cached and `new[s]`
-    /// new tokens each) whose keys and values are `layers`, updated; with `all`, the input of
-    /// every layer too.
+    /// The decoder layers and the final norm over the sequences of `packing`, whose keys and
+    /// values are `layers`, updated; with `all`, the input of every layer too.
     fn run(
         &self,
         x: Tensor<2>,
         positions: &[[i64; 3]],
-        past: &[usize],
-        new: &[usize],
+        packing: Packing<'_>,
         layers: &mut Vec<(Tensor<3>, Tensor<3>)>,
         all: bool,
     ) -> Vec<Tensor<2>> {
@@ -295,7 +302,7 @@ impl TextModel {
         }
         let mut x = x;
         for li in 0..self.layers.len() {
-            let (out, kv) = self.layer_forward(li, x, &rope, layers.get(li), past, new);
+            let (out, kv) = self.layer_forward(li, x, &rope, layers.get(li), packing);
             x = out;
             if li < layers.len() {
                 layers[li] = kv;
@@ -310,17 +317,16 @@ impl TextModel {
         hidden
     }
 
-    /// Decoder layer `li` over `x` (new tokens at `rope`'s positions) of packed sequences,
-    /// sequence `s` with `new[s]` rows after its `past[s]` cached tokens, whose keys and values
-    /// are `cached`: the layer's output and the keys and values of all tokens, packed.
+    /// Decoder layer `li` over `x` (the new tokens of `packing`'s sequences at `rope`'s
+    /// positions), their cached tokens' keys and values `cached`: the layer's output and the
+    /// keys and values of all tokens, packed.
     fn layer_forward(
         &self,
         li: usize,
         x: Tensor<2>,
         rope: &Rope,
         cached: Option<&(Tensor<3>, Tensor<3>)>,
-        past: &[usize],
-        new: &[usize],
+        packing: Packing<'_>,
     ) -> (Tensor<2>, (Tensor<3>, Tensor<3>)) {
         let [l, d] = x.dims();
         let (hd, heads, kvh) = (self.head_dim, self.heads, self.kv_heads);
@@ -333,11 +339,11 @@ impl TextModel {
         let k = apply_rotary(k, &rope.cos, &rope.sin).swap_dims(0, 1);
         let v = v.swap_dims(0, 1);
         let scale = (hd as f64).powf(-0.5);
-        let (heads_out, kv) = if let ([1], Some((pk, pv))) = (new, cached) {
+        let (heads_out, kv) = if let ([1], Some((pk, pv))) = (packing.new, cached) {
             let (k, v) = (Tensor::cat(vec![pk.clone(), k], 1), Tensor::cat(vec![pv.clone(), v], 1));
             (decode_attention(q, k.clone(), v.clone(), scale).reshape([1, d]), (k, v))
         } else {
-            let (out, kv) = self.packed_causal_attention(q, k, v, cached, past, new, scale);
+            let (out, kv) = self.packed_causal_attention(q, (k, v), cached, packing, scale);
             (out.swap_dims(0, 1).reshape([l, d]), kv)
         };
         let x = x + project(&attn.o_proj, heads_out);
@@ -348,15 +354,12 @@ impl TextModel {
     /// Causal attention of each packed sequence's new queries over its cached and new keys
     /// (`[heads, rows, hd]` queries, `[kv_heads, rows, hd]` new keys and values): the output
     /// `[heads, rows, hd]` and every sequence's keys and values, packed.
-    #[allow(clippy::too_many_arguments)]
     fn packed_causal_attention(
         &self,
         q: Tensor<3>,
-        k: Tensor<3>,
-        v: Tensor<3>,
+        (k, v): (Tensor<3>, Tensor<3>),
         cached: Option<&(Tensor<3>, Tensor<3>)>,
-        past: &[usize],
-        new: &[usize],
+        packing: Packing<'_>,
         scale: f64,
     ) -> (Tensor<3>, (Tensor<3>, Tensor<3>)) {
         let (heads, kvh, hd) = (self.heads, self.kv_heads, self.head_dim);
@@ -365,7 +368,7 @@ impl TextModel {
             |t: Tensor<3>, total: usize| t.unsqueeze_dim::<4>(1).repeat_dim(1, heads / kvh).reshape([heads, total, hd]);
         let (mut outs, mut keys, mut values) = (Vec::new(), Vec::new(), Vec::new());
         let (mut at_past, mut at_new) = (0, 0);
-        for (&p, &n) in past.iter().zip(new) {
+        for (&p, &n) in packing.past.iter().zip(packing.new) {
             let (ks, vs) = match cached {
                 Some((pk, pv)) if p > 0 => (
                     Tensor::cat(vec![pk.clone().narrow(1, at_past, p), k.clone().narrow(1, at_new, n)], 1),
@@ -399,7 +402,7 @@ impl TextModel {
     /// `x`: `[L, D]` -> `[L, D]`
     pub fn layer(&self, li: usize, x: Tensor<2>, rope: &Rope) -> Tensor<2> {
         let l = x.dims()[0];
-        self.layer_forward(li, x, rope, None, &[0], &[l]).0
+        self.layer_forward(li, x, rope, None, Packing { past: &[0], new: &[l] }).0
     }
 
     /// The final norm (the state the heads read).
