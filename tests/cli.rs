@@ -132,8 +132,9 @@ fn demo_quick_trains_a_model_that_beats_the_mean_trajectory() {
     let (model, mean, zero) =
         (l2(&report["model"]), l2(&report["baselines"]["mean"]), l2(&report["baselines"]["zero"]));
     // The tiny model learned to look: more than 25 % better than the mean trajectory on
-    // held-out scenes (the bar for `--quick`; it measures -35 % on AVX2 cores and -33 %
-    // on AVX-512 ones, docs/synthetic-world.md).
+    // held-out scenes (the bar for `--quick`; it measures -39 % on AVX2 cores with each
+    // micro-batch one packed pass, -35 % there and -33 % on AVX-512 ones before,
+    // docs/synthetic-world.md).
     assert!(model < 0.75 * mean, "model {model} vs mean trajectory {mean}");
     assert!(mean < zero && l2(&report["baselines"]["oracle_world"]) < 0.5 * mean, "{report}");
     assert_eq!(report["model"]["n_samples"], report["baselines"]["mean"]["n_samples"]);
