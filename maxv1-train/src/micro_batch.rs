@@ -107,8 +107,8 @@ fn first_pass(model: &MaxV1, b: &MicroBatch) -> Option<FirstPass> {
 }
 
 /// Loss of one micro-batch (mean over its samples), and its outcome: the loss's value and the
-/// placeholders fed predictions / the placeholders that could have been. A regression
-/// micro-batch runs as one packed pass ([`packed_waypoint_loss`]), a text one a sample at a time.
+/// placeholders fed predictions / the placeholders that could have been. The micro-batch runs
+/// as one packed pass ([`MaxV1::packed_waypoints_after`], [`MaxV1::packed_answer_logits`]).
 pub fn batch_loss(model: &MaxV1, b: &MicroBatch) -> Result<(Tensor<1>, MicroOutcome)> {
     if b.mode == Mode::Regression {
         return packed_waypoint_loss(model, b);
