@@ -1,5 +1,5 @@
-//! A micro-batch packed into one pass gives each sample what it gives alone: the waypoints and
-//! every parameter's gradient, over samples whose images and prompts differ in size (ragged
+//! A micro-batch packed into one pass gives each sample what it gives alone: the waypoints (or
+//! the text baseline's logits) and every parameter's gradient, over samples whose images and prompts differ in size (ragged
 //! vision windows, prompts of different lengths), and a pack that does not add up is refused.
 
 use std::path::{Path, PathBuf};
@@ -89,6 +89,37 @@ fn a_packed_micro_batch_gives_each_sample_its_own_waypoints_and_gradients() {
     let loss = (0..all.len()).map(|k| weighted_sum(packed.clone().narrow(0, k, 1).squeeze_dim(0))).reduce(|a, b| a + b);
     let together = GradientsParams::from_grads(loss.unwrap().backward(), &model);
     let params = burn::module::list_param_ids(&model).len();
+    assert_eq!(assert_same_gradients(&model, &one_by_one, &together), params);
+}
+
+#[test]
+fn a_packed_text_batch_gives_each_sample_its_own_answer_logits_and_gradients() {
+    let device = Device::flex().autodiff();
+    let proc = Processor::from_dir(&tied(), Mode::Text, false).unwrap();
+    let model = MaxV1::load(&tied(), &proc, 7, &device).unwrap();
+    let [small, wide] = images();
+    let all: Vec<Sample> = [
+        (&small, "You want turn left.", "[(1.2, 0.1), (2.5, 0.4)]"),
+        (&wide, "You want go straight, then stop at the light.", "[(0.3, 0.0)]"),
+    ]
+    .iter()
+    .map(|(img, p, a)| proc.encode(img, p, Answer::Text(a)).unwrap())
+    .collect();
+    let refs: Vec<&Sample> = all.iter().collect();
+    let alone: Vec<Tensor<2>> = all.iter().map(|s| model.answer_logits(s).unwrap()).collect();
+    let loss = alone.iter().map(|l| weighted_sum(l.clone())).reduce(|a, b| a + b).unwrap();
+    let one_by_one = GradientsParams::from_grads(loss.backward(), &model);
+    let packed = model.packed_answer_logits(&refs).unwrap();
+    assert_eq!(packed.len(), 2);
+    for (k, (a, b)) in alone.iter().zip(&packed).enumerate() {
+        assert_eq!(a.dims(), b.dims(), "sample {k}");
+        let (a, b) = (values(a.clone()), values(b.clone()));
+        assert!(rel_diff(&a, &b) <= 1e-5, "sample {k}");
+    }
+    let loss = packed.into_iter().map(weighted_sum).reduce(|a, b| a + b).unwrap();
+    let together = GradientsParams::from_grads(loss.backward(), &model);
+    // Every parameter but the waypoint head's, which the text baseline does not use.
+    let params = burn::module::list_param_ids(&model).len() - burn::module::list_param_ids(&model.waypoint_head).len();
     assert_eq!(assert_same_gradients(&model, &one_by_one, &together), params);
 }
 
