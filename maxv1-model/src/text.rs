@@ -16,7 +16,7 @@ use crate::keys::StoredShapes;
 use crate::layers::{Mlp, RmsNorm, apply_rotary, linear, project};
 
 /// A tensor's values on the host as f32 (any dtype), or a readback error naming `what`.
-pub(crate) fn read_back<const D: usize>(t: Tensor<D>, what: &str) -> Result<Vec<f32>> {
+pub fn read_back<const D: usize>(t: Tensor<D>, what: &str) -> Result<Vec<f32>> {
     t.into_data()
         .convert::<f32>()
         .try_into_vec::<f32>()
@@ -378,15 +378,17 @@ impl TextModel {
             };
             let qs = q.clone().narrow(1, at_new, n);
             outs.push(causal_attention(qs, expand(ks.clone(), p + n), expand(vs.clone(), p + n), p, scale));
-            keys.push(ks);
-            values.push(vs);
+            if cached.is_some() {
+                keys.push(ks);
+                values.push(vs);
+            }
             (at_past, at_new) = (at_past + p, at_new + n);
         }
         let one = |mut parts: Vec<Tensor<3>>| {
             if parts.len() == 1 { parts.pop().expect("one") } else { Tensor::cat(parts, 1) }
         };
         // Nothing was cached: the new keys are already packed sequence after sequence.
-        let kv = if at_past == 0 { (k, v) } else { (one(keys), one(values)) };
+        let kv = if keys.is_empty() { (k, v) } else { (one(keys), one(values)) };
         (one(outs), kv)
     }
 

@@ -10,6 +10,7 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 use maxv1_loss::{IGNORE_INDEX, distance_loss, next_token_cross_entropy};
 use maxv1_model::planner::layer_checkpointing::CheckpointedPass;
 use maxv1_model::planner::{MaxV1, Mode, NUM_WAYPOINTS, Sample};
+use maxv1_model::text::read_back;
 
 use crate::error::Result;
 use crate::examples::Example;
@@ -88,8 +89,9 @@ fn checkpointed_step(model: &MaxV1, b: &MicroBatch) -> Result<(GradientsParams, 
     Ok((grads, outcome))
 }
 
+/// `[10, 2]` waypoints.
 fn tensor2(rows: &[[f32; 2]; NUM_WAYPOINTS], device: &Device) -> Tensor<2> {
-    Tensor::from_data(TensorData::new(rows.iter().flatten().copied().collect::<Vec<_>>(), [NUM_WAYPOINTS, 2]), device)
+    tensor3(std::slice::from_ref(rows), device).squeeze_dim(0)
 }
 
 /// Scheduled sampling's first pass: the model without autodiff (it only supplies inputs), and,
@@ -150,10 +152,7 @@ fn packed_waypoint_loss(model: &MaxV1, b: &MicroBatch) -> Result<(Tensor<1>, Mic
         outcome.eligible += eligible(ex);
     }
     let pred = model.packed_waypoints_after(&samples, tensor3(&prev, &device), &cache)?;
-    let targets: Vec<_> = b.examples.iter().map(|ex| ex.target).collect();
-    let valid: Vec<f32> = b.examples.iter().flat_map(|ex| ex.valid.map(|v| if v { 1.0 } else { 0.0 })).collect();
-    let valid = Tensor::<2>::from_data(TensorData::new(valid, [samples.len(), NUM_WAYPOINTS]), &device);
-    let loss = distance_loss(pred, tensor3(&targets, &device), valid, None);
+    let loss = waypoint_loss(pred, &b.examples);
     outcome.loss = loss.clone().into_scalar::<f64>();
     Ok((loss, outcome))
 }
@@ -176,12 +175,6 @@ fn scheduled_inputs(
     let m = mix(&ex.target, &ex.valid, &pred, b.p_ss, &mut stream(b.seed, b.step, b.first + k));
     outcome.fed += m.from_prediction;
     m.prev
-}
-
-/// A tensor's values on the host, or a readback error naming `what`.
-fn read_back<const D: usize>(t: Tensor<D>, what: &str) -> Result<Vec<f32>> {
-    let reason = |e| maxv1_model::ModelError::Readback { what: what.into(), reason: format!("{e:?}") };
-    Ok(t.into_data().convert::<f32>().try_into_vec::<f32>().map_err(reason)?)
 }
 
 /// `[B, 10, 2]` waypoints.
@@ -224,15 +217,16 @@ fn checkpointed_sample_loss<'a>(
         }
     };
     let (pred, pass) = model.checkpointed_waypoints(&ex.sample, tensor2(&prev, &device), features)?;
-    Ok((waypoint_loss(pred, ex, &device), pass))
+    Ok((waypoint_loss(pred.unsqueeze_dim(0), std::slice::from_ref(ex)), pass))
 }
 
-/// The distance loss of a sample's 10 predicted waypoints (`[1]`).
-fn waypoint_loss(pred: Tensor<2>, ex: &Example, device: &Device) -> Tensor<1> {
-    let valid: Vec<f32> = ex.valid.iter().map(|&v| if v { 1.0 } else { 0.0 }).collect();
-    let valid = Tensor::<2>::from_data(TensorData::new(valid, [1, NUM_WAYPOINTS]), device);
-    let target = tensor2(&ex.target, device).unsqueeze_dim(0);
-    distance_loss(pred.unsqueeze_dim(0), target, valid, None)
+/// The distance loss of the examples' predicted waypoints (`[B, 10, 2]`, metres): `[1]`.
+fn waypoint_loss(pred: Tensor<3>, examples: &[Example]) -> Tensor<1> {
+    let device = pred.device();
+    let targets: Vec<_> = examples.iter().map(|ex| ex.target).collect();
+    let valid: Vec<f32> = examples.iter().flat_map(|ex| ex.valid.map(|v| if v { 1.0 } else { 0.0 })).collect();
+    let valid = Tensor::<2>::from_data(TensorData::new(valid, [examples.len(), NUM_WAYPOINTS]), &device);
+    distance_loss(pred, tensor3(&targets, &device), valid, None)
 }
 
 /// The text baseline's cross-entropy over the answer tokens of `ex`, checkpointed a layer at a
