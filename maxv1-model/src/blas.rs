@@ -23,7 +23,6 @@ use rayon::prelude::*;
 
 use burn::backend::Flex;
 use burn::backend::flex::FlexTensor;
-use burn::nn::Linear;
 use burn::tensor::{DType, Tensor, TensorData};
 
 use crate::device::plain_flex;
@@ -194,11 +193,6 @@ impl Blas {
     /// How many products this library has computed in this process.
     pub fn products(&self) -> usize {
         self.calls.load(Ordering::Relaxed)
-    }
-
-    /// `x W + b` for `Linear`'s `[K, N]` weight.
-    pub(crate) fn linear(&self, linear: &Linear, x: Tensor<2>) -> Tensor<2> {
-        self.product(x, linear.weight.val(), linear.bias.as_ref().map(|b| b.val()))
     }
 
     /// `x [M, K] W [K, N] (+ b [N])`, f32 on flex. The bias is written into the output first and

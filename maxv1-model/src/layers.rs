@@ -36,21 +36,43 @@ const BLOCKED_MIN: usize = 1 << 22;
 /// on the machine; they differ from the uncut product by float summation order only.
 ///
 /// Products of several rows go to a system BLAS where one is open ([`crate::blas`]).
+///
+/// A weight with a LoRA adapter (Burn's `apply_lora`) is not merged: `x W + s (x A) B`, as PEFT
+/// computes a LoRA layer (`peft/tuners/lora/layer.py` @ 0.22.0, `Linear.forward`: the base
+/// layer's output plus `lora_B(lora_A(x)) * scaling`). Merged, as `Param::val` would give it,
+/// `x (W + s A B)` makes the merged weight a node of the graph, so the backward pass forms its
+/// full `[in, out]` gradient `x^T g` (a product as large as the forward's) only to reduce it to
+/// the factors', and every forward pass writes a copy of `W`. Factored, the frozen `W` gets no
+/// gradient and the factors' come from `[L, rank]` products.
 pub(crate) fn project(linear: &Linear, x: Tensor<2>) -> Tensor<2> {
-    // The shape, not `val()`: under LoRA `val()` materialises `W + B A`, which the uncut path
-    // leaves to `Linear::forward` to do once.
-    let [k, n] = linear.weight.shape().dims();
+    let bias = linear.bias.as_ref().map(|b| b.val());
+    let Some(lora) = linear.weight.adapter() else {
+        return product(x, linear.weight.val(), bias);
+    };
+    let (a, b) = (lora.a.val(), lora.b.val());
+    // As Burn's merge does, the frozen base at the factors' dtype.
+    let w = match linear.weight.base() {
+        w if w.dtype() != a.dtype() => w.cast(a.dtype()),
+        w => w,
+    };
+    let low = x.clone().matmul(a).matmul(b).mul_scalar(lora.scale);
+    product(x, w, bias) + low
+}
+
+/// `x W + b` (`W: [K, N]`) through the BLAS, by row blocks, or as `Linear::forward` computes it.
+fn product(x: Tensor<2>, w: Tensor<2>, bias: Option<Tensor<1>>) -> Tensor<2> {
+    let [k, n] = w.dims();
     if let Some(blas) = crate::blas::for_product(&x, k, n) {
-        return blas.linear(linear, x);
+        return blas.product(x, w, bias);
     }
     if !by_blocks(&x, k, k * n) {
-        return linear.forward(x);
+        return burn::tensor::module::linear(x, w, bias);
     }
     let t = ROW_BLOCKS;
-    let parts = x.reshape([1, t, k / t]).swap_dims(0, 1).matmul(linear.weight.val().reshape([t, k / t, n]));
+    let parts = x.reshape([1, t, k / t]).swap_dims(0, 1).matmul(w.reshape([t, k / t, n]));
     let out = parts.sum_dim(0).reshape([1, n]);
-    match &linear.bias {
-        Some(b) => out + b.val().unsqueeze(),
+    match bias {
+        Some(b) => out + b.unsqueeze(),
         None => out,
     }
 }
@@ -150,6 +172,7 @@ pub(crate) fn apply_rotary(x: Tensor<3>, cos: &Tensor<3>, sin: &Tensor<3>) -> Te
 mod tests {
     use super::*;
     use crate::test_support::max_diff;
+    use burn::module::{Lora, ModuleMapper};
 
     fn random<const D: usize>(shape: [usize; D], seed: u64) -> Tensor<D> {
         crate::test_support::random(shape, seed, &Device::flex())
@@ -174,6 +197,53 @@ mod tests {
             let scale = want.clone().abs().max().into_scalar::<f32>();
             let d = max_diff(project(&layer, x), want) / scale;
             assert!(d < 1e-5, "{rows} x {k} x {n}, bias {bias}: {d}");
+        }
+    }
+
+    /// Gives every `[rows, cols]` parameter random values (Burn starts LoRA's `B` at zero, which
+    /// would leave the low-rank term out of the comparison).
+    struct Randomise {
+        shape: [usize; 2],
+        seed: u64,
+    }
+
+    impl ModuleMapper for Randomise {
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            if param.dims()[..] != self.shape[..] {
+                return param;
+            }
+            let (id, t, mapper) = param.consume();
+            let values = crate::test_support::random(self.shape, self.seed, &t.device()).reshape(t.dims());
+            Param::from_mapped_value(id, values.set_require_grad(t.is_require_grad()), mapper)
+        }
+    }
+
+    #[test]
+    fn an_adapted_projection_gives_the_merged_weights_values_and_gradients() {
+        let device = Device::flex().autodiff();
+        let (k, n, rank) = (96, 40, 4);
+        let mut layer = linear(k, n, true, &device);
+        layer.weight = Param::from_tensor(crate::test_support::random([k, n], 1, &device));
+        layer.bias = Some(Param::from_tensor(crate::test_support::random([n], 2, &device)));
+        let layer = layer.apply_lora(Lora::new(rank, 8.0)).map(&mut Randomise { shape: [rank, n], seed: 3 });
+        let lora = layer.weight.adapter().expect("an adapter on the weight");
+        // `apply_lora` freezes the weight and the bias.
+        assert!(!layer.weight.base().is_require_grad());
+        let x = crate::test_support::random([5, k], 4, &device).require_grad();
+        let g = crate::test_support::random([5, n], 5, &device);
+        let run = |out: Tensor<2>| {
+            let grads = (out.clone() * g.clone()).sum().backward();
+            let of = |t: Tensor<2>| t.grad(&grads).expect("a gradient");
+            (out, [of(x.clone()), of(lora.a.val()), of(lora.b.val())])
+        };
+        let merged = burn::tensor::module::linear(x.clone(), layer.weight.val(), layer.bias.as_ref().map(|b| b.val()));
+        let (want, want_grads) = run(merged);
+        let (got, got_grads) = run(project(&layer, x.clone()));
+        let rel = |a: Tensor<2>, b: Tensor<2>| max_diff(a, b.clone()) / b.abs().max().into_scalar::<f32>();
+        assert!(rel(got, want) < 1e-5);
+        for (what, (a, b)) in ["x", "lora_a", "lora_b"].iter().zip(got_grads.into_iter().zip(want_grads)) {
+            let d = rel(a, b);
+            assert!(d < 1e-5, "the gradient of {what}: {d}");
         }
     }
 
