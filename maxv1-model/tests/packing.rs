@@ -1,6 +1,7 @@
 //! A micro-batch packed into one pass gives each sample what it gives alone: the waypoints (or
-//! the text baseline's logits) and every parameter's gradient, over samples whose images and prompts differ in size (ragged
-//! vision windows, prompts of different lengths), and a pack that does not add up is refused.
+//! the text baseline's logits) and every parameter's gradient, over samples whose images and
+//! prompts differ in size (ragged vision windows, prompts of different lengths), and a pack that
+//! does not add up is refused.
 
 use std::path::{Path, PathBuf};
 
