@@ -1,29 +1,35 @@
-//! The large f32 products of inference through a system BLAS's `cblas_sgemm`, opened at run time.
+//! The large f32 products, and under autodiff their gradients', through a system BLAS's
+//! `cblas_sgemm`, opened at run time.
 //!
 //! The `gemm` crate behind burn-flex reaches ~134 GFLOP/s on 2 AVX-512 cores where OpenBLAS's
-//! SkylakeX sgemm reaches 212; on 2 AVX2 Zen cores the two are closer (`benches/sgemm.rs`:
-//! 127-165 against OpenBLAS 0.3.21's 163-172, depending on the shape). The prefill of a 3B model
-//! is about two thirds matmul. The library is opened with `dlopen` when the environment
-//! variable [`ENV`] names it (`MAXV1_BLAS=libopenblas.so.0`, or a path), so the default build
-//! stays pure Rust, links nothing and needs no system package, and a build without the library
-//! behaves exactly as before. The first device made ([`crate::device::Backend::device`]) opens
-//! it, and an unloadable name is an error there, not a silent fallback.
+//! SkylakeX sgemm reaches 212; on 2 AVX2 Zen cores the two are closer (`benches/sgemm.rs`: 127-165
+//! against OpenBLAS 0.3.21's 163-172, depending on the shape). The prefill of a 3B model is about
+//! two thirds matmul, its LoRA training step four fifths. The library is opened with `dlopen` when
+//! the environment variable [`ENV`] names it (`MAXV1_BLAS=libopenblas.so.0`, or a path), so the
+//! default build stays pure Rust, links nothing and needs no system package, and a build without
+//! the library behaves exactly as before. The first device made
+//! ([`crate::device::Backend::device`]) opens it, and an unloadable name is an error there, not a
+//! silent fallback.
 //!
-//! Only products on flex without autodiff go this way (inference: prefill, the vision tower,
-//! waypoint decoding), in f32, with at least [`MIN_FLOPS`] multiply-adds and more than one row;
-//! a decode step's single row stays with the row blocks of `layers::project`, and the
-//! backward of training keeps Burn's differentiable matmul (with gradient checkpointing the
-//! forward pass runs without autodiff, so it takes the BLAS). The values differ from flex's by
-//! float summation order.
+//! Products on flex in f32 with at least [`MIN_FLOPS`] multiply-adds and more than one row go
+//! this way: inference's (prefill, the vision tower, waypoint decoding) and, under autodiff,
+//! training's, whose backward then computes both gradients of the product (`g W^T` for the
+//! input, `x^T g` for the weight) through the library too (`ProductBackward`). A decode
+//! step's single row stays with the row blocks of `layers::project`. The values differ from
+//! flex's by float summation order.
 
 use std::sync::OnceLock;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use rayon::prelude::*;
 
-use burn::backend::Flex;
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::flex::FlexTensor;
-use burn::tensor::{DType, Tensor, TensorData};
+use burn::backend::{Autodiff, Flex, GradientCheckpointingStrategy};
+use burn::tensor::{DType, Device, Tensor, TensorData};
 
 use crate::device::plain_flex;
 use crate::error::{ModelError, Result};
@@ -40,8 +46,10 @@ pub const MIN_FLOPS: usize = 1 << 22;
 type Sgemm =
     unsafe extern "C" fn(i32, i32, i32, i32, i32, i32, f32, *const f32, i32, *const f32, i32, f32, *mut f32, i32);
 
-/// Rows of the output one call computes (see [`Blas::product`]): each call packs the whole
-/// weight again, ~1.6 % of the work of a 3B decoder MLP over 128 rows.
+/// Rows of the output one call computes (see [`Blas::plain_product`]): each call packs the whole
+/// weight again, ~1.6 % of the work of a 3B decoder MLP over 128 rows. Blocks of equal size in
+/// an even number (a 625-row product as 6 x 105 rather than 4 x 128 + 113) measured slower on the
+/// 3B's LoRA step (docs/benchmarks.md), so the last block is the short one.
 const BLOCK_ROWS: usize = 128;
 
 /// CBLAS's enumerations (`cblas.h`).
@@ -118,8 +126,16 @@ pub(crate) fn for_product(x: &Tensor<2>, k: usize, n: usize) -> Option<&'static 
         && sizes_fit([m, k, n])
         && m.saturating_mul(k).saturating_mul(n) >= MIN_FLOPS
         && x.dtype() == DType::F32
-        && plain_flex(&x.device());
+        && on_flex(&x.device());
     opened().filter(|_| qualifies)
+}
+
+/// Whether `device` is flex, without autodiff or under Burn's autodiff without its own
+/// checkpointing: the graph [`ProductBackward`] joins (maxv1 checkpoints layers itself,
+/// `planner::layer_checkpointing`).
+fn on_flex(device: &Device) -> bool {
+    let plain_graph = device.gradient_checkpointing_strategy() == Some(GradientCheckpointingStrategy::Disabled);
+    plain_flex(device) || (plain_graph && *device == Device::flex())
 }
 
 /// Every size of a product from 1 to CBLAS's `i32` bound.
@@ -169,8 +185,9 @@ impl Operand {
 }
 
 impl Blas {
-    /// `x [M, K] W [K, N] (+ b [N])` through the library, for f32 tensors on flex without
-    /// autodiff (any strides); the error names the operand and the bound it broke.
+    /// `x [M, K] W [K, N] (+ b [N])` through the library, for f32 tensors on flex (any strides),
+    /// under autodiff (without Burn's checkpointing) or not; the error names the operand and the
+    /// bound it broke.
     pub fn matmul(&self, x: Tensor<2>, w: Tensor<2>, bias: Option<Tensor<1>>) -> Result<Tensor<2>> {
         let ([m, k], [kw, n]) = (x.dims(), w.dims());
         let bad = |what: String| Err(ModelError::Backend(format!("{ENV} product: {what}")));
@@ -179,9 +196,14 @@ impl Blas {
             return bad(format!("[{m}, {k}] x [{kw}, {n}]{b}: the shapes do not chain"));
         }
         let tensors = [("x", x.dtype(), x.device()), ("w", w.dtype(), w.device())];
+        let autodiff = x.device().is_autodiff();
         for (name, dtype, device) in tensors.into_iter().chain(bias.as_ref().map(|b| ("bias", b.dtype(), b.device()))) {
-            if dtype != DType::F32 || !plain_flex(&device) {
-                return bad(format!("{name} is {dtype:?} on {device:?}; f32 on flex without autodiff only"));
+            if dtype != DType::F32 || !on_flex(&device) {
+                let what = "f32 on flex only, without Burn's gradient checkpointing";
+                return bad(format!("{name} is {dtype:?} on {device:?}; {what}"));
+            }
+            if device.is_autodiff() != autodiff {
+                return bad(format!("x is {}under autodiff and {name} is not", if autodiff { "" } else { "not " }));
             }
         }
         if !sizes_fit([m, k, n]) {
@@ -195,9 +217,50 @@ impl Blas {
         self.calls.load(Ordering::Relaxed)
     }
 
-    /// `x [M, K] W [K, N] (+ b [N])`, f32 on flex. The bias is written into the output first and
-    /// the product added onto it (`beta = 1`), so it costs no pass of its own.
+    /// `x [M, K] W [K, N] (+ b [N])`, f32 on flex, under autodiff ([`Blas::tracked_product`]) or
+    /// not.
     pub(crate) fn product(&self, x: Tensor<2>, w: Tensor<2>, bias: Option<Tensor<1>>) -> Tensor<2> {
+        if !x.device().is_autodiff() {
+            return self.plain_product(x, w, bias);
+        }
+        let out = self.tracked_product(x, w);
+        match bias {
+            Some(b) => out + b.unsqueeze(),
+            None => out,
+        }
+    }
+
+    /// `x W` as a node of Burn's graph whose backward pass runs through the library as well.
+    fn tracked_product(&self, x: Tensor<2>, w: Tensor<2>) -> Tensor<2> {
+        let tracked = |t: Tensor<2>| {
+            t.try_into_primitive::<Autodiff<Flex>>()
+                .expect("a flex tensor under autodiff without checkpointing (checked by `for_product`)")
+        };
+        let (x, w) = (tracked(x), tracked(w));
+        let (x_tracked, w_tracked) = (x.is_tracked(), w.is_tracked());
+        let out = match ProductBackward.prepare::<NoCheckpointing>([x.node(), w.node()]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let (x, w) = (x.into_primitive(), w.into_primitive());
+                // Each gradient keeps only what it reads: a frozen weight keeps no activations.
+                let state = (w_tracked.then(|| x.clone()), x_tracked.then(|| w.clone()));
+                prep.finish(state, self.flex_product(plain(x), plain(w)))
+            }
+            OpsKind::UnTracked(prep) => {
+                prep.finish(self.flex_product(plain(x.into_primitive()), plain(w.into_primitive())))
+            }
+        };
+        Tensor::from_primitive::<Autodiff<Flex>>(out)
+    }
+
+    /// [`Blas::plain_product`] as flex's own tensor, which the autodiff graph holds.
+    fn flex_product(&self, x: Tensor<2>, w: Tensor<2>) -> FlexTensor {
+        let out = self.plain_product(x, w, None);
+        out.try_into_primitive::<Flex>().expect("the product is a flex tensor")
+    }
+
+    /// `x [M, K] W [K, N] (+ b [N])`, f32 on flex without autodiff. The bias is written into the
+    /// output first and the product added onto it (`beta = 1`), so it costs no pass of its own.
+    fn plain_product(&self, x: Tensor<2>, w: Tensor<2>, bias: Option<Tensor<1>>) -> Tensor<2> {
         let ([m, k], [_, n]) = (x.dims(), w.dims());
         let device = x.device();
         self.calls.fetch_add(1, Ordering::Relaxed);
@@ -209,9 +272,9 @@ impl Blas {
             }
             None => (vec![0.0f32; m * n], 0.0),
         };
-        // Blocks of `BLOCK_ROWS` whole rows over rayon's workers. A row's values depend on where
-        // its block starts and ends (OpenBLAS 0.3.21: one block per worker gave other values on
-        // 1 and 3 threads), so the cut is fixed by the shape, not the thread count.
+        // Blocks of whole rows over rayon's workers. A row's values depend on where its block
+        // starts and ends (OpenBLAS 0.3.21: one block per worker gave other values on 1 and 3
+        // threads), so the cut is fixed by the shape, not the thread count.
         let rows = BLOCK_ROWS;
         out.par_chunks_mut(rows * n).enumerate().for_each(|(i, block)| {
             let first = i * rows;
@@ -239,6 +302,35 @@ impl Blas {
             }
         });
         Tensor::from_data(TensorData::new(out, [m, n]), &device)
+    }
+}
+
+/// A flex tensor of the graph as a tensor of its own (no autodiff), for [`Blas::flex_product`].
+fn plain(t: FlexTensor) -> Tensor<2> {
+    Tensor::from_primitive::<Flex>(t)
+}
+
+/// The backward pass of [`Blas::tracked_product`]: the gradient `g` of `x W` gives the input's,
+/// `g W^T`, and the weight's, `x^T g`, each a product of the same size as the forward's, through
+/// the library that computed the forward (transposed views, no copies: [`Operand::of`]).
+#[derive(Debug)]
+struct ProductBackward;
+
+impl Backward<Flex, 2> for ProductBackward {
+    /// `(x, W)`, each kept only where the other factor's gradient is wanted.
+    type State = (Option<FlexTensor>, Option<FlexTensor>);
+
+    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let blas = opened().expect("the BLAS that computed the forward product stays open");
+        let [x_node, w_node] = ops.parents;
+        let g = grads.consume::<Flex>(&ops.node);
+        let (x, w) = ops.state;
+        if let (Some(node), Some(w)) = (x_node, w) {
+            grads.register::<Flex>(node.id, blas.flex_product(plain(g.clone()), plain(w).transpose()));
+        }
+        if let (Some(node), Some(x)) = (w_node, x) {
+            grads.register::<Flex>(node.id, blas.flex_product(plain(x).transpose(), plain(g)));
+        }
     }
 }
 

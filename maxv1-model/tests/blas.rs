@@ -1,19 +1,30 @@
-//! The inference products through a system BLAS (`maxv1_model::blas`): the library opened at run
-//! time gives flex's values, in every operand layout flex hands it and in a whole model.
+//! The products through a system BLAS (`maxv1_model::blas`): the library opened at run time gives
+//! flex's values, in every operand layout flex hands it and in a whole model, and under autodiff
+//! the gradients of Burn's own matmul.
 //!
 //! Which library: `MAXV1_BLAS`, else Debian's OpenBLAS (`libopenblas.so.0`). Where it cannot be
 //! opened the BLAS cases say so and pass, unless `MAXV1_TEST_BLAS=1` (as in CI, which installs
 //! `libopenblas0-pthread`): then they fail. Once open, every qualifying product of this test
 //! process goes through it, so the references are computed in f64 or on ndarray, never on flex.
 
+use std::sync::{Mutex, MutexGuard};
+
 use burn::tensor::{Device, Tensor, TensorData};
 use maxv1_model::blas::{self, Blas};
 
-fn library() -> Option<&'static Blas> {
+// The planner's gradients compared parameter by parameter (this file uses the tolerant form).
+#[allow(dead_code)]
+mod support;
+
+/// The library, and this test's turn with it: the tests count the products it computes in this
+/// process (`Blas::products`), so they take turns.
+fn library() -> Option<(&'static Blas, MutexGuard<'static, ()>)> {
+    static TURN: Mutex<()> = Mutex::new(());
+    let turn = TURN.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
     let name = std::env::var(blas::ENV).ok().filter(|n| !n.is_empty()).unwrap_or("libopenblas.so.0".into());
     let required = std::env::var("MAXV1_TEST_BLAS").is_ok_and(|v| v == "1");
     match blas::open(&name) {
-        Ok(blas) => Some(blas),
+        Ok(blas) => Some((blas, turn)),
         Err(e) if required => panic!("MAXV1_TEST_BLAS=1 but {e}"),
         Err(e) => {
             eprintln!("not tested: the system BLAS ({e}; set MAXV1_TEST_BLAS=1 where it is installed)");
@@ -64,7 +75,7 @@ fn assert_close(got: &[f32], want: &[f32], what: &str) {
 
 #[test]
 fn products_in_every_operand_layout_match_an_f64_reference() {
-    let Some(blas) = library() else { return };
+    let Some((blas, _turn)) = library() else { return };
     let bias = values(96, 9);
     let b = || Some(Tensor::<1>::from_data(TensorData::new(bias.clone(), [96]), &Device::flex()));
     let cases: Vec<(&str, Tensor<2>, Tensor<2>)> = vec![
@@ -98,16 +109,19 @@ fn products_in_every_operand_layout_match_an_f64_reference() {
 
 #[test]
 fn a_product_the_library_cannot_take_is_an_error_naming_it() {
-    let Some(blas) = library() else { return };
+    let Some((blas, _turn)) = library() else { return };
     let e = blas.matmul(tensor(4, 8, 1), tensor(9, 3, 2), None).unwrap_err().to_string();
     assert!(e.contains("[4, 8] x [9, 3]: the shapes do not chain"), "{e}");
     let bias = Tensor::<1>::from_data(TensorData::new(vec![0f32; 4], [4]), &Device::flex());
     let e = blas.matmul(tensor(4, 8, 1), tensor(8, 3, 2), Some(bias)).unwrap_err().to_string();
     assert!(e.contains("+ [4]: the shapes do not chain"), "{e}");
+    let e =
+        blas.matmul(tensor(4, 8, 1).cast(burn::tensor::DType::BF16), tensor(8, 3, 2), None).unwrap_err().to_string();
+    assert!(e.contains("x is BF16 on") && e.contains("f32 on flex only"), "{e}");
     let ad = Device::flex().autodiff();
     let x = Tensor::<2>::from_data(TensorData::new(values(32, 1), [4, 8]), &ad);
     let e = blas.matmul(x, tensor(8, 3, 2), None).unwrap_err().to_string();
-    assert!(e.contains("x is F32 on") && e.contains("without autodiff only"), "{e}");
+    assert!(e.contains("x is under autodiff and w is not"), "{e}");
     // Another library in the same process.
     let e = blas::open("libm.so.6").err().unwrap().to_string();
     assert!(e.contains("MAXV1_BLAS=libm.so.6: this process already uses"), "{e}");
@@ -130,7 +144,7 @@ fn a_library_that_is_missing_is_named_in_the_error() {
 fn a_whole_prefill_with_the_blas_matches_the_ndarray_backend() {
     use maxv1_model::backbone::Backbone;
     use maxv1_model::text::KvCache;
-    let Some(blas) = library() else { return };
+    let Some((blas, _turn)) = library() else { return };
     let dir = tempfile::tempdir().unwrap();
     maxv1_model::presets::write_tiny(dir.path(), 3).unwrap();
     let pre = dir.path().join("preprocessor_config.json");
@@ -154,11 +168,48 @@ fn a_whole_prefill_with_the_blas_matches_the_ndarray_backend() {
     assert_close(&flex, &ndarray, "logits, flex with the BLAS against ndarray");
 }
 
+/// A training gradient of the tiny planner on a 448x252 frame (576 patches): some of its
+/// products (the patch embedding, the vision qkv and merger, the decoder's MLP) qualify for the
+/// library and take it under autodiff, forward and backward; every parameter's gradient against
+/// the ndarray backend's, which never takes that path. The two backends' own summation orders
+/// put ~1.1e-3 (relative) between their gradients at this size, with or without the library, so
+/// the bound is 5e-3; a gradient off by 1 % fails it.
+#[cfg(feature = "ndarray")]
+#[test]
+fn a_training_gradient_with_the_blas_matches_the_ndarray_backend() {
+    use burn::module::Module;
+    use burn::optim::GradientsParams;
+    use maxv1_model::planner::{Answer, MaxV1, Mode, NUM_WAYPOINTS, Processor};
+    let Some((blas, _turn)) = library() else { return };
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny/tied");
+    let proc = Processor::from_dir(&dir, Mode::Regression, false).unwrap();
+    let pixels: Vec<u8> = values(448 * 252 * 3, 22).iter().map(|v| ((v + 0.5) * 255.0) as u8).collect();
+    let image = image::RgbImage::from_raw(448, 252, pixels).unwrap();
+    let sample = proc.encode(&image, "You want turn left. Output the trajectory.", Answer::Waypoints).unwrap();
+    assert_eq!(sample.pixels.patches(), 576);
+    let flex = Device::flex().autodiff();
+    let model = MaxV1::load(&dir, &proc, 7, &flex).unwrap();
+    let gradients = |model: &MaxV1, device: &Device| {
+        let prev: Vec<f32> = values(2 * NUM_WAYPOINTS, 23).iter().map(|v| v * 8.0).collect();
+        let prev = Tensor::from_data(TensorData::new(prev, [NUM_WAYPOINTS, 2]), device);
+        let loss = support::weighted_sum(model.forward_waypoints(&sample, prev).unwrap());
+        GradientsParams::from_grads(loss.backward(), model)
+    };
+    let before = blas.products();
+    let through = gradients(&model, &flex);
+    let products = blas.products() - before;
+    assert!(products >= 12, "only {products} products went through the BLAS");
+    let ndarray = maxv1_model::device::Backend::Ndarray.device(None).unwrap().autodiff();
+    let on_ndarray = model.clone().fork(&ndarray);
+    let trained = support::assert_gradients_within(&model, &through, &gradients(&on_ndarray, &ndarray), 5e-3);
+    assert!(trained > 50, "{trained} parameters with a gradient");
+}
+
 /// The products are cut into blocks of rows over the threads; the values are the same on any
 /// number of them.
 #[test]
 fn the_values_do_not_depend_on_the_thread_count() {
-    let Some(blas) = library() else { return };
+    let Some((blas, _turn)) = library() else { return };
     let (x, w) = (tensor(600, 96, 31), tensor(96, 80, 32));
     let on = |threads: usize| {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
@@ -167,4 +218,37 @@ fn the_values_do_not_depend_on_the_thread_count() {
     let one = on(1);
     assert_eq!(one, on(2), "1 thread against 2");
     assert_eq!(one, on(3), "1 thread against 3");
+}
+
+/// `x W + b` under autodiff: the values and the gradients of the input, the weight and the bias
+/// (of a loss weighing each output differently) against f64 references, each product through the
+/// library, and a frozen weight gets no gradient and costs the backward one product, not two.
+#[test]
+fn a_product_under_autodiff_gives_burns_gradients() {
+    let Some((blas, _turn)) = library() else { return };
+    let ad = Device::flex().autodiff();
+    let on_ad = |t: Tensor<2>| Tensor::<2>::from_data(t.into_data(), &ad);
+    let (x0, w0, c0) = (tensor(300, 64, 41), tensor(64, 96, 42), tensor(300, 96, 43));
+    let bias = values(96, 44);
+    let (x, w) = (on_ad(x0.clone()).require_grad(), on_ad(w0.clone()).require_grad());
+    let b = Tensor::<1>::from_data(TensorData::new(bias.clone(), [96]), &ad).require_grad();
+    let before = blas.products();
+    let out = blas.matmul(x.clone(), w.clone(), Some(b.clone())).unwrap();
+    assert_close(&read(out.clone().inner()).0, &reference(&x0, &w0, Some(&bias)), "values");
+    let grads = (out * on_ad(c0.clone())).sum().backward();
+    assert_eq!(blas.products() - before, 3, "the forward product and both gradients' through the library");
+    let grad = |t: &Tensor<2>| read(t.grad(&grads).expect("a gradient"));
+    // d/dx = c W^T, d/dW = x^T c, d/db = the column sums of c.
+    assert_close(&grad(&x).0, &reference(&c0, &w0.clone().transpose(), None), "the input's gradient");
+    assert_close(&grad(&w).0, &reference(&x0.clone().transpose(), &c0, None), "the weight's gradient");
+    let ones = Tensor::<2>::from_data(TensorData::new(vec![1f32; 300], [1, 300]), &Device::flex());
+    let db = b.grad(&grads).expect("the bias's gradient").into_data().try_to_vec::<f32>().unwrap();
+    assert_close(&db, &reference(&ones, &c0, None), "the bias's gradient");
+
+    let (x, frozen) = (on_ad(x0.clone()).require_grad(), on_ad(w0.clone()));
+    let before = blas.products();
+    let grads = (blas.matmul(x.clone(), frozen.clone(), None).unwrap() * on_ad(c0.clone())).sum().backward();
+    assert_eq!(blas.products() - before, 2, "a frozen weight: the forward and the input's gradient");
+    assert!(frozen.grad(&grads).is_none());
+    assert_close(&read(x.grad(&grads).unwrap()).0, &reference(&c0, &w0.transpose(), None), "the input's gradient");
 }

@@ -5,7 +5,9 @@
 //! the global norm too): one micro-batch of 4 packed into one pass, two micro-batches of 2 one
 //! after the other on one device, and side by side on two CPU replicas (data parallelism).
 //!
-//! `cargo bench -p maxv1-train --bench train_step`
+//! `cargo bench -p maxv1-train --bench train_step` (with `MAXV1_BLAS=libopenblas.so.0`, the
+//! products of at least `maxv1_model::blas::MIN_FLOPS` multiply-adds, and their gradients, go
+//! through that library)
 
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
@@ -23,6 +25,7 @@ const PROMPT: &str = "You are given a description of the current scene: Syntheti
 responsible driver, you need to follow the rules of the road and stay safe as efficiently as possible.";
 
 fn bench(c: &mut Criterion) {
+    maxv1_model::blas::from_env().unwrap();
     let device = Device::flex().autodiff();
     for name in ["tiny", "mid"] {
         let tmp = tempfile::tempdir().unwrap();

@@ -34,6 +34,16 @@ pub fn weighted_sum(t: Tensor<2>) -> Tensor<1> {
 /// Two computations' gradients of the same loss: the same parameters have one, each within
 /// `1e-4` of the largest entry of `whole`'s; returns how many have one.
 pub fn assert_same_gradients(model: &MaxV1, whole: &GradientsParams, other: &GradientsParams) -> usize {
+    assert_gradients_within(model, whole, other, 1e-4)
+}
+
+/// [`assert_same_gradients`] within `tolerance` (relative to the largest entry of `whole`'s).
+pub fn assert_gradients_within(
+    model: &MaxV1,
+    whole: &GradientsParams,
+    other: &GradientsParams,
+    tolerance: f32,
+) -> usize {
     let (a, b) = (collect(model, whole), collect(model, other));
     let mut with = 0;
     for (i, ((id, ga), (_, gb))) in a.iter().zip(&b).enumerate() {
@@ -42,7 +52,7 @@ pub fn assert_same_gradients(model: &MaxV1, whole: &GradientsParams, other: &Gra
             (Some(ga), Some(gb)) => {
                 let scale = ga.iter().fold(1e-6f32, |m, v| m.max(v.abs()));
                 let d = ga.iter().zip(gb).fold(0.0f32, |m, (x, y)| m.max((x - y).abs())) / scale;
-                assert!(d < 1e-4, "parameter {i} ({id}): the gradients differ by {d} relative");
+                assert!(d < tolerance, "parameter {i} ({id}): the gradients differ by {d} relative");
                 with += 1;
             }
             _ => panic!("parameter {i} ({id}): a gradient on one side only ({} / {})", ga.is_some(), gb.is_some()),
