@@ -12,9 +12,11 @@
 //! - [`causal_attention`]: query `i` of `l` new tokens attends keys `0..=past + i`.
 //!
 //! Under autodiff both take queries in chunks so that no block of scores has more than
-//! [`SCORE_BUDGET`] elements, as plain tensor operations, so autodiff differentiates them as it
-//! does the dense computation (the values are the same up to float summation order: the keys a
-//! mask would have removed contribute exact zeros there). Without autodiff (inference, and the
+//! [`SCORE_BUDGET`] elements: two products and between them the scaled, causally masked softmax
+//! (one kernel and one node of the graph on flex, `fused::masked_softmax`; Burn's operations
+//! elsewhere), so autodiff differentiates them as it does the dense computation (the values are
+//! the same up to float summation order: the keys a mask would have removed contribute exact
+//! zeros there). Without autodiff (inference, and the
 //! forward passes of scheduled sampling and layer checkpointing) on flex, wgpu and cuda they go
 //! through Burn's fused `attention` op instead, which never holds more than a tile of scores:
 //! flex's kernel (online softmax over tiles of 64 keys) is 2.3x faster than the blocks on a
@@ -29,6 +31,8 @@ use burn::tensor::module::attention;
 use burn::tensor::ops::AttentionModuleOptions;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
+use crate::fused::{Keys, masked_softmax};
+
 /// The most score elements (over all heads) one block holds: 2^24, 64 MiB in f32.
 pub const SCORE_BUDGET: usize = 1 << 24;
 
@@ -37,19 +41,15 @@ fn query_chunk(heads: usize, keys: usize) -> usize {
     (SCORE_BUDGET / (heads * keys).max(1)).max(1)
 }
 
-/// softmax(q k^T * scale + mask) v for `[B, heads, Lq, hd]` queries and `[B, heads, Lk, hd]`
-/// keys and values; `mask` `[Lq, Lk]` is added to every batch and head.
-fn sdpa(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, scale: f64, mask: Option<Tensor<2>>) -> Tensor<4> {
-    if mask.is_none() && fused(&q.device()) {
+/// softmax(q k^T * scale) v over the keys each query sees, for `[B, heads, Lq, hd]` queries and
+/// `[B, heads, Lk, hd]` keys and values (the softmax as one kernel where it can be:
+/// `fused::masked_softmax`).
+fn sdpa(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, scale: f64, keys: Keys) -> Tensor<4> {
+    if keys == Keys::All && fused(&q.device()) {
         let head_dim = q.dims()[3];
         return attention(q, k, v, None, None, options(scale, false, head_dim));
     }
-    let scores = q.matmul(k.swap_dims(2, 3)).mul_scalar(scale);
-    let scores = match mask {
-        Some(m) => scores + m.unsqueeze_dims::<4>(&[0, 1]),
-        None => scores,
-    };
-    softmax(scores, 3).matmul(v)
+    masked_softmax(q.matmul(k.swap_dims(2, 3)), scale, keys).matmul(v)
 }
 
 /// Whether `device` runs attention through Burn's fused op: without autodiff, on a backend whose
@@ -99,7 +99,7 @@ pub fn segment_attention(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, cu: &[usize],
             let sel = Tensor::<1, Int>::from_data(TensorData::new(idx, [m]), &device);
             let group =
                 |t: &Tensor<3>| t.clone().select(1, sel.clone()).reshape([h, batch.len(), len, d]).swap_dims(0, 1);
-            let o = sdpa(group(&q), group(&k), group(&v), scale, None);
+            let o = sdpa(group(&q), group(&k), group(&v), scale, Keys::All);
             outs.push(o.swap_dims(0, 1).reshape([h, m, d]));
         }
     }
@@ -156,21 +156,15 @@ fn chunked(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, scale: f64, causal: Option<
     for c0 in (0..l).step_by(step) {
         let c = step.min(l - c0);
         let qc = q.clone().narrow(1, c0, c).unsqueeze_dim::<4>(0);
-        let (keys, mask) = match causal {
-            None => (total, None),
+        let (keys, seen) = match causal {
+            None => (total, Keys::All),
             // One query sees every key it is given (a decode step): nothing to mask.
-            Some(past) if c == 1 => (past + c0 + 1, None),
-            Some(past) => {
-                let keys = past + c0 + c;
-                let first = past + c0;
-                let m: Vec<f32> =
-                    (0..c * keys).map(|j| if j % keys <= first + j / keys { 0.0 } else { f32::NEG_INFINITY }).collect();
-                (keys, Some(Tensor::<2>::from_data(TensorData::new(m, [c, keys]), &device)))
-            }
+            Some(past) if c == 1 => (past + c0 + 1, Keys::All),
+            Some(past) => (past + c0 + c, Keys::Causal(past + c0)),
         };
         let kc = k.clone().narrow(1, 0, keys).unsqueeze_dim::<4>(0);
         let vc = v.clone().narrow(1, 0, keys).unsqueeze_dim::<4>(0);
-        outs.push(sdpa(qc, kc, vc, scale, mask).reshape([h, c, d]));
+        outs.push(sdpa(qc, kc, vc, scale, seen).reshape([h, c, d]));
     }
     if outs.len() == 1 { outs.pop().expect("one block") } else { Tensor::cat(outs, 1) }
 }

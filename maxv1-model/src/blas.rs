@@ -28,10 +28,10 @@ use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::flex::FlexTensor;
-use burn::backend::{Autodiff, Flex, GradientCheckpointingStrategy};
-use burn::tensor::{DType, Device, Tensor, TensorData};
+use burn::backend::{Autodiff, Flex};
+use burn::tensor::{DType, Tensor, TensorData};
 
-use crate::device::plain_flex;
+use crate::device::flex_kernels;
 use crate::error::{ModelError, Result};
 
 /// The environment variable naming the shared library (a soname the loader finds, or a path).
@@ -126,16 +126,8 @@ pub(crate) fn for_product(x: &Tensor<2>, k: usize, n: usize) -> Option<&'static 
         && sizes_fit([m, k, n])
         && m.saturating_mul(k).saturating_mul(n) >= MIN_FLOPS
         && x.dtype() == DType::F32
-        && on_flex(&x.device());
+        && flex_kernels(&x.device());
     opened().filter(|_| qualifies)
-}
-
-/// Whether `device` is flex, without autodiff or under Burn's autodiff without its own
-/// checkpointing: the graph [`ProductBackward`] joins (maxv1 checkpoints layers itself,
-/// `planner::layer_checkpointing`).
-fn on_flex(device: &Device) -> bool {
-    let plain_graph = device.gradient_checkpointing_strategy() == Some(GradientCheckpointingStrategy::Disabled);
-    plain_flex(device) || (plain_graph && *device == Device::flex())
 }
 
 /// Every size of a product from 1 to CBLAS's `i32` bound.
@@ -198,7 +190,7 @@ impl Blas {
         let tensors = [("x", x.dtype(), x.device()), ("w", w.dtype(), w.device())];
         let autodiff = x.device().is_autodiff();
         for (name, dtype, device) in tensors.into_iter().chain(bias.as_ref().map(|b| ("bias", b.dtype(), b.device()))) {
-            if dtype != DType::F32 || !on_flex(&device) {
+            if dtype != DType::F32 || !flex_kernels(&device) {
                 let what = "f32 on flex only, without Burn's gradient checkpointing";
                 return bad(format!("{name} is {dtype:?} on {device:?}; {what}"));
             }

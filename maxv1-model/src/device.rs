@@ -21,6 +21,16 @@ pub(crate) fn plain_flex(device: &Device) -> bool {
     *device == Device::flex() && !device.is_autodiff()
 }
 
+/// Whether `device` is flex, without autodiff or under Burn's autodiff without its own
+/// gradient checkpointing (maxv1 checkpoints layers itself, `planner::layer_checkpointing`):
+/// where the kernels that read flex's buffers and join its graph as nodes of their own apply
+/// ([`crate::blas`], `fused`).
+pub(crate) fn flex_kernels(device: &Device) -> bool {
+    let plain_graph =
+        device.gradient_checkpointing_strategy() == Some(burn::backend::GradientCheckpointingStrategy::Disabled);
+    plain_flex(device) || (plain_graph && *device == Device::flex())
+}
+
 /// A compute backend of Burn.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]

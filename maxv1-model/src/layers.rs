@@ -8,8 +8,7 @@
 
 use burn::module::{Module, Param};
 use burn::nn::{Initializer, Linear, LinearConfig};
-use burn::tensor::activation::silu;
-use burn::tensor::{DType, Device, FloatDType, Tensor};
+use burn::tensor::{Device, Tensor};
 
 /// An unloaded `nn.Linear(d_in, d_out, bias)`.
 pub(crate) fn linear(d_in: usize, d_out: usize, bias: bool, device: &Device) -> Linear {
@@ -99,7 +98,8 @@ fn by_blocks(x: &Tensor<2>, cut: usize, size: usize) -> bool {
     x.dims()[0] == 1 && size >= BLOCKED_MIN && cut.is_multiple_of(ROW_BLOCKS) && crate::device::plain_flex(&x.device())
 }
 
-/// RMSNorm in f32: `w * x / sqrt(mean(x^2) + eps)` (Qwen2.5-ViT hard-codes eps 1e-6).
+/// RMSNorm in f32: `w * x / sqrt(mean(x^2) + eps)` (Qwen2.5-ViT hard-codes eps 1e-6), computed
+/// by `fused::rms_norm`.
 #[derive(Module, Debug)]
 pub struct RmsNorm {
     /// Gain.
@@ -117,14 +117,7 @@ impl RmsNorm {
     /// # Shapes
     /// `[.., dim] -> [.., dim]`
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        // As transformers: normalise in f32 whatever the model's precision (a bf16 mean of
-        // squares over thousands of channels loses the small ones), then scale in that precision.
-        let dtype = x.dtype();
-        let x = if dtype == DType::F32 { x } else { x.cast(FloatDType::F32) };
-        let rms = (x.clone().powi_scalar(2).mean_dim(D - 1).add_scalar(self.eps)).sqrt();
-        let x = x.div(rms);
-        let x = if dtype == DType::F32 { x } else { x.cast(FloatDType::from(dtype)) };
-        x.mul(self.weight.val().unsqueeze())
+        crate::fused::rms_norm(x, self.weight.val(), self.eps)
     }
 }
 
@@ -150,7 +143,7 @@ impl Mlp {
     /// # Shapes
     /// `[L, d] -> [L, d]`
     pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
-        let inner = silu(project(&self.gate_proj, x.clone())) * project(&self.up_proj, x);
+        let inner = crate::fused::swiglu(project(&self.gate_proj, x.clone()), project(&self.up_proj, x));
         project(&self.down_proj, inner)
     }
 }

@@ -21,6 +21,8 @@
 //! - [`weights`]: checkpoint tensors (single file or shards, both key spellings, bf16 / f32);
 //! - [`attention`]: attention within segments (vision windows, images) and causal attention,
 //!   in bounded blocks of scores;
+//! - `fused`: RMSNorm, SwiGLU's gate and attention's softmax as one pass each on flex, forward and
+//!   backward;
 //! - [`layers`]: RMSNorm, the SwiGLU MLP and rotary helpers both towers share;
 //! - [`vision`]: the Qwen2.5-ViT vision tower in Burn;
 //! - [`text`]: the Qwen2 decoder with M-RoPE, GQA and a KV cache;
@@ -47,6 +49,7 @@ pub mod config;
 pub mod device;
 pub mod error;
 pub mod export;
+mod fused;
 pub mod hub;
 pub mod huge_pages;
 pub mod keys;

@@ -1,0 +1,535 @@
+//! RMSNorm, SwiGLU's gate and attention's scaled, causally masked softmax as one pass over the
+//! rows each, forward and backward, on flex in f32.
+//!
+//! Burn 0.22 composes them from element-wise tensor operations: RMSNorm from six (`powi`,
+//! `mean_dim`, `add_scalar`, `sqrt`, `div`, `mul`), `silu(a) * b` from three, and under autodiff
+//! the softmax from five more (`ActivationOps::softmax`'s default in burn-backend, which
+//! burn-autodiff does not override) behind the scale and the mask. Each is a node of the graph
+//! with its own pass over memory forward and again backward, and burn-flex runs element-wise
+//! passes on the calling thread below 4 Mi elements (`simd/portable.rs`, `PARALLEL_THRESHOLD`):
+//! at the mid preset's size every one of them, so a training step spent about two fifths of its
+//! time on one core (`perf record` of `benches/train_step.rs`). Here each is one kernel over
+//! blocks of rows on rayon's workers and, under autodiff, one node whose backward is one more such
+//! pass (the gradients as in the module docs of each kernel).
+//!
+//! The blocks are fixed by the shape, not the thread count, and a weight's gradient sums the
+//! blocks' partial sums in block order, so the values do not depend on the machine. They differ
+//! from the composed operations by float summation order only; where the fused kernels do not
+//! apply (another backend, bf16, Burn's own gradient checkpointing) the composed operations run,
+//! and the tests check the two against each other, values and gradients.
+
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::flex::FlexTensor;
+use burn::backend::{Autodiff, Flex};
+use burn::tensor::activation::{sigmoid, softmax as composed_softmax};
+use burn::tensor::{BackendPrimitive, DType, Device, Float, FloatDType, Tensor, TensorData};
+use rayon::prelude::*;
+
+use crate::device::flex_kernels;
+
+type Graph = Autodiff<Flex>;
+
+/// A tensor of flex's autodiff graph.
+type GraphTensor = <Float as BackendPrimitive<Graph>>::Primitive;
+
+/// Elements one task of rayon's takes: whole rows of about 64 KiB.
+const TASK_ELEMENTS: usize = 1 << 14;
+
+/// Rows of `n` values per task (at least one).
+fn task_rows(n: usize) -> usize {
+    (TASK_ELEMENTS / n.max(1)).max(1)
+}
+
+/// Where an operation runs: flex's buffers directly (without autodiff or as one node of its
+/// graph), or as Burn's composed operations.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Path {
+    Plain,
+    Graph,
+    Composed,
+}
+
+/// The path for operands of these dtypes on these devices: the fused kernels for f32 on flex,
+/// all with autodiff or all without.
+fn path(operands: &[(DType, Device)]) -> Path {
+    let autodiff = operands[0].1.is_autodiff();
+    let fits = |(dtype, device): &(DType, Device)| {
+        *dtype == DType::F32 && flex_kernels(device) && device.is_autodiff() == autodiff
+    };
+    match (operands.iter().all(fits), autodiff) {
+        (false, _) => Path::Composed,
+        (true, false) => Path::Plain,
+        (true, true) => Path::Graph,
+    }
+}
+
+fn operand<const D: usize>(t: &Tensor<D>) -> (DType, Device) {
+    (t.dtype(), t.device())
+}
+
+/// The contiguous f32 values of a flex tensor (a copy only where it is a strided view).
+fn contiguous(t: FlexTensor) -> FlexTensor {
+    if t.as_slice::<f32>().is_some() { t } else { t.to_contiguous() }
+}
+
+fn values(t: &FlexTensor) -> &[f32] {
+    t.as_slice::<f32>().expect("a contiguous f32 flex tensor (`contiguous`)")
+}
+
+/// `values` as a flex tensor shaped as `like`.
+fn shaped_as(values: Vec<f32>, like: &FlexTensor) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(values, like.layout().shape().clone()))
+}
+
+fn plain<const D: usize>(t: Tensor<D>) -> FlexTensor {
+    contiguous(t.try_into_primitive::<Flex>().expect("a flex tensor without autodiff (`path`)"))
+}
+
+fn graph<const D: usize>(t: Tensor<D>) -> GraphTensor {
+    t.try_into_primitive::<Graph>().expect("a flex tensor under autodiff without Burn's checkpointing (`path`)")
+}
+
+/// `forward` of the operands' values as one node of the graph whose backward is `kernel`'s,
+/// with the state `keep` makes of the operands, whether each is tracked, and the output.
+fn node<const N: usize, K: Backward<Flex, N>>(
+    kernel: K,
+    operands: [GraphTensor; N],
+    forward: impl FnOnce(&[FlexTensor; N]) -> FlexTensor,
+    keep: impl FnOnce([FlexTensor; N], [bool; N], &FlexTensor) -> K::State,
+) -> GraphTensor {
+    let nodes = operands.each_ref().map(|t| t.node());
+    let tracked = operands.each_ref().map(|t| t.is_tracked());
+    let inputs = operands.map(|t| contiguous(t.into_primitive()));
+    let out = forward(&inputs);
+    match kernel.prepare::<NoCheckpointing>(nodes).compute_bound().stateful() {
+        OpsKind::Tracked(prep) => {
+            let state = keep(inputs, tracked, &out);
+            prep.finish(state, out)
+        }
+        OpsKind::UnTracked(prep) => prep.finish(out),
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// RMSNorm
+// ---------------------------------------------------------------------------------------------
+
+/// RMSNorm over the last axis, `w * x / sqrt(mean(x^2) + eps)`, normalised in f32 whatever the
+/// model's precision and scaled in it (as transformers' `Qwen2RMSNorm`; a bf16 mean of squares
+/// over thousands of channels loses the small ones).
+///
+/// Fused, per row of `n` values with `d = sqrt(mean(x^2) + eps)` (the sum of squares in f64):
+/// `y = x / d * w`; backward, with `u = g * w`, `dx = u / d - x sum(u x) / (n d^3)` and
+/// `dw = sum over rows of g x / d`.
+pub(crate) fn rms_norm<const D: usize>(x: Tensor<D>, w: Tensor<1>, eps: f64) -> Tensor<D> {
+    match path(&[operand(&x), operand(&w)]) {
+        Path::Composed => composed_rms_norm(x, w, eps),
+        Path::Plain => {
+            let (x, w) = (plain(x), plain(w));
+            Tensor::from_primitive::<Flex>(shaped_as(rms_forward(values(&x), values(&w), eps as f32), &x))
+        }
+        Path::Graph => {
+            let eps = eps as f32;
+            let forward = |[x, w]: &[FlexTensor; 2]| shaped_as(rms_forward(values(x), values(w), eps), x);
+            let keep = |[x, w]: [FlexTensor; 2], [_, w_tracked]: [bool; 2], _: &FlexTensor| (x, w, w_tracked);
+            Tensor::from_primitive::<Graph>(node(RmsNormBackward { eps }, [graph(x), graph(w)], forward, keep))
+        }
+    }
+}
+
+fn composed_rms_norm<const D: usize>(x: Tensor<D>, w: Tensor<1>, eps: f64) -> Tensor<D> {
+    let dtype = x.dtype();
+    let x = if dtype == DType::F32 { x } else { x.cast(FloatDType::F32) };
+    let rms = (x.clone().powi_scalar(2).mean_dim(D - 1).add_scalar(eps)).sqrt();
+    let x = x.div(rms);
+    let x = if dtype == DType::F32 { x } else { x.cast(FloatDType::from(dtype)) };
+    x.mul(w.unsqueeze())
+}
+
+/// `sqrt(mean(x^2) + eps)` of one row.
+fn rms(x: &[f32], eps: f32) -> f32 {
+    let squares: f64 = x.iter().map(|&v| f64::from(v) * f64::from(v)).sum();
+    ((squares / x.len() as f64) as f32 + eps).sqrt()
+}
+
+fn rms_forward(x: &[f32], w: &[f32], eps: f32) -> Vec<f32> {
+    let n = w.len();
+    let mut out = vec![0.0f32; x.len()];
+    let chunk = task_rows(n) * n;
+    out.par_chunks_mut(chunk).zip(x.par_chunks(chunk)).for_each(|(out, x)| {
+        for (o, x) in out.chunks_exact_mut(n).zip(x.chunks_exact(n)) {
+            let d = rms(x, eps);
+            for ((o, &x), &w) in o.iter_mut().zip(x).zip(w) {
+                *o = x / d * w;
+            }
+        }
+    });
+    out
+}
+
+/// `dx`, and `dw` where `want_w`, of [`rms_norm`] (its docs).
+fn rms_backward(x: &[f32], w: &[f32], g: &[f32], eps: f32, want_w: bool) -> (Vec<f32>, Option<Vec<f32>>) {
+    let n = w.len();
+    let mut dx = vec![0.0f32; x.len()];
+    let chunk = task_rows(n) * n;
+    let partial: Vec<Vec<f32>> = dx
+        .par_chunks_mut(chunk)
+        .zip(x.par_chunks(chunk).zip(g.par_chunks(chunk)))
+        .map(|(dx, (x, g))| {
+            let mut dw = if want_w { vec![0.0f32; n] } else { Vec::new() };
+            for ((dx, x), g) in dx.chunks_exact_mut(n).zip(x.chunks_exact(n)).zip(g.chunks_exact(n)) {
+                let d = rms(x, eps);
+                let dot: f64 = x.iter().zip(g).zip(w).map(|((&x, &g), &w)| f64::from(g * w) * f64::from(x)).sum();
+                let c = (dot / (n as f64 * f64::from(d).powi(3))) as f32;
+                for (((dx, &x), &g), &w) in dx.iter_mut().zip(x).zip(g).zip(w) {
+                    *dx = g * w / d - x * c;
+                }
+                for ((dw, &x), &g) in dw.iter_mut().zip(x).zip(g) {
+                    *dw += g * x / d;
+                }
+            }
+            dw
+        })
+        .collect();
+    let dw = want_w.then(|| {
+        partial.iter().fold(vec![0.0f32; n], |mut sum, p| {
+            sum.iter_mut().zip(p).for_each(|(s, p)| *s += p);
+            sum
+        })
+    });
+    (dx, dw)
+}
+
+#[derive(Debug)]
+struct RmsNormBackward {
+    eps: f32,
+}
+
+impl Backward<Flex, 2> for RmsNormBackward {
+    /// `x`, `w`, and whether `w` wants its gradient.
+    type State = (FlexTensor, FlexTensor, bool);
+
+    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let g = contiguous(grads.consume::<Flex>(&ops.node));
+        let [x_node, w_node] = ops.parents;
+        let (x, w, want_w) = ops.state;
+        let (dx, dw) = rms_backward(values(&x), values(&w), values(&g), self.eps, want_w);
+        if let Some(node) = x_node {
+            grads.register::<Flex>(node.id, shaped_as(dx, &x));
+        }
+        if let (Some(node), Some(dw)) = (w_node, dw) {
+            grads.register::<Flex>(node.id, shaped_as(dw, &w));
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// SwiGLU
+// ---------------------------------------------------------------------------------------------
+
+/// `silu(a) * b`, the gate of the SwiGLU MLP, element by element.
+///
+/// Fused, with `s = sigmoid(a)` (in the form burn-flex computes it): `y = a s b`; backward
+/// `da = g b s (1 + a (1 - s))`, `db = g a s`.
+pub(crate) fn swiglu<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> Tensor<D> {
+    let p = if a.dims() == b.dims() { path(&[operand(&a), operand(&b)]) } else { Path::Composed };
+    match p {
+        Path::Composed => composed_swiglu(a, b),
+        Path::Plain => {
+            let (a, b) = (plain(a), plain(b));
+            Tensor::from_primitive::<Flex>(shaped_as(swiglu_forward(values(&a), values(&b)), &a))
+        }
+        Path::Graph => {
+            let forward = |[a, b]: &[FlexTensor; 2]| shaped_as(swiglu_forward(values(a), values(b)), a);
+            let keep = |[a, b]: [FlexTensor; 2], _: [bool; 2], _: &FlexTensor| (a, b);
+            Tensor::from_primitive::<Graph>(node(SwigluBackward, [graph(a), graph(b)], forward, keep))
+        }
+    }
+}
+
+fn composed_swiglu<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> Tensor<D> {
+    a.clone().mul(sigmoid(a)).mul(b)
+}
+
+/// burn-flex's sigmoid (`ops/activation.rs`), exact at both ends.
+fn sigmoid_f32(x: f32) -> f32 {
+    if x >= 0.0 {
+        1.0 / (1.0 + (-x).exp())
+    } else {
+        let e = x.exp();
+        e / (1.0 + e)
+    }
+}
+
+fn swiglu_forward(a: &[f32], b: &[f32]) -> Vec<f32> {
+    let mut out = vec![0.0f32; a.len()];
+    out.par_chunks_mut(TASK_ELEMENTS).zip(a.par_chunks(TASK_ELEMENTS).zip(b.par_chunks(TASK_ELEMENTS))).for_each(
+        |(out, (a, b))| {
+            for ((o, &a), &b) in out.iter_mut().zip(a).zip(b) {
+                *o = a * sigmoid_f32(a) * b;
+            }
+        },
+    );
+    out
+}
+
+fn swiglu_backward(a: &[f32], b: &[f32], g: &[f32]) -> (Vec<f32>, Vec<f32>) {
+    let (mut da, mut db) = (vec![0.0f32; a.len()], vec![0.0f32; a.len()]);
+    let inputs = a.par_chunks(TASK_ELEMENTS).zip(b.par_chunks(TASK_ELEMENTS)).zip(g.par_chunks(TASK_ELEMENTS));
+    da.par_chunks_mut(TASK_ELEMENTS).zip(db.par_chunks_mut(TASK_ELEMENTS)).zip(inputs).for_each(
+        |((da, db), ((a, b), g))| {
+            for ((((da, db), &a), &b), &g) in da.iter_mut().zip(db.iter_mut()).zip(a).zip(b).zip(g) {
+                let s = sigmoid_f32(a);
+                *da = g * b * s * (1.0 + a * (1.0 - s));
+                *db = g * a * s;
+            }
+        },
+    );
+    (da, db)
+}
+
+#[derive(Debug)]
+struct SwigluBackward;
+
+impl Backward<Flex, 2> for SwigluBackward {
+    /// `a` and `b`.
+    type State = (FlexTensor, FlexTensor);
+
+    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let g = contiguous(grads.consume::<Flex>(&ops.node));
+        let [a_node, b_node] = ops.parents;
+        let (a, b) = ops.state;
+        let (da, db) = swiglu_backward(values(&a), values(&b), values(&g));
+        if let Some(node) = a_node {
+            grads.register::<Flex>(node.id, shaped_as(da, &a));
+        }
+        if let Some(node) = b_node {
+            grads.register::<Flex>(node.id, shaped_as(db, &b));
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Attention's softmax
+// ---------------------------------------------------------------------------------------------
+
+/// Which keys a row of scores `[.., queries, keys]` sees: all, or with `Causal(first)` query `i`
+/// keys `0..=first + i` (the rest masked to `-inf`, weight 0).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Keys {
+    All,
+    Causal(usize),
+}
+
+/// `softmax(scores * scale)` over the last axis with the keys `keys` masks removed.
+///
+/// Fused, per row: `y = softmax(s * scale)` over the keys it sees, 0 elsewhere; backward
+/// `ds = scale * y * (g - sum(g y))`, which is 0 at the masked keys.
+pub(crate) fn masked_softmax(scores: Tensor<4>, scale: f64, keys: Keys) -> Tensor<4> {
+    let [.., queries, n] = scores.dims();
+    let scale32 = scale as f32;
+    match path(&[operand(&scores)]) {
+        Path::Composed => composed_masked_softmax(scores, scale, keys),
+        Path::Plain => {
+            let s = plain(scores);
+            Tensor::from_primitive::<Flex>(shaped_as(softmax_forward(values(&s), queries, n, scale32, keys), &s))
+        }
+        Path::Graph => {
+            let forward = |[s]: &[FlexTensor; 1]| shaped_as(softmax_forward(values(s), queries, n, scale32, keys), s);
+            let keep = |_: [FlexTensor; 1], _: [bool; 1], out: &FlexTensor| out.clone();
+            let kernel = SoftmaxBackward { scale: scale32, queries };
+            Tensor::from_primitive::<Graph>(node(kernel, [graph(scores)], forward, keep))
+        }
+    }
+}
+
+fn composed_masked_softmax(scores: Tensor<4>, scale: f64, keys: Keys) -> Tensor<4> {
+    let [.., queries, n] = scores.dims();
+    let scores = scores.mul_scalar(scale);
+    let scores = match keys {
+        Keys::All => scores,
+        Keys::Causal(first) => {
+            let mask = causal_mask(queries, n, first, &scores.device());
+            scores + mask.unsqueeze_dims(&[0, 1])
+        }
+    };
+    composed_softmax(scores, 3)
+}
+
+/// `[queries, n]`: 0 where query `i` sees key `j <= first + i`, `-inf` elsewhere.
+fn causal_mask(queries: usize, n: usize, first: usize, device: &Device) -> Tensor<2> {
+    let m: Vec<f32> = (0..queries * n).map(|j| if j % n <= first + j / n { 0.0 } else { f32::NEG_INFINITY }).collect();
+    Tensor::from_data(TensorData::new(m, [queries, n]), device)
+}
+
+/// Keys row `row` of `[.., queries, n]` scores sees.
+fn seen(keys: Keys, row: usize, queries: usize, n: usize) -> usize {
+    match keys {
+        Keys::All => n,
+        Keys::Causal(first) => (first + row % queries + 1).min(n),
+    }
+}
+
+fn softmax_forward(s: &[f32], queries: usize, n: usize, scale: f32, keys: Keys) -> Vec<f32> {
+    let mut out = vec![0.0f32; s.len()];
+    let rows = task_rows(n);
+    out.par_chunks_mut(rows * n).zip(s.par_chunks(rows * n)).enumerate().for_each(|(task, (out, s))| {
+        for (r, (y, s)) in out.chunks_exact_mut(n).zip(s.chunks_exact(n)).enumerate() {
+            let seen = seen(keys, task * rows + r, queries, n);
+            let (y, s) = (&mut y[..seen], &s[..seen]);
+            let max = s.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v * scale));
+            let mut sum = 0.0f32;
+            for (y, &s) in y.iter_mut().zip(s) {
+                *y = (s * scale - max).exp();
+                sum += *y;
+            }
+            y.iter_mut().for_each(|y| *y /= sum);
+        }
+    });
+    out
+}
+
+fn softmax_backward(y: &[f32], g: &[f32], n: usize, scale: f32) -> Vec<f32> {
+    let mut ds = vec![0.0f32; y.len()];
+    let chunk = task_rows(n) * n;
+    ds.par_chunks_mut(chunk).zip(y.par_chunks(chunk).zip(g.par_chunks(chunk))).for_each(|(ds, (y, g))| {
+        for ((ds, y), g) in ds.chunks_exact_mut(n).zip(y.chunks_exact(n)).zip(g.chunks_exact(n)) {
+            let dot = y.iter().zip(g).map(|(&y, &g)| f64::from(y) * f64::from(g)).sum::<f64>() as f32;
+            for ((ds, &y), &g) in ds.iter_mut().zip(y).zip(g) {
+                *ds = scale * y * (g - dot);
+            }
+        }
+    });
+    ds
+}
+
+#[derive(Debug)]
+struct SoftmaxBackward {
+    scale: f32,
+    queries: usize,
+}
+
+impl Backward<Flex, 1> for SoftmaxBackward {
+    /// The output `y`.
+    type State = FlexTensor;
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let g = contiguous(grads.consume::<Flex>(&ops.node));
+        let [s_node] = ops.parents;
+        let y = ops.state;
+        let n = y.layout().shape().last().copied().unwrap_or(1);
+        debug_assert!(y.layout().shape().num_elements() % (self.queries * n).max(1) == 0);
+        if let Some(node) = s_node {
+            grads.register::<Flex>(node.id, shaped_as(softmax_backward(values(&y), values(&g), n, self.scale), &y));
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::test_support::{max_diff, random};
+
+    const TOLERANCE: f32 = 1e-5;
+
+    /// N(0, scale^2) leaves of this shape on `device`, wanting gradients.
+    fn leaves<const D: usize>(shape: [usize; D], seed: u64, scale: f32, device: &Device) -> Tensor<D> {
+        random(shape, seed, device).mul_scalar(scale).require_grad()
+    }
+
+    /// The gradients of `sum(out * r)` for a fixed random `r`.
+    fn backward<const D: usize>(out: Tensor<D>) -> burn::tensor::Gradients {
+        let r = random(out.dims(), 77, &out.device());
+        (out * r).sum().backward()
+    }
+
+    /// Within [`TOLERANCE`] of `b`'s largest magnitude (at least 1): a weight's gradient sums
+    /// hundreds of rows.
+    fn close<const D: usize>(what: &str, a: Tensor<D>, b: Tensor<D>) {
+        let size = b.clone().abs().max().into_scalar::<f32>().max(1.0);
+        let d = max_diff(a, b) / size;
+        assert!(d < TOLERANCE, "{what}: {d} of {size}");
+    }
+
+    #[test]
+    fn each_operation_takes_the_kernels_only_for_f32_on_flex() {
+        let (cpu, graph) = (Device::flex(), Device::flex().autodiff());
+        assert_eq!(path(&[(DType::F32, cpu.clone()), (DType::F32, cpu.clone())]), Path::Plain);
+        assert_eq!(path(&[(DType::F32, graph.clone())]), Path::Graph);
+        assert_eq!(path(&[(DType::F32, graph.clone()), (DType::F32, cpu.clone())]), Path::Composed);
+        assert_eq!(path(&[(DType::BF16, cpu.clone())]), Path::Composed);
+        if let Ok(ndarray) = crate::device::Backend::Ndarray.device(None) {
+            assert_eq!(path(&[(DType::F32, ndarray)]), Path::Composed);
+        }
+    }
+
+    /// 700 rows of 48 over three tasks, so the weight's gradient sums partial sums; and a frozen
+    /// weight, as under LoRA.
+    #[test]
+    fn rms_norm_matches_the_composed_norm_values_and_gradients() {
+        let graph = Device::flex().autodiff();
+        let x = leaves([2, 350, 48], 1, 1.0, &graph);
+        let w = leaves([48], 2, 1.0, &graph);
+        let (fused, composed) = (rms_norm(x.clone(), w.clone(), 1e-6), composed_rms_norm(x.clone(), w.clone(), 1e-6));
+        close("values", fused.clone().inner(), composed.clone().inner());
+        let (gf, gc) = (backward(fused), backward(composed));
+        close("dx", x.grad(&gf).unwrap(), x.grad(&gc).unwrap());
+        close("dw", w.grad(&gf).unwrap(), w.grad(&gc).unwrap());
+        let frozen = w.clone().detach();
+        let (gf, gc) =
+            (backward(rms_norm(x.clone(), frozen.clone(), 1e-6)), backward(composed_rms_norm(x.clone(), frozen, 1e-6)));
+        close("dx, frozen weight", x.grad(&gf).unwrap(), x.grad(&gc).unwrap());
+        let cpu = Device::flex();
+        let (x, w) = (random([700, 48], 1, &cpu), random([48], 2, &cpu));
+        close("values without autodiff", rms_norm(x.clone(), w.clone(), 1e-6), composed_rms_norm(x, w, 1e-6));
+    }
+
+    #[test]
+    fn swiglu_matches_silu_times_up_values_and_gradients() {
+        let graph = Device::flex().autodiff();
+        // 30,000 elements: two tasks.
+        let (a, b) = (leaves([3, 10_000], 3, 4.0, &graph), leaves([3, 10_000], 4, 1.0, &graph));
+        let (fused, composed) = (swiglu(a.clone(), b.clone()), composed_swiglu(a.clone(), b.clone()));
+        close("values", fused.clone().inner(), composed.clone().inner());
+        let (gf, gc) = (backward(fused), backward(composed));
+        close("da", a.grad(&gf).unwrap(), a.grad(&gc).unwrap());
+        close("db", b.grad(&gf).unwrap(), b.grad(&gc).unwrap());
+        let cpu = Device::flex();
+        let (a, b) = (random([5, 7], 3, &cpu), random([5, 7], 4, &cpu));
+        close("values without autodiff", swiglu(a.clone(), b.clone()), composed_swiglu(a, b));
+    }
+
+    /// A causal block whose 300 queries start 10 keys into the sequence, over six tasks (the
+    /// query of a row is its index modulo the queries, across tasks), and unmasked rows.
+    #[test]
+    fn the_masked_softmax_matches_the_composed_one_values_and_gradients() {
+        let graph = Device::flex().autodiff();
+        for (shape, keys) in
+            [([1, 2, 300, 310], Keys::Causal(10)), ([2, 3, 7, 12], Keys::All), ([1, 1, 4, 4], Keys::Causal(0))]
+        {
+            let s = leaves(shape, 5, 3.0, &graph);
+            let fused = masked_softmax(s.clone(), 0.125, keys);
+            let composed = composed_masked_softmax(s.clone(), 0.125, keys);
+            close("values", fused.clone().inner(), composed.clone().inner());
+            let (gf, gc) = (backward(fused), backward(composed));
+            close("ds", s.grad(&gf).unwrap(), s.grad(&gc).unwrap());
+            let plain = s.inner();
+            close(
+                "values without autodiff",
+                masked_softmax(plain.clone(), 0.125, keys),
+                composed_masked_softmax(plain, 0.125, keys),
+            );
+        }
+    }
+
+    #[test]
+    fn a_causal_row_weighs_only_the_keys_it_sees() {
+        // Query 0 of a block starting at key 1 sees keys 0 and 1, of equal score: 1/2 each.
+        let s = Tensor::<4>::zeros([1, 1, 2, 4], &Device::flex());
+        let y = crate::text::read_back(masked_softmax(s, 1.0, Keys::Causal(1)), "y").unwrap();
+        assert_eq!(y, [0.5, 0.5, 0.0, 0.0, 1.0 / 3.0, 1.0 / 3.0, 1.0 / 3.0, 0.0]);
+    }
+}
