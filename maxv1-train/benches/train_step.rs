@@ -1,5 +1,5 @@
 //! One training step on CPU (flex, f32): batch 4, teacher forcing, the L2 distance loss,
-//! backward and AdamW, on the `tiny` preset and on the mid-size config of
+//! backward and the trainer's AdamW, on the `tiny` preset and on the mid-size config of
 //! `tools/torch_speed.py` (the PyTorch side of docs/benchmarks.md). Samples/s = 4 / time.
 //! First one sample's graph after the other, then through the trainer's executor (which clips
 //! the global norm too): one micro-batch of 4 packed into one pass, two micro-batches of 2 one
@@ -9,12 +9,13 @@
 //! products of at least `maxv1_model::blas::MIN_FLOPS` multiply-adds, and their gradients, go
 //! through that library)
 
-use burn::optim::{AdamWConfig, GradientsParams};
+use burn::optim::{GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor, TensorData};
 use criterion::{Criterion, criterion_group, criterion_main};
 use maxv1_data::waypoints::HeadingCategory;
 use maxv1_loss::distance_loss;
 use maxv1_model::planner::{Answer, MaxV1, Mode, NUM_WAYPOINTS, Processor};
+use maxv1_train::adamw::{Hyper, ResumableAdamW};
 use maxv1_train::examples::Example;
 use maxv1_train::gradients::MultiDeviceOptim;
 use maxv1_train::micro_batch::MicroBatch;
@@ -35,7 +36,9 @@ fn bench(c: &mut Criterion) {
         let s = proc.encode(&img, PROMPT, Answer::Waypoints).unwrap();
         eprintln!("{name}: {} tokens, image grid {:?}", s.ids.len(), s.pixels.grid_thw);
         let target: [[f32; 2]; NUM_WAYPOINTS] = std::array::from_fn(|t| [3.0 * (t + 1) as f32, 0.1 * t as f32]);
-        let mut optim = AdamWConfig::new().with_weight_decay(0.0).init();
+        // The trainer's AdamW (Burn's update, one pass per f32 parameter on flex).
+        let hyper = Hyper { betas: [0.9, 0.999], epsilon: 1e-5, weight_decay: 0.0 };
+        let mut optim = ModuleOptimizer::from(ResumableAdamW::new(hyper));
         let mut g = c.benchmark_group(format!("train_step_{name}"));
         g.sample_size(10);
         g.bench_function("batch4_one_sample_at_a_time", |b| {

@@ -8,17 +8,57 @@
 //! bf16 update then refuses. [`ResumableAdamW`] is Burn's [`AdamW`] with a state that is rebuilt
 //! on the always-present CPU device instead, in the type it was stored in (the checkpoint's
 //! bytes are in host memory anyway, and a bf16 state is not widened on the way), and, at its
-//! first step, moved to its parameter's device and cast to its parameter's type. The update
-//! itself is Burn's, and the file is Burn's: the state is flattened exactly as AdamW's.
+//! first step, moved to its parameter's device and cast to its parameter's type. The file is
+//! Burn's: the state is flattened exactly as AdamW's.
+//!
+//! The update is Burn's too, value for value, but for f32 parameters on flex it runs as one pass
+//! over each parameter on rayon's workers (`fused_step`) instead of AdamW's dozen element-wise
+//! tensor operations, each of which burn-flex runs on the calling thread below 4 Mi elements
+//! (`simd/portable.rs`): in a full fine-tuning step of the mid preset those serial passes over
+//! every weight, gradient and both moments were a sixth of the main thread's work (`perf
+//! record` of `benches/train_step.rs`). The pass computes each element with the same f32
+//! operations in the same order as burn-optim's `adamw.rs` @ 0.22.1, so the two agree to the
+//! bit (tested).
 
 use burn::optim::{
-    AdamW, AdamWState, AdaptiveMomentumState, LearningRate, Optimizer, RecordState, StateSink, StateSource, join_path,
+    AdamW, AdamWConfig, AdamWState, AdaptiveMomentumState, LearningRate, Optimizer, RecordState, StateSink,
+    StateSource, join_path,
 };
 use burn::tensor::{DType, Device, Tensor, TensorData};
+use rayon::prelude::*;
 
-/// Burn's AdamW, its resumed state rebuilt on the CPU and matched to each parameter (module docs).
+/// AdamW's hyper-parameters, as `AdamWConfig` takes them (AdamW keeps its own private).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Hyper {
+    /// `beta_1`, `beta_2`: the moments' decay.
+    pub betas: [f32; 2],
+    /// Added to the root of the second moment.
+    pub epsilon: f32,
+    /// Decoupled weight decay (times the learning rate).
+    pub weight_decay: f32,
+}
+
+/// Burn's AdamW, its resumed state rebuilt on the CPU and matched to each parameter, its f32
+/// update on flex one pass per parameter (module docs).
 #[derive(Clone)]
-pub struct ResumableAdamW(pub AdamW);
+pub struct ResumableAdamW {
+    burn: AdamW,
+    hyper: Hyper,
+}
+
+impl ResumableAdamW {
+    /// AdamW with these hyper-parameters, without AMSGrad or cautious weight decay (AdamW's
+    /// defaults).
+    pub fn new(hyper: Hyper) -> ResumableAdamW {
+        let burn = AdamWConfig::new()
+            .with_beta_1(hyper.betas[0])
+            .with_beta_2(hyper.betas[1])
+            .with_epsilon(hyper.epsilon)
+            .with_weight_decay(hyper.weight_decay)
+            .build();
+        ResumableAdamW { burn, hyper }
+    }
+}
 
 /// AdamW's state of one parameter; rebuilt from a checkpoint on the CPU device.
 #[derive(Clone)]
@@ -75,13 +115,75 @@ impl Optimizer for ResumableAdamW {
         state: Option<Self::State<D>>,
     ) -> (Tensor<D>, Option<Self::State<D>>) {
         let state = state.map(|s| matched(s.0, &tensor.device(), tensor.dtype()));
-        let (tensor, state) = self.0.step(lr, tensor, grad, state);
+        if fusable(&tensor, &grad, state.as_ref()) {
+            let (tensor, state) = fused_step(self.hyper, lr, tensor, grad, state);
+            return (tensor, Some(ResumableState(state)));
+        }
+        let (tensor, state) = self.burn.step(lr, tensor, grad, state);
         (tensor, state.map(ResumableState))
     }
 
     fn to_device<const D: usize>(state: Self::State<D>, device: &Device) -> Self::State<D> {
         ResumableState(AdamW::to_device(state.0, device))
     }
+}
+
+/// Whether [`fused_step`] applies: an f32 parameter, its gradient and moments on flex without
+/// autodiff (where the optimizer runs), no AMSGrad maximum.
+fn fusable<const D: usize>(tensor: &Tensor<D>, grad: &Tensor<D>, state: Option<&AdamWState<D>>) -> bool {
+    let device = tensor.device();
+    let on_cpu = |t: &Tensor<D>| t.dtype() == DType::F32 && t.device() == device;
+    let moments = state.is_none_or(|s| {
+        let m = &s.momentum;
+        on_cpu(&m.moment_1) && on_cpu(&m.moment_2) && m.max_moment_2.is_none()
+    });
+    device == Device::flex() && !device.is_autodiff() && on_cpu(tensor) && on_cpu(grad) && moments
+}
+
+/// Elements per task of the fused update.
+const TASK_ELEMENTS: usize = 1 << 14;
+
+/// The f32 values of a tensor (without a copy where flex holds them alone and contiguous).
+fn f32_values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().try_into_vec::<f32>().expect("f32 values (checked by `fusable`)")
+}
+
+/// One AdamW step of `tensor` as burn-optim 0.22.1's `AdamW::step` computes it, element by
+/// element: `m1 = b1 m1 + (1 - b1) g`, `m2 = b2 m2 + (1 - b2) g^2` (on the first step without
+/// the old moments), `delta = (m1 / (1 - b1^t)) / (sqrt(m2 / (1 - b2^t)) + eps)`, the weight
+/// decayed by `1 - lr wd` where that is not 1, then `- lr delta`.
+fn fused_step<const D: usize>(
+    hyper: Hyper,
+    lr: LearningRate,
+    tensor: Tensor<D>,
+    grad: Tensor<D>,
+    state: Option<AdamWState<D>>,
+) -> (Tensor<D>, AdamWState<D>) {
+    let (shape, device) = (tensor.shape(), tensor.device());
+    let [b1, b2] = hyper.betas;
+    let (f1, f2) = (1.0 - b1, 1.0 - b2);
+    let (mut p, g) = (f32_values(tensor), f32_values(grad));
+    let (time, mut m1, mut m2, first) = match state {
+        Some(s) => (s.momentum.time + 1, f32_values(s.momentum.moment_1), f32_values(s.momentum.moment_2), false),
+        None => (1, vec![0.0; p.len()], vec![0.0; p.len()], true),
+    };
+    let t = time as i32;
+    let (c1, c2) = (1f32 - b1.powi(t), 1f32 - b2.powi(t));
+    let decay_rate = lr * f64::from(hyper.weight_decay);
+    let keep = (decay_rate != 0.0).then_some((1.0 - decay_rate) as f32);
+    let lr = lr as f32;
+    let moments = m1.par_chunks_mut(TASK_ELEMENTS).zip(m2.par_chunks_mut(TASK_ELEMENTS));
+    p.par_chunks_mut(TASK_ELEMENTS).zip(moments).zip(g.par_chunks(TASK_ELEMENTS)).for_each(|((p, (m1, m2)), g)| {
+        for (((p, m1), m2), &g) in p.iter_mut().zip(m1.iter_mut()).zip(m2.iter_mut()).zip(g) {
+            (*m1, *m2) = if first { (g * f1, g * g * f2) } else { (*m1 * b1 + g * f1, *m2 * b2 + g * g * f2) };
+            let delta = (*m1 / c1) / ((*m2 / c2).sqrt() + hyper.epsilon);
+            let decayed = keep.map_or(*p, |k| *p * k);
+            *p = decayed - delta * lr;
+        }
+    });
+    let tensor = |v: Vec<f32>| Tensor::<D>::from_data(TensorData::new(v, shape.clone()), &device);
+    let momentum = AdaptiveMomentumState { time, moment_1: tensor(m1), moment_2: tensor(m2), max_moment_2: None };
+    (tensor(p), AdamWState { momentum })
 }
 
 #[cfg(test)]
@@ -141,10 +243,60 @@ mod tests {
                 max_moment_2: None,
             },
         });
-        let optim = ResumableAdamW(burn::optim::AdamWConfig::new().build());
+        let optim = ResumableAdamW::new(HYPER);
         let (param, grad) = (bf16(&[1.0, -1.0], &cpu), bf16(&[0.5, 0.5], &cpu));
         let (updated, state) = optim.step(1e-3, param, grad, Some(state));
         assert_eq!(updated.dtype(), DType::BF16);
         assert_eq!(state.expect("a state").0.momentum.moment_1.dtype(), DType::BF16);
+    }
+
+    const HYPER: Hyper = Hyper { betas: [0.9, 0.999], epsilon: 1e-8, weight_decay: 0.1 };
+
+    /// Three steps of the fused update against Burn's AdamW from the same values: the
+    /// parameters and both moments equal to the bit, with weight decay and without.
+    #[test]
+    fn the_fused_update_is_burns_adamw_to_the_bit() {
+        let cpu = Device::flex();
+        for weight_decay in [0.1, 0.0] {
+            let hyper = Hyper { weight_decay, ..HYPER };
+            let ours = ResumableAdamW::new(hyper);
+            let burn = AdamWConfig::new().with_epsilon(1e-8).with_weight_decay(weight_decay).build();
+            // 40,000 values: three tasks.
+            let values = |seed: u32| -> Vec<f32> {
+                (0..40_000u32)
+                    .map(|i| ((i.wrapping_mul(2_654_435_761) ^ seed) % 20_011) as f32 / 9_000.0 - 1.1)
+                    .collect()
+            };
+            let t = |v: Vec<f32>| Tensor::<2>::from_data(TensorData::new(v, [200, 200]), &cpu);
+            let (mut a, mut b) = (t(values(1)), t(values(1)));
+            let (mut sa, mut sb): (Option<ResumableState<2>>, Option<AdamWState<2>>) = (None, None);
+            for step in 0..3u32 {
+                let g = t(values(7 + step));
+                assert!(fusable(&a, &g, sa.as_ref().map(|s| &s.0)));
+                (a, sa) = ours.step(1e-2, a, g.clone(), sa);
+                (b, sb) = burn.step(1e-2, b, g, sb);
+                let bits = |t: &Tensor<2>| {
+                    t.to_data().try_to_vec::<f32>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+                };
+                let (ma, mb) = (&sa.as_ref().unwrap().0.momentum, &sb.as_ref().unwrap().momentum);
+                assert_eq!(ma.time, mb.time);
+                assert!(bits(&a) == bits(&b), "parameters differ at step {step} (weight decay {weight_decay})");
+                assert!(
+                    bits(&ma.moment_1) == bits(&mb.moment_1) && bits(&ma.moment_2) == bits(&mb.moment_2),
+                    "moments"
+                );
+            }
+        }
+    }
+
+    /// A bf16 parameter is not the fused update's: Burn's AdamW takes it.
+    #[test]
+    fn a_bf16_parameter_takes_burns_update() {
+        let cpu = Device::flex();
+        let (p, g) = (bf16(&[1.0, -1.0], &cpu), bf16(&[0.5, 0.5], &cpu));
+        assert!(!fusable(&p, &g, None));
+        let f32s = Tensor::<1>::from_data(TensorData::from([1.0f32, -1.0]), &cpu);
+        assert!(fusable(&f32s, &f32s.clone(), None));
+        assert!(!fusable(&f32s, &p, None));
     }
 }

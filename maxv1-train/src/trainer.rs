@@ -11,7 +11,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use burn::module::Module;
-use burn::optim::{AdamWConfig, ModuleOptimizer};
+use burn::optim::ModuleOptimizer;
 use burn::tensor::Device;
 use maxv1_data::index::{IndexRecord, read_index};
 use maxv1_data::prompt::PromptBuilder;
@@ -26,7 +26,7 @@ use maxv1_model::hub::{HubEnv, ModelSource};
 use maxv1_model::planner::{HEAD_FILE, MaxV1, Mode, NUM_WAYPOINTS, Processor, WaypointHead};
 use serde::{Deserialize, Serialize};
 
-use crate::adamw::ResumableAdamW;
+use crate::adamw::{Hyper, ResumableAdamW};
 use crate::augment::{Draw, view_of};
 use crate::checkpoint::{
     OPTIMIZER_FILE, TINY_INIT_DIR, TrainState, first_non_finite, read_state, resolve, save_step, save_to, update_state,
@@ -341,14 +341,9 @@ fn load_model(cfg: &TrainConfig, resume: bool, model_dir: &Path, device: &Device
     }
     let parameters = model.num_params();
     let trainable_parameters = crate::lora::trainable_parameters(&model);
-    let adamw = AdamWConfig::new()
-        .with_beta_1(cfg.betas[0])
-        .with_beta_2(cfg.betas[1])
-        .with_epsilon(cfg.eps)
-        .with_weight_decay(cfg.weight_decay)
-        .build();
+    let hyper = Hyper { betas: cfg.betas, epsilon: cfg.eps, weight_decay: cfg.weight_decay };
     // Global-norm clipping is the trainer's own (`gradients`), so the optimizer has none.
-    let mut optim = ModuleOptimizer::from(ResumableAdamW(adamw));
+    let mut optim = ModuleOptimizer::from(ResumableAdamW::new(hyper));
     if resume {
         let p = model_dir.join(OPTIMIZER_FILE);
         optim = optim
