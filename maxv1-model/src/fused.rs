@@ -125,7 +125,9 @@ fn node<const N: usize, K: Backward<Flex, N>>(
 /// `y = x / d * w`; backward, with `u = g * w`, `dx = u / d - x sum(u x) / (n d^3)` and
 /// `dw = sum over rows of g x / d`.
 pub(crate) fn rms_norm<const D: usize>(x: Tensor<D>, w: Tensor<1>, eps: f64) -> Tensor<D> {
-    match path(&[operand(&x), operand(&w)]) {
+    // Rows of the weight's length, at least one value each; anything else is Burn's to refuse.
+    let rows_fit = x.dims()[D - 1] == w.dims()[0] && w.dims()[0] > 0;
+    match if rows_fit { path(&[operand(&x), operand(&w)]) } else { Path::Composed } {
         Path::Composed => composed_rms_norm(x, w, eps),
         Path::Plain => {
             let (x, w) = (plain(x), plain(w));
@@ -331,7 +333,7 @@ pub(crate) enum Keys {
 pub(crate) fn masked_softmax(scores: Tensor<4>, scale: f64, keys: Keys) -> Tensor<4> {
     let [.., queries, n] = scores.dims();
     let scale32 = scale as f32;
-    match path(&[operand(&scores)]) {
+    match if n > 0 && queries > 0 { path(&[operand(&scores)]) } else { Path::Composed } {
         Path::Composed => composed_masked_softmax(scores, scale, keys),
         Path::Plain => {
             let s = plain(scores);
