@@ -23,12 +23,8 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 use rayon::prelude::*;
 
-use burn::backend::autodiff::checkpoint::base::Checkpointer;
-use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
-use burn::backend::autodiff::grads::Gradients;
-use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::Flex;
 use burn::backend::flex::FlexTensor;
-use burn::backend::{Autodiff, Flex};
 use burn::tensor::{DType, Tensor, TensorData};
 
 use crate::device::flex_kernels;
@@ -118,16 +114,10 @@ fn load(name: &str) -> std::result::Result<Blas, String> {
     Ok(Blas { name: name.to_string(), sgemm, calls: AtomicUsize::new(0), _library: library })
 }
 
-/// The open BLAS, where there is one and `x [M, K]` times `K x N` weights qualifies for it
-/// (see the module docs).
-pub(crate) fn for_product(x: &Tensor<2>, k: usize, n: usize) -> Option<&'static Blas> {
-    let [m, _] = x.dims();
-    let qualifies = m > 1
-        && sizes_fit([m, k, n])
-        && m.saturating_mul(k).saturating_mul(n) >= MIN_FLOPS
-        && x.dtype() == DType::F32
-        && flex_kernels(&x.device());
-    opened().filter(|_| qualifies)
+/// The open BLAS, where there is one and an `M x K x N` product of flex f32 tensors
+/// ([`crate::product::for_product`]) qualifies for it (see the module docs).
+pub(crate) fn for_blas(m: usize, k: usize, n: usize) -> Option<&'static Blas> {
+    opened().filter(|_| sizes_fit([m, k, n]) && m.saturating_mul(k).saturating_mul(n) >= MIN_FLOPS)
 }
 
 /// Every size of a product from 1 to CBLAS's `i32` bound.
@@ -180,7 +170,7 @@ impl Blas {
     /// `x [M, K] W [K, N] (+ b [N])` through the library, for f32 tensors on flex (any strides),
     /// under autodiff (without Burn's checkpointing) or not; the error names the operand and the
     /// bound it broke.
-    pub fn matmul(&self, x: Tensor<2>, w: Tensor<2>, bias: Option<Tensor<1>>) -> Result<Tensor<2>> {
+    pub fn matmul(&'static self, x: Tensor<2>, w: Tensor<2>, bias: Option<Tensor<1>>) -> Result<Tensor<2>> {
         let ([m, k], [kw, n]) = (x.dims(), w.dims());
         let bad = |what: String| Err(ModelError::Backend(format!("{ENV} product: {what}")));
         if k != kw || bias.as_ref().is_some_and(|b| b.dims() != [n]) {
@@ -201,7 +191,7 @@ impl Blas {
         if !sizes_fit([m, k, n]) {
             return bad(format!("[{m}, {k}] x [{k}, {n}]: every size from 1 to {}", i32::MAX));
         }
-        Ok(self.product(x, w, bias))
+        Ok(crate::product::Engine::Library(self).product(x, w, bias))
     }
 
     /// How many products this library has computed in this process.
@@ -209,50 +199,9 @@ impl Blas {
         self.calls.load(Ordering::Relaxed)
     }
 
-    /// `x [M, K] W [K, N] (+ b [N])`, f32 on flex, under autodiff ([`Blas::tracked_product`]) or
-    /// not.
-    pub(crate) fn product(&self, x: Tensor<2>, w: Tensor<2>, bias: Option<Tensor<1>>) -> Tensor<2> {
-        if !x.device().is_autodiff() {
-            return self.plain_product(x, w, bias);
-        }
-        let out = self.tracked_product(x, w);
-        match bias {
-            Some(b) => out + b.unsqueeze(),
-            None => out,
-        }
-    }
-
-    /// `x W` as a node of Burn's graph whose backward pass runs through the library as well.
-    fn tracked_product(&self, x: Tensor<2>, w: Tensor<2>) -> Tensor<2> {
-        let tracked = |t: Tensor<2>| {
-            t.try_into_primitive::<Autodiff<Flex>>()
-                .expect("a flex tensor under autodiff without checkpointing (checked by `for_product`)")
-        };
-        let (x, w) = (tracked(x), tracked(w));
-        let (x_tracked, w_tracked) = (x.is_tracked(), w.is_tracked());
-        let out = match ProductBackward.prepare::<NoCheckpointing>([x.node(), w.node()]).compute_bound().stateful() {
-            OpsKind::Tracked(prep) => {
-                let (x, w) = (x.into_primitive(), w.into_primitive());
-                // Each gradient keeps only what it reads: a frozen weight keeps no activations.
-                let state = (w_tracked.then(|| x.clone()), x_tracked.then(|| w.clone()));
-                prep.finish(state, self.flex_product(plain(x), plain(w)))
-            }
-            OpsKind::UnTracked(prep) => {
-                prep.finish(self.flex_product(plain(x.into_primitive()), plain(w.into_primitive())))
-            }
-        };
-        Tensor::from_primitive::<Autodiff<Flex>>(out)
-    }
-
-    /// [`Blas::plain_product`] as flex's own tensor, which the autodiff graph holds.
-    fn flex_product(&self, x: Tensor<2>, w: Tensor<2>) -> FlexTensor {
-        let out = self.plain_product(x, w, None);
-        out.try_into_primitive::<Flex>().expect("the product is a flex tensor")
-    }
-
     /// `x [M, K] W [K, N] (+ b [N])`, f32 on flex without autodiff. The bias is written into the
     /// output first and the product added onto it (`beta = 1`), so it costs no pass of its own.
-    fn plain_product(&self, x: Tensor<2>, w: Tensor<2>, bias: Option<Tensor<1>>) -> Tensor<2> {
+    pub(crate) fn plain_product(&self, x: Tensor<2>, w: Tensor<2>, bias: Option<Tensor<1>>) -> Tensor<2> {
         let ([m, k], [_, n]) = (x.dims(), w.dims());
         let device = x.device();
         self.calls.fetch_add(1, Ordering::Relaxed);
@@ -294,35 +243,6 @@ impl Blas {
             }
         });
         Tensor::from_data(TensorData::new(out, [m, n]), &device)
-    }
-}
-
-/// A flex tensor of the graph as a tensor of its own (no autodiff), for [`Blas::flex_product`].
-fn plain(t: FlexTensor) -> Tensor<2> {
-    Tensor::from_primitive::<Flex>(t)
-}
-
-/// The backward pass of [`Blas::tracked_product`]: the gradient `g` of `x W` gives the input's,
-/// `g W^T`, and the weight's, `x^T g`, each a product of the same size as the forward's, through
-/// the library that computed the forward (transposed views, no copies: [`Operand::of`]).
-#[derive(Debug)]
-struct ProductBackward;
-
-impl Backward<Flex, 2> for ProductBackward {
-    /// `(x, W)`, each kept only where the other factor's gradient is wanted.
-    type State = (Option<FlexTensor>, Option<FlexTensor>);
-
-    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _: &mut Checkpointer) {
-        let blas = opened().expect("the BLAS that computed the forward product stays open");
-        let [x_node, w_node] = ops.parents;
-        let g = grads.consume::<Flex>(&ops.node);
-        let (x, w) = ops.state;
-        if let (Some(node), Some(w)) = (x_node, w) {
-            grads.register::<Flex>(node.id, blas.flex_product(plain(g.clone()), plain(w).transpose()));
-        }
-        if let (Some(node), Some(x)) = (w_node, x) {
-            grads.register::<Flex>(node.id, blas.flex_product(plain(x).transpose(), plain(g)));
-        }
     }
 }
 

@@ -34,7 +34,8 @@ const BLOCKED_MIN: usize = 1 << 22;
 /// core. The blocks are fixed by the shape, not the thread count, so the values do not depend
 /// on the machine; they differ from the uncut product by float summation order only.
 ///
-/// Products of several rows go to a system BLAS where one is open ([`crate::blas`]).
+/// Products of several rows on flex go to a system BLAS where one is open, else to the `gemm`
+/// crate into an uncleared output ([`crate::product`]).
 ///
 /// A weight with a LoRA adapter (Burn's `apply_lora`) is not merged: `x W + s (x A) B`, as PEFT
 /// computes a LoRA layer (`peft/tuners/lora/layer.py` @ 0.22.0, `Linear.forward`: the base
@@ -61,8 +62,8 @@ pub(crate) fn project(linear: &Linear, x: Tensor<2>) -> Tensor<2> {
 /// `x W + b` (`W: [K, N]`) through the BLAS, by row blocks, or as `Linear::forward` computes it.
 fn product(x: Tensor<2>, w: Tensor<2>, bias: Option<Tensor<1>>) -> Tensor<2> {
     let [k, n] = w.dims();
-    if let Some(blas) = crate::blas::for_product(&x, k, n) {
-        return blas.product(x, w, bias);
+    if let Some(engine) = crate::product::for_product(&x, k, n) {
+        return engine.product(x, w, bias);
     }
     if !by_blocks(&x, k, k * n) {
         return burn::tensor::module::linear(x, w, bias);
@@ -81,8 +82,8 @@ fn product(x: Tensor<2>, w: Tensor<2>, bias: Option<Tensor<1>>) -> Tensor<2> {
 /// output is the dot product the uncut product computes.
 pub(crate) fn times_transposed(x: Tensor<2>, e: Tensor<2>) -> Tensor<2> {
     let [n, k] = e.dims();
-    if let Some(blas) = crate::blas::for_product(&x, k, n) {
-        return blas.product(x, e.transpose(), None);
+    if let Some(engine) = crate::product::for_product(&x, k, n) {
+        return engine.product(x, e.transpose(), None);
     }
     if !by_blocks(&x, n, k * n) {
         return x.matmul(e.transpose());

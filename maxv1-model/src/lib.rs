@@ -58,6 +58,7 @@ pub mod planner;
 pub mod positions;
 pub mod preprocess;
 pub mod presets;
+mod product;
 pub mod qwen_vl;
 pub mod text;
 pub mod vision;
