@@ -33,7 +33,7 @@ use crate::device::flex_kernels;
 type Graph = Autodiff<Flex>;
 
 /// A tensor of flex's autodiff graph.
-type GraphTensor = <Float as BackendPrimitive<Graph>>::Primitive;
+pub(crate) type GraphTensor = <Float as BackendPrimitive<Graph>>::Primitive;
 
 /// Elements one task of rayon's takes: whole rows of about 64 KiB.
 const TASK_ELEMENTS: usize = 1 << 14;
@@ -88,21 +88,24 @@ fn plain<const D: usize>(t: Tensor<D>) -> FlexTensor {
     contiguous(t.try_into_primitive::<Flex>().expect("a flex tensor without autodiff (`path`)"))
 }
 
-fn graph<const D: usize>(t: Tensor<D>) -> GraphTensor {
+pub(crate) fn graph<const D: usize>(t: Tensor<D>) -> GraphTensor {
     t.try_into_primitive::<Graph>().expect("a flex tensor under autodiff without Burn's checkpointing (`path`)")
 }
 
-/// `forward` of the operands' values as one node of the graph whose backward is `kernel`'s,
-/// with the state `keep` makes of the operands, whether each is tracked, and the output.
-fn node<const N: usize, K: Backward<Flex, N>>(
+/// `forward` of the operands' values (each as `input` gives it: [`contiguous`] for the row
+/// kernels, as it is for the products of `product`) as one node of the graph whose backward is
+/// `kernel`'s, with the state `keep` makes of the operands, whether each is tracked, and the
+/// output.
+pub(crate) fn node<const N: usize, K: Backward<Flex, N>>(
     kernel: K,
     operands: [GraphTensor; N],
+    input: fn(FlexTensor) -> FlexTensor,
     forward: impl FnOnce(&[FlexTensor; N]) -> FlexTensor,
     keep: impl FnOnce([FlexTensor; N], [bool; N], &FlexTensor) -> K::State,
 ) -> GraphTensor {
     let nodes = operands.each_ref().map(|t| t.node());
     let tracked = operands.each_ref().map(|t| t.is_tracked());
-    let inputs = operands.map(|t| contiguous(t.into_primitive()));
+    let inputs = operands.map(|t| input(t.into_primitive()));
     let out = forward(&inputs);
     match kernel.prepare::<NoCheckpointing>(nodes).compute_bound().stateful() {
         OpsKind::Tracked(prep) => {
@@ -137,7 +140,13 @@ pub(crate) fn rms_norm<const D: usize>(x: Tensor<D>, w: Tensor<1>, eps: f64) -> 
             let eps = eps as f32;
             let forward = |[x, w]: &[FlexTensor; 2]| shaped_as(rms_forward(values(x), values(w), eps), x);
             let keep = |[x, w]: [FlexTensor; 2], [_, w_tracked]: [bool; 2], _: &FlexTensor| (x, w, w_tracked);
-            Tensor::from_primitive::<Graph>(node(RmsNormBackward { eps }, [graph(x), graph(w)], forward, keep))
+            Tensor::from_primitive::<Graph>(node(
+                RmsNormBackward { eps },
+                [graph(x), graph(w)],
+                contiguous,
+                forward,
+                keep,
+            ))
         }
     }
 }
@@ -247,7 +256,7 @@ pub(crate) fn swiglu<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> Tensor<D> {
         Path::Graph => {
             let forward = |[a, b]: &[FlexTensor; 2]| shaped_as(swiglu_forward(values(a), values(b)), a);
             let keep = |[a, b]: [FlexTensor; 2], _: [bool; 2], _: &FlexTensor| (a, b);
-            Tensor::from_primitive::<Graph>(node(SwigluBackward, [graph(a), graph(b)], forward, keep))
+            Tensor::from_primitive::<Graph>(node(SwigluBackward, [graph(a), graph(b)], contiguous, forward, keep))
         }
     }
 }
@@ -343,7 +352,7 @@ pub(crate) fn masked_softmax(scores: Tensor<4>, scale: f64, keys: Keys) -> Tenso
             let forward = |[s]: &[FlexTensor; 1]| shaped_as(softmax_forward(values(s), queries, n, scale32, keys), s);
             let keep = |_: [FlexTensor; 1], _: [bool; 1], out: &FlexTensor| out.clone();
             let kernel = SoftmaxBackward { scale: scale32, queries };
-            Tensor::from_primitive::<Graph>(node(kernel, [graph(scores)], forward, keep))
+            Tensor::from_primitive::<Graph>(node(kernel, [graph(scores)], contiguous, forward, keep))
         }
     }
 }

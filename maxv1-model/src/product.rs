@@ -13,15 +13,15 @@
 //! `burn::tensor::module::linear` under autodiff).
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
-use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
 use burn::backend::autodiff::grads::Gradients;
-use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::autodiff::ops::{Backward, Ops};
 use burn::backend::flex::FlexTensor;
 use burn::backend::{Autodiff, Flex};
 use burn::tensor::{DType, Tensor, TensorData};
 
 use crate::blas::Blas;
 use crate::device::flex_kernels;
+use crate::fused::{graph, node};
 
 /// burn-flex's `PARALLEL_THRESHOLD` (0.22.1, `ops/matmul.rs`): products of fewer multiply-adds
 /// run on the calling thread, larger ones on rayon's workers inside `gemm`.
@@ -58,38 +58,29 @@ impl std::fmt::Debug for Engine {
 
 impl Engine {
     /// `x [M, K] W [K, N] (+ b [N])`, f32 on flex, under autodiff or not: the forward and the
-    /// two gradients of the product through this engine, the bias as Burn adds it.
+    /// two gradients of the product through this engine, the bias as Burn adds it (the BLAS
+    /// folds it into its product where there is no graph).
     pub(crate) fn product(self, x: Tensor<2>, w: Tensor<2>, bias: Option<Tensor<1>>) -> Tensor<2> {
-        if let (Engine::Library(blas), false) = (self, x.device().is_autodiff()) {
-            return blas.plain_product(x, w, bias);
-        }
-        let out = if x.device().is_autodiff() { self.tracked(x, w) } else { plain(self.flex_product(x, w)) };
+        let out = match (self, x.device().is_autodiff()) {
+            (Engine::Library(blas), false) => return blas.plain_product(x, w, bias),
+            (Engine::Crate, false) => plain(self.flex_product(x, w)),
+            (_, true) => self.tracked(x, w),
+        };
         match bias {
             Some(b) => out + b.unsqueeze(),
             None => out,
         }
     }
 
-    /// `x W` as a node of Burn's graph whose backward pass runs through this engine as well.
+    /// `x W` as a node of Burn's graph whose backward pass runs through this engine as well
+    /// (the operands as they are: the products read any strides).
     fn tracked(self, x: Tensor<2>, w: Tensor<2>) -> Tensor<2> {
-        let tracked = |t: Tensor<2>| {
-            t.try_into_primitive::<Autodiff<Flex>>()
-                .expect("a flex tensor under autodiff without checkpointing (checked by `for_product`)")
+        let forward = |[x, w]: &[FlexTensor; 2]| self.flex_product(plain(x.clone()), plain(w.clone()));
+        // Each gradient keeps only what it reads: a frozen weight keeps no activations.
+        let keep = |[x, w]: [FlexTensor; 2], [x_tracked, w_tracked]: [bool; 2], _: &FlexTensor| {
+            (w_tracked.then_some(x), x_tracked.then_some(w))
         };
-        let (x, w) = (tracked(x), tracked(w));
-        let (x_tracked, w_tracked) = (x.is_tracked(), w.is_tracked());
-        let node = ProductBackward(self).prepare::<NoCheckpointing>([x.node(), w.node()]).compute_bound().stateful();
-        let out = match node {
-            OpsKind::Tracked(prep) => {
-                let (x, w) = (x.into_primitive(), w.into_primitive());
-                // Each gradient keeps only what it reads: a frozen weight keeps no activations.
-                let state = (w_tracked.then(|| x.clone()), x_tracked.then(|| w.clone()));
-                prep.finish(state, self.flex_product(plain(x), plain(w)))
-            }
-            OpsKind::UnTracked(prep) => {
-                prep.finish(self.flex_product(plain(x.into_primitive()), plain(w.into_primitive())))
-            }
-        };
+        let out = node(ProductBackward(self), [graph(x), graph(w)], std::convert::identity, forward, keep);
         Tensor::from_primitive::<Autodiff<Flex>>(out)
     }
 
@@ -120,12 +111,12 @@ fn plain(t: FlexTensor) -> Tensor<2> {
 /// A 2-D f32 operand's first value, rows, columns and strides, where every value it reaches lies
 /// in its storage with non-negative strides; `None` sends the product to flex.
 fn strided(t: &FlexTensor) -> Option<(*const f32, [usize; 2], isize, isize)> {
-    let (rows, cols, s0, s1) = t.layout().as_2d_strides()?;
+    let (rows, cols, s0, s1) = t.layout().as_2d_strides().filter(|&(rows, cols, ..)| rows > 0 && cols > 0)?;
     let offset = t.layout().start_offset();
     let values = t.storage::<f32>();
     let reach = |extent: usize, stride: isize| usize::try_from(stride).ok().and_then(|s| s.checked_mul(extent - 1));
     let last = offset.checked_add(reach(rows, s0)?)?.checked_add(reach(cols, s1)?)?;
-    (rows > 0 && cols > 0 && last < values.len()).then(|| (values[offset..].as_ptr(), [rows, cols], s0, s1))
+    (last < values.len()).then(|| (values[offset..].as_ptr(), [rows, cols], s0, s1))
 }
 
 /// `x [M, K] W [K, N]` by `gemm::gemm` with the arguments of burn-flex's `matmul_2d_strided`
