@@ -29,9 +29,10 @@ use std::collections::BTreeMap;
 use burn::tensor::activation::softmax;
 use burn::tensor::module::attention;
 use burn::tensor::ops::AttentionModuleOptions;
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::{Device, Tensor};
 
-use crate::fused::{Keys, masked_softmax};
+use crate::fused::{Keys, gather, masked_softmax};
+use crate::product::batched;
 
 /// The most score elements (over all heads) one block holds: 2^24, 64 MiB in f32.
 pub const SCORE_BUDGET: usize = 1 << 24;
@@ -49,7 +50,7 @@ fn sdpa(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, scale: f64, keys: Keys) -> Ten
         let head_dim = q.dims()[3];
         return attention(q, k, v, None, None, options(scale, false, head_dim));
     }
-    masked_softmax(q.matmul(k.swap_dims(2, 3)), scale, keys).matmul(v)
+    batched(masked_softmax(batched(q, k.swap_dims(2, 3)), scale, keys), v)
 }
 
 /// Whether `device` runs attention through Burn's fused op: without autodiff, on a backend whose
@@ -74,45 +75,50 @@ fn options(scale: f64, is_causal: bool, head_dim: usize) -> AttentionModuleOptio
 /// - returns `[heads, N, hd]`
 pub fn segment_attention(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, cu: &[usize], scale: f64) -> Tensor<3> {
     let [h, n, d] = q.dims();
-    let device = q.device();
     let mut by_len: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
     for w in cu.windows(2).filter(|w| w[1] > w[0]) {
         by_len.entry(w[1] - w[0]).or_default().push(w[0]);
     }
+    // Token-major `[N, heads, hd]` (the vision tower's own layout, so a view), the segments
+    // of each length one after the other: every batch of them is then a run of whole rows.
+    let order: Vec<usize> =
+        by_len.iter().flat_map(|(&len, starts)| starts.iter().flat_map(move |&s| s..s + len)).collect();
+    let in_order = order.len() == n && order.iter().enumerate().all(|(i, &o)| i == o);
+    let [q, k, v] = [q, k, v].map(|t| {
+        let t = t.swap_dims(0, 1);
+        if in_order { t } else { gather(t, 0, &order) }
+    });
     let mut outs = Vec::new();
-    let mut order: Vec<i64> = Vec::with_capacity(n);
+    let mut at = 0;
     for (len, starts) in by_len {
         // Segments per batch within the budget; a segment over it alone goes by query chunks.
         let per_batch = SCORE_BUDGET / (h * len * len).max(1);
         if per_batch == 0 {
-            for s in starts {
-                let [qs, ks, vs] = [&q, &k, &v].map(|t| t.clone().narrow(1, s, len));
-                outs.push(chunked(qs, ks, vs, scale, None));
-                order.extend((s..s + len).map(|i| i as i64));
+            for _ in starts {
+                let [qs, ks, vs] = [&q, &k, &v].map(|t| t.clone().narrow(0, at, len).swap_dims(0, 1));
+                outs.push(chunked(qs, ks, vs, scale, None).swap_dims(0, 1));
+                at += len;
             }
             continue;
         }
         for batch in starts.chunks(per_batch) {
-            let idx: Vec<i64> = batch.iter().flat_map(|&s| (s..s + len).map(|i| i as i64)).collect();
-            let m = idx.len();
-            order.extend_from_slice(&idx);
-            let sel = Tensor::<1, Int>::from_data(TensorData::new(idx, [m]), &device);
-            let group =
-                |t: &Tensor<3>| t.clone().select(1, sel.clone()).reshape([h, batch.len(), len, d]).swap_dims(0, 1);
+            let m = batch.len() * len;
+            let group = |t: &Tensor<3>| t.clone().narrow(0, at, m).reshape([batch.len(), len, h, d]).swap_dims(1, 2);
             let o = sdpa(group(&q), group(&k), group(&v), scale, Keys::All);
-            outs.push(o.swap_dims(0, 1).reshape([h, m, d]));
+            outs.push(o.swap_dims(1, 2).reshape([m, h, d]));
+            at += m;
         }
     }
-    let out = Tensor::cat(outs, 1);
-    if order.iter().enumerate().all(|(i, &o)| o == i as i64) {
-        return out;
+    let out = if outs.len() == 1 { outs.pop().expect("one batch") } else { Tensor::cat(outs, 0) };
+    if in_order {
+        return out.swap_dims(0, 1);
     }
     // out[order[i]] = cat[i]
-    let mut inverse = vec![0i64; n];
+    let mut inverse = vec![0; n];
     for (i, &o) in order.iter().enumerate() {
-        inverse[o as usize] = i as i64;
+        inverse[o] = i;
     }
-    out.select(1, Tensor::<1, Int>::from_data(TensorData::new(inverse, [n]), &device))
+    gather(out, 0, &inverse).swap_dims(0, 1)
 }
 
 /// Causal attention of `l` new queries over `past + l` keys (the KV cache, then the new
@@ -172,6 +178,8 @@ fn chunked(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, scale: f64, causal: Option<
 #[cfg(test)]
 mod tests {
     use burn::tensor::Device;
+
+    use burn::tensor::TensorData;
 
     use super::*;
     use crate::test_support::{max_diff, random};

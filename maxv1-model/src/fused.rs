@@ -1,5 +1,6 @@
 //! RMSNorm, SwiGLU's gate and attention's scaled, causally masked softmax as one pass over the
-//! rows each, forward and backward, on flex in f32.
+//! rows each, forward and backward, on flex in f32; and gathers that take no slice twice
+//! ([`gather`]) as parallel copies both ways.
 //!
 //! Burn 0.22 composes them from element-wise tensor operations: RMSNorm from six (`powi`,
 //! `mean_dim`, `add_scalar`, `sqrt`, `div`, `mul`), `silu(a) * b` from three, and under autodiff
@@ -439,6 +440,105 @@ impl Backward<Flex, 1> for SoftmaxBackward {
     }
 }
 
+// ---------------------------------------------------------------------------------------------
+// Gathers without repeats
+// ---------------------------------------------------------------------------------------------
+
+/// `t.select(dim, index)` for an `index` that names no slice twice: the vision tower's window
+/// order and its inverse, the attention's segments grouped by length and back, the prompt's
+/// embeddings with the image's rows put in.
+///
+/// Fused, forward and backward are each one parallel copy of whole slices: as no slice is taken
+/// twice, the gradient of slice `index[i]` is the output gradient's slice `i` alone (the slices
+/// not taken get zeros), where Burn's `select` backward clears a tensor of the input's size and
+/// adds into it slice by slice on the calling thread (`select_add`). An index with repeats, or
+/// one past the axis, is Burn's `select` (which refuses the latter).
+pub(crate) fn gather<const D: usize>(t: Tensor<D>, dim: usize, index: &[usize]) -> Tensor<D> {
+    let size = t.dims()[dim];
+    let distinct = {
+        let mut taken = vec![false; size];
+        index.iter().all(|&i| i < size && !std::mem::replace(&mut taken[i], true))
+    };
+    let operands = [operand(&t)];
+    match if distinct && !index.is_empty() { path(&operands) } else { Path::Composed } {
+        Path::Composed => {
+            let device = t.device();
+            let index = index.iter().map(|&i| i as i64).collect::<Vec<_>>();
+            t.select(
+                dim,
+                Tensor::<1, burn::tensor::Int>::from_data(TensorData::new(index.clone(), [index.len()]), &device),
+            )
+        }
+        Path::Plain => {
+            let t = plain(t);
+            let sources: Vec<Option<usize>> = index.iter().map(|&i| Some(i)).collect();
+            Tensor::from_primitive::<Flex>(gathered(&t, dim, &sources))
+        }
+        Path::Graph => {
+            let sources: Vec<Option<usize>> = index.iter().map(|&i| Some(i)).collect();
+            let forward = |[t]: &[FlexTensor; 1]| gathered(t, dim, &sources);
+            let mut back = vec![None; size];
+            for (i, &j) in index.iter().enumerate() {
+                back[j] = Some(i);
+            }
+            let kernel = GatherBackward { dim, sources: back };
+            Tensor::from_primitive::<Graph>(node(kernel, [graph(t)], contiguous, forward, |_, _, _| ()))
+        }
+    }
+}
+
+/// The contiguous tensor `t` with axis `dim` rebuilt from `sources`: slice `j` is `t`'s slice
+/// `sources[j]`, or zeros for `None`; the slices copied in parallel into an uncleared output.
+fn gathered(t: &FlexTensor, dim: usize, sources: &[Option<usize>]) -> FlexTensor {
+    let mut dims = t.layout().shape().to_vec();
+    let (size, inner) = (dims[dim], dims[dim + 1..].iter().product::<usize>());
+    dims[dim] = sources.len();
+    let x = values(t);
+    let len = dims.iter().product::<usize>();
+    let mut out: Vec<f32> = Vec::with_capacity(len);
+    if inner > 0 {
+        let rows = task_rows(inner);
+        out.spare_capacity_mut().par_chunks_mut(rows * inner).enumerate().for_each(|(task, out)| {
+            for (r, o) in out.chunks_exact_mut(inner).enumerate() {
+                let row = task * rows + r;
+                let (outer, j) = (row / sources.len(), row % sources.len());
+                match sources[j] {
+                    Some(i) => {
+                        let from = (outer * size + i) * inner;
+                        for (o, &x) in o.iter_mut().zip(&x[from..from + inner]) {
+                            o.write(x);
+                        }
+                    }
+                    None => o.iter_mut().for_each(|o| {
+                        o.write(0.0);
+                    }),
+                }
+            }
+        });
+    }
+    // SAFETY: the chunks cover all `len` values, each written above.
+    unsafe { out.set_len(len) };
+    FlexTensor::from_data(TensorData::new(out, dims))
+}
+
+#[derive(Debug)]
+struct GatherBackward {
+    dim: usize,
+    /// For each slice of the input, the output slice it went to.
+    sources: Vec<Option<usize>>,
+}
+
+impl Backward<Flex, 1> for GatherBackward {
+    type State = ();
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let g = contiguous(grads.consume::<Flex>(&ops.node));
+        if let [Some(node)] = ops.parents {
+            grads.register::<Flex>(node.id, gathered(&g, self.dim, &self.sources));
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -511,6 +611,39 @@ mod tests {
         let cpu = Device::flex();
         let (a, b) = (random([5, 7], 3, &cpu), random([5, 7], 4, &cpu));
         close("values without autodiff", swiglu(a.clone(), b.clone()), composed_swiglu(a, b));
+    }
+
+    /// A gather along each axis against Burn's `select`, values and gradients exactly (copies,
+    /// no arithmetic): a permutation, a subset (the slices not taken get zero gradients), with
+    /// the input used twice so the gradients add; an index with a repeat goes to `select`.
+    #[test]
+    fn a_gather_without_repeats_is_select_values_and_gradients() {
+        let graph = Device::flex().autodiff();
+        let index = |dim: usize, size: usize| -> Vec<usize> {
+            if dim == 1 {
+                (0..size).rev().collect()
+            } else {
+                (0..size).filter(|i| i % 3 != 1).map(|i| (i * 3) % size).collect()
+            }
+        };
+        for dim in 0..3 {
+            let x = leaves([40, 6, 700], 5, 1.0, &graph);
+            let idx = index(dim, x.dims()[dim]);
+            let burn_index = || {
+                let i: Vec<i64> = idx.iter().map(|&i| i as i64).collect();
+                Tensor::<1, burn::tensor::Int>::from_data(TensorData::new(i.clone(), [i.len()]), &graph)
+            };
+            let ours = gather(x.clone(), dim, &idx) * 2.0 + gather(x.clone(), dim, &idx);
+            let burns = x.clone().select(dim, burn_index()) * 2.0 + x.clone().select(dim, burn_index());
+            assert_eq!(max_diff(ours.clone().inner(), burns.clone().inner()), 0.0, "values along {dim}");
+            let (go, gb) = (backward(ours), backward(burns));
+            assert_eq!(max_diff(x.grad(&go).unwrap(), x.grad(&gb).unwrap()), 0.0, "gradients along {dim}");
+        }
+        let cpu = Device::flex();
+        let x = random([5, 3], 1, &cpu);
+        let at = |i: Vec<i64>| Tensor::<1, burn::tensor::Int>::from_data(TensorData::new(i.clone(), [i.len()]), &cpu);
+        assert_eq!(max_diff(gather(x.clone(), 0, &[4, 0, 2]), x.clone().select(0, at(vec![4, 0, 2]))), 0.0);
+        assert_eq!(max_diff(gather(x.clone(), 0, &[1, 1]), x.clone().select(0, at(vec![1, 1]))), 0.0, "a repeat");
     }
 
     /// A causal block whose 300 queries start 10 keys into the sequence, over six tasks (the

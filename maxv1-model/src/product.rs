@@ -183,6 +183,161 @@ impl Backward<Flex, 2> for ProductBackward {
     }
 }
 
+/// `a [.., M, K] b [.., K, N]` of two f32 tensors on flex with the same batch dimensions (the
+/// attention's scores and their mix of values), as burn-flex's `matmul_batched_gemm` computes
+/// it (0.22.1: the operands' strides, its rules for parallel matrices or a parallel batch) but
+/// into an output that is not cleared first; under autodiff one node whose gradients, `g b^T`
+/// and `a^T g`, are two such products of transposed views. Anything else is Burn's `matmul`.
+pub(crate) fn batched<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> Tensor<D> {
+    let (da, db) = (a.dims(), b.dims());
+    let fits = D >= 3
+        && da[..D - 2] == db[..D - 2]
+        && da[D - 1] == db[D - 2]
+        && [da[D - 2], da[D - 1], db[D - 1]].iter().all(|&n| n > 0)
+        && a.dtype() == DType::F32
+        && b.dtype() == DType::F32
+        && flex_kernels(&a.device())
+        && a.device() == b.device();
+    if !fits {
+        return a.matmul(b);
+    }
+    if !a.device().is_autodiff() {
+        return Tensor::from_primitive::<Flex>(flex_batched(flex_of(a), flex_of(b)));
+    }
+    let forward = |[a, b]: &[FlexTensor; 2]| flex_batched(a.clone(), b.clone());
+    let keep = |[a, b]: [FlexTensor; 2], [a_tracked, b_tracked]: [bool; 2], _: &FlexTensor| {
+        (b_tracked.then_some(a), a_tracked.then_some(b))
+    };
+    let out = node(BatchedBackward, [graph(a), graph(b)], std::convert::identity, forward, keep);
+    Tensor::from_primitive::<Autodiff<Flex>>(out)
+}
+
+fn flex_of<const D: usize>(t: Tensor<D>) -> FlexTensor {
+    t.try_into_primitive::<Flex>().expect("a flex tensor without autodiff (checked by `batched`)")
+}
+
+/// The product of `batched` for flex tensors, flex's own where an operand's layout is not one
+/// [`batch_layout`] admits.
+fn flex_batched(a: FlexTensor, b: FlexTensor) -> FlexTensor {
+    crate_batched(&a, &b).unwrap_or_else(|| {
+        let (a, b) = (a.to_contiguous(), b.to_contiguous());
+        crate_batched(&a, &b).expect("contiguous operands of `batched`'s shapes")
+    })
+}
+
+/// An operand's dimensions and strides, where every value they reach from its first lies in
+/// its storage with non-negative strides.
+fn batch_layout(t: &FlexTensor) -> Option<(&[f32], Vec<usize>, Vec<usize>)> {
+    let layout = t.layout();
+    let dims = layout.shape().to_vec();
+    let strides: Vec<usize> = layout.strides().iter().map(|&s| usize::try_from(s).ok()).collect::<Option<_>>()?;
+    let reach = dims
+        .iter()
+        .zip(&strides)
+        .try_fold(layout.start_offset(), |at, (&d, &s)| at.checked_add(s.checked_mul(d.checked_sub(1)?)?))?;
+    let values = t.storage::<f32>();
+    (reach < values.len()).then(|| (&values[layout.start_offset()..], dims, strides))
+}
+
+/// The offset of matrix `i` of the batch (row-major over `batch`) under `strides`.
+fn matrix_offset(mut i: usize, batch: &[usize], strides: &[usize]) -> usize {
+    let mut offset = 0;
+    for (&d, &s) in batch.iter().zip(strides).rev() {
+        offset += (i % d) * s;
+        i /= d;
+    }
+    offset
+}
+
+/// flex's batch-parallel threshold (0.22.1 `BATCH_PARALLEL_THRESHOLD`): below it in total
+/// multiply-adds, the matrices run one after the other on the calling thread.
+const FLEX_BATCH_PARALLEL_FLOPS: usize = 128 * 128 * 128;
+
+/// `a b` matrix by matrix through `gemm::gemm` with flex's arguments and strategy: each matrix
+/// parallel inside `gemm` where it is large and the batch is short, the batch across rayon's
+/// workers where the matrices are small and their total is not.
+fn crate_batched(a: &FlexTensor, b: &FlexTensor) -> Option<FlexTensor> {
+    let ((av, ad, ast), (bv, bd, bst)) = (batch_layout(a)?, batch_layout(b)?);
+    let r = ad.len();
+    let (m, k, n) = (ad[r - 2], ad[r - 1], bd[r - 1]);
+    let batch = &ad[..r - 2];
+    let count: usize = batch.iter().product();
+    let per_matrix = m.saturating_mul(n).saturating_mul(k);
+    let total = count.saturating_mul(per_matrix);
+    let run = |i: usize, out: *mut f32, parallelism: gemm::Parallelism| {
+        let (a0, b0) = (matrix_offset(i, batch, &ast), matrix_offset(i, batch, &bst));
+        // SAFETY: `batch_layout` checked that every value the strides reach lies in `av` and
+        // `bv`; `out` is the start of this matrix's `m * n` values, rows `n` apart, all of which
+        // `gemm` writes (`read_dst` false, `k > 0`).
+        unsafe {
+            gemm::gemm(
+                m,
+                n,
+                k,
+                out,
+                1,
+                n as isize,
+                false,
+                av[a0..].as_ptr(),
+                ast[r - 1] as isize,
+                ast[r - 2] as isize,
+                bv[b0..].as_ptr(),
+                bst[r - 1] as isize,
+                bst[r - 2] as isize,
+                0.0,
+                1.0,
+                false,
+                false,
+                false,
+                parallelism,
+            )
+        }
+    };
+    let mut out: Vec<f32> = Vec::with_capacity(count * m * n);
+    let matrices = out.spare_capacity_mut().chunks_mut(m * n);
+    let batch_parallel = count > 1 && total >= FLEX_BATCH_PARALLEL_FLOPS;
+    if per_matrix >= FLEX_PARALLEL_FLOPS && !(count >= 4 && batch_parallel) {
+        matrices.enumerate().for_each(|(i, o)| run(i, o.as_mut_ptr().cast(), gemm::Parallelism::Rayon(0)));
+    } else if batch_parallel {
+        use rayon::prelude::*;
+        let matrices = out.spare_capacity_mut().par_chunks_mut(m * n);
+        matrices.enumerate().for_each(|(i, o)| run(i, o.as_mut_ptr().cast(), gemm::Parallelism::None));
+    } else {
+        matrices.enumerate().for_each(|(i, o)| run(i, o.as_mut_ptr().cast(), gemm::Parallelism::None));
+    }
+    // SAFETY: each of the `count` matrices was written in full above.
+    unsafe { out.set_len(count * m * n) };
+    let mut dims = batch.to_vec();
+    dims.extend([m, n]);
+    Some(FlexTensor::from_data(TensorData::new(out, dims)))
+}
+
+/// The backward pass of [`batched`]: `g b^T` for `a`, `a^T g` for `b`, through [`flex_batched`]
+/// on transposed views (no copies).
+#[derive(Debug)]
+struct BatchedBackward;
+
+impl Backward<Flex, 2> for BatchedBackward {
+    /// `(a, b)`, each kept only where the other factor's gradient is wanted.
+    type State = (Option<FlexTensor>, Option<FlexTensor>);
+
+    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let [a_node, b_node] = ops.parents;
+        let g = grads.consume::<Flex>(&ops.node);
+        let (a, b) = ops.state;
+        let last_two = |t: FlexTensor| {
+            let r = t.layout().num_dims();
+            t.transpose(r - 2, r - 1)
+        };
+        if let (Some(node), Some(b)) = (a_node, b) {
+            grads.register::<Flex>(node.id, flex_batched(g.clone(), last_two(b)));
+        }
+        if let (Some(node), Some(a)) = (b_node, a) {
+            grads.register::<Flex>(node.id, flex_batched(last_two(a), g));
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use burn::tensor::{Device, Tensor};
@@ -238,6 +393,45 @@ mod tests {
                 same(&format!("{what}: db"), ours.3, burns.3);
             }
         }
+    }
+
+    /// The batched product against Burn's `matmul` under autodiff: values and both gradients to
+    /// the bit, for each of flex's three strategies (large matrices one after the other, a
+    /// parallel batch of small ones, a small total on one thread) and for the attention's
+    /// operands: 4-D views with their heads swapped and the keys transposed.
+    #[test]
+    fn the_batched_product_is_flex_to_the_bit_forward_and_backward() {
+        let graph = Device::flex().autodiff();
+        let shapes: [([usize; 4], usize); 4] =
+            [([1, 2, 200, 200], 200), ([1, 16, 64, 48], 64), ([1, 3, 5, 7], 4), ([2, 3, 10, 8], 10)];
+        for (i, &([b0, b1, m, k], n)) in shapes.iter().enumerate() {
+            let seed = 10 * i as u64;
+            // The operands as the attention builds them: `[b1, b0, ..]` storage with the first two
+            // axes swapped, and the second factor as a transposed view.
+            let leaves = || {
+                let a = random([b1, b0, m, k], seed, &graph).require_grad();
+                let b = random([b1, b0, n, k], seed + 1, &graph).require_grad();
+                (a, b)
+            };
+            let run = |ours: bool| {
+                let (a, b) = leaves();
+                let (av, bv) = (a.clone().swap_dims(0, 1), b.clone().swap_dims(0, 1).swap_dims(2, 3));
+                let out = if ours { batched(av, bv) } else { av.matmul(bv) };
+                let grads = (out.clone() * random([b0, b1, m, n], 99, &graph)).sum().backward();
+                (out.inner(), a.grad(&grads).unwrap(), b.grad(&grads).unwrap())
+            };
+            let (ours, burns) = (run(true), run(false));
+            let what = format!("[{b0}, {b1}, {m}, {k}] x [.., {k}, {n}]");
+            same(&format!("{what}: values"), ours.0, burns.0);
+            same(&format!("{what}: da"), ours.1, burns.1);
+            same(&format!("{what}: db"), ours.2, burns.2);
+        }
+        // Without autodiff, and where the batch shapes differ (Burn's broadcast, not ours).
+        let cpu = Device::flex();
+        let (a, b) = (random([4, 6, 5], 1, &cpu), random([4, 5, 3], 2, &cpu));
+        same("plain", batched(a.clone(), b.clone()), a.clone().matmul(b));
+        let broadcast = random([1, 5, 3], 3, &cpu);
+        same("broadcast", batched(a.clone(), broadcast.clone()), a.matmul(broadcast));
     }
 
     /// Without autodiff, a strided input (every other row of a larger tensor) included.

@@ -12,6 +12,7 @@ use crate::attention::{causal_attention, decode_attention};
 use crate::config::TextConfig;
 use crate::error::{ModelError, Result};
 use crate::export::{ExportPart, part};
+use crate::fused::gather;
 use crate::keys::StoredShapes;
 use crate::layers::{Mlp, RmsNorm, apply_rotary, linear, project};
 
@@ -178,12 +179,11 @@ impl TextModel {
             return Err(ModelError::PromptImages(format!("{} image tokens but {m} vision features", image_rows.len())));
         }
         // Gather from [embeddings; vision]: row i is embedding i, or vision row k for the k-th image token.
-        let mut source: Vec<i64> = (0..ids.len() as i64).collect();
+        let mut source: Vec<usize> = (0..ids.len()).collect();
         for (k, &r) in image_rows.iter().enumerate() {
-            source[r] = (ids.len() + k) as i64;
+            source[r] = ids.len() + k;
         }
-        let all = Tensor::cat(vec![emb, vision], 0);
-        Ok(all.select(0, Tensor::<1, Int>::from_data(TensorData::new(source, [ids.len()]), &device)))
+        Ok(gather(Tensor::cat(vec![emb, vision], 0), 0, &source))
     }
 
     /// cos and sin `[L, 1, head_dim]` of M-RoPE for positions `[t, h, w]` per token.

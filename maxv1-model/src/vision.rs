@@ -6,12 +6,13 @@
 use burn::module::Module;
 use burn::nn::Linear;
 use burn::tensor::activation::gelu;
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::{Device, Tensor, TensorData};
 use rand::SeedableRng;
 
 use crate::attention::segment_attention;
 use crate::config::VisionConfig;
 use crate::export::{ExportPart, part};
+use crate::fused::gather;
 use crate::keys::{PATCH_EMBED, StoredShapes};
 use crate::layers::{Mlp, RmsNorm, apply_rotary, linear, project};
 use crate::positions::{vision_rotary_ids, window_layout};
@@ -180,16 +181,13 @@ impl VisionTower {
             }
         }
         // Window order: merged token window_index[i] goes to place i (with its 4 patches).
-        let patch_order: Vec<i64> =
-            layout.window_index.iter().flat_map(|&m| (0..unit).map(move |j| (m * unit + j) as i64)).collect();
-        let order = Tensor::<1, Int>::from_data(TensorData::new(patch_order, [n]), &device);
-        let cos = Tensor::<2>::from_data(TensorData::new(cos, [n, hd]), &device)
-            .select(0, order.clone())
-            .unsqueeze_dim::<3>(1);
-        let sin = Tensor::<2>::from_data(TensorData::new(sin, [n, hd]), &device)
-            .select(0, order.clone())
-            .unsqueeze_dim::<3>(1);
-        let mut x = project(&self.patch_embed.proj, pixel_values).select(0, order);
+        let order: Vec<usize> =
+            layout.window_index.iter().flat_map(|&m| (0..unit).map(move |j| m * unit + j)).collect();
+        let cos =
+            gather(Tensor::<2>::from_data(TensorData::new(cos, [n, hd]), &device), 0, &order).unsqueeze_dim::<3>(1);
+        let sin =
+            gather(Tensor::<2>::from_data(TensorData::new(sin, [n, hd]), &device), 0, &order).unsqueeze_dim::<3>(1);
+        let mut x = gather(project(&self.patch_embed.proj, pixel_values), 0, &order);
         let scale = (hd as f64).powf(-0.5);
         for (b, blk) in self.blocks.iter().enumerate() {
             let segments =
@@ -208,10 +206,10 @@ impl VisionTower {
         let m = n / unit;
         let merged = self.merger.project(self.merger.ln_q.forward(x).reshape([m, self.hidden * unit]));
         // Back to raster order: out[window_index[i]] = merged[i].
-        let mut inverse = vec![0i64; m];
+        let mut inverse = vec![0; m];
         for (i, &w) in layout.window_index.iter().enumerate() {
-            inverse[w] = i as i64;
+            inverse[w] = i;
         }
-        merged.select(0, Tensor::<1, Int>::from_data(TensorData::new(inverse, [m]), &device))
+        gather(merged, 0, &inverse)
     }
 }
