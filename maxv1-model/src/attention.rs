@@ -74,20 +74,34 @@ fn options(scale: f64, is_causal: bool, head_dim: usize) -> AttentionModuleOptio
 /// - `cu`: segment boundaries, `0 = cu[0] <= cu[1] <= ... = N`
 /// - returns `[heads, N, hd]`
 pub fn segment_attention(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, cu: &[usize], scale: f64) -> Tensor<3> {
-    let [h, n, d] = q.dims();
+    let [q, k, v] = [q, k, v].map(|t| t.swap_dims(0, 1));
+    segments(q, k, v, cu, scale, false).swap_dims(0, 1)
+}
+
+/// Causal attention within segments, token-major: query `i` of segment `s` attends keys
+/// `cu[s]..=i` (packed sequences without a cache, as a training step's prompts).
+///
+/// # Shapes
+/// - `q`, `k`, `v`: `[N, heads, hd]`; `cu` as for [`segment_attention`]
+/// - returns `[N, heads, hd]`
+pub fn causal_segment_attention(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, cu: &[usize], scale: f64) -> Tensor<3> {
+    segments(q, k, v, cu, scale, true)
+}
+
+/// [`segment_attention`] on token-major `[N, heads, hd]` operands (the vision tower's and the
+/// decoder's own layout, so views), causal within each segment or not. The segments of each
+/// length are put one after the other, so each batch of them is a run of whole rows.
+fn segments(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, cu: &[usize], scale: f64, causal: bool) -> Tensor<3> {
+    let [n, h, d] = q.dims();
     let mut by_len: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
     for w in cu.windows(2).filter(|w| w[1] > w[0]) {
         by_len.entry(w[1] - w[0]).or_default().push(w[0]);
     }
-    // Token-major `[N, heads, hd]` (the vision tower's own layout, so a view), the segments
-    // of each length one after the other: every batch of them is then a run of whole rows.
     let order: Vec<usize> =
         by_len.iter().flat_map(|(&len, starts)| starts.iter().flat_map(move |&s| s..s + len)).collect();
     let in_order = order.len() == n && order.iter().enumerate().all(|(i, &o)| i == o);
-    let [q, k, v] = [q, k, v].map(|t| {
-        let t = t.swap_dims(0, 1);
-        if in_order { t } else { gather(t, 0, &order) }
-    });
+    let [q, k, v] = [q, k, v].map(|t| if in_order { t } else { gather(t, 0, &order) });
+    let keys = if causal { Keys::Causal(0) } else { Keys::All };
     let mut outs = Vec::new();
     let mut at = 0;
     for (len, starts) in by_len {
@@ -96,7 +110,7 @@ pub fn segment_attention(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, cu: &[usize],
         if per_batch == 0 {
             for _ in starts {
                 let [qs, ks, vs] = [&q, &k, &v].map(|t| t.clone().narrow(0, at, len).swap_dims(0, 1));
-                outs.push(chunked(qs, ks, vs, scale, None).swap_dims(0, 1));
+                outs.push(chunked(qs, ks, vs, scale, causal.then_some(0)).swap_dims(0, 1));
                 at += len;
             }
             continue;
@@ -104,21 +118,21 @@ pub fn segment_attention(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, cu: &[usize],
         for batch in starts.chunks(per_batch) {
             let m = batch.len() * len;
             let group = |t: &Tensor<3>| t.clone().narrow(0, at, m).reshape([batch.len(), len, h, d]).swap_dims(1, 2);
-            let o = sdpa(group(&q), group(&k), group(&v), scale, Keys::All);
+            let o = sdpa(group(&q), group(&k), group(&v), scale, keys);
             outs.push(o.swap_dims(1, 2).reshape([m, h, d]));
             at += m;
         }
     }
     let out = if outs.len() == 1 { outs.pop().expect("one batch") } else { Tensor::cat(outs, 0) };
     if in_order {
-        return out.swap_dims(0, 1);
+        return out;
     }
     // out[order[i]] = cat[i]
     let mut inverse = vec![0; n];
     for (i, &o) in order.iter().enumerate() {
         inverse[o] = i;
     }
-    gather(out, 0, &inverse).swap_dims(0, 1)
+    gather(out, 0, &inverse)
 }
 
 /// Causal attention of `l` new queries over `past + l` keys (the KV cache, then the new
@@ -277,6 +291,16 @@ mod tests {
         for (x, y) in a.into_iter().zip(b) {
             let diff = (x - y).abs().max().into_scalar::<f32>();
             assert!(diff < 1e-5, "{device:?}: {diff}");
+        }
+        // Causal within ragged segments (packed prompts of 7, 5 and 7 tokens), token-major.
+        let [q, k, v] = leaves(13);
+        let tokens = |t: &Tensor<3>| t.clone().swap_dims(0, 1);
+        let out = causal_segment_attention(tokens(&q), tokens(&k), tokens(&v), &cu, 0.4).swap_dims(0, 1);
+        let a = grads_of(out, &q, &k, &v);
+        let b = grads_of(dense(q.clone(), k.clone(), v.clone(), |i, j| seg(i) == seg(j) && j <= i, 0.4), &q, &k, &v);
+        for (x, y) in a.into_iter().zip(b) {
+            let diff = (x - y).abs().max().into_scalar::<f32>();
+            assert!(diff < 1e-5, "causal segments, {device:?}: {diff}");
         }
         let [q, k, v] = leaves(11);
         let a = grads_of(causal_attention(q.clone(), k.clone(), v.clone(), 0, 0.4), &q, &k, &v);

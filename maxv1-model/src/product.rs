@@ -75,13 +75,7 @@ impl Engine {
     /// `x W` as a node of Burn's graph whose backward pass runs through this engine as well
     /// (the operands as they are: the products read any strides).
     fn tracked(self, x: Tensor<2>, w: Tensor<2>) -> Tensor<2> {
-        let forward = |[x, w]: &[FlexTensor; 2]| self.flex_product(plain(x.clone()), plain(w.clone()));
-        // Each gradient keeps only what it reads: a frozen weight keeps no activations.
-        let keep = |[x, w]: [FlexTensor; 2], [x_tracked, w_tracked]: [bool; 2], _: &FlexTensor| {
-            (w_tracked.then_some(x), x_tracked.then_some(w))
-        };
-        let out = node(ProductBackward(self), [graph(x), graph(w)], std::convert::identity, forward, keep);
-        Tensor::from_primitive::<Autodiff<Flex>>(out)
+        product_node(Multiply::Linear(self), x, w)
     }
 
     /// `x W` of two flex tensors without autodiff (any strides), as flex's own tensor.
@@ -134,11 +128,32 @@ fn crate_product(x: &FlexTensor, w: &FlexTensor) -> Option<FlexTensor> {
     // `gemm` writes because `read_dst` is false and `k > 0` (`for_product`), so every value is
     // initialised before `set_len`. `x` and `w` are borrowed across the call.
     unsafe {
+        gemm_into(out.as_mut_ptr(), [m, k, n], (a, [a_rs, a_cs]), (b, [b_rs, b_cs]), parallelism);
+        out.set_len(m * n);
+    }
+    Some(FlexTensor::from_data(TensorData::new(out, [m, n])))
+}
+
+/// `gemm::gemm` as burn-flex calls it (0.22.1, `gemm_call`): `out = a b` for `a [m, k]` and
+/// `b [k, n]` at these (row, column) strides, `out` row-major and not read.
+///
+/// # Safety
+/// Every value the strides reach from `a` and `b` lies in their allocations, and `out` holds
+/// `m * n` values; all of them are written where `k > 0`.
+unsafe fn gemm_into(
+    out: *mut f32,
+    [m, k, n]: [usize; 3],
+    (a, [a_rs, a_cs]): (*const f32, [isize; 2]),
+    (b, [b_rs, b_cs]): (*const f32, [isize; 2]),
+    parallelism: gemm::Parallelism,
+) {
+    // SAFETY: the caller's.
+    unsafe {
         gemm::gemm(
             m,
             n,
             k,
-            out.as_mut_ptr(),
+            out,
             1,
             n as isize,
             false,
@@ -154,31 +169,63 @@ fn crate_product(x: &FlexTensor, w: &FlexTensor) -> Option<FlexTensor> {
             false,
             false,
             parallelism,
-        );
-        out.set_len(m * n);
+        )
     }
-    Some(FlexTensor::from_data(TensorData::new(out, [m, n])))
 }
 
-/// The backward pass of [`Engine::tracked`]: the gradient `g` of `x W` gives the input's,
-/// `g W^T`, and the weight's, `x^T g`, each a product of the same size as the forward's, through
-/// the engine that computed the forward (transposed views, no copies).
+/// `a b` as one node of the graph, computed and differentiated by `multiply` (the operands as
+/// they are: the products read any strides).
+fn product_node<const D: usize>(multiply: Multiply, a: Tensor<D>, b: Tensor<D>) -> Tensor<D> {
+    let forward = |[a, b]: &[FlexTensor; 2]| multiply.apply(a.clone(), b.clone());
+    // Each gradient keeps only what it reads: a frozen weight keeps no activations.
+    let keep = |[a, b]: [FlexTensor; 2], [a_tracked, b_tracked]: [bool; 2], _: &FlexTensor| {
+        (b_tracked.then_some(a), a_tracked.then_some(b))
+    };
+    let out = node(ProductBackward(multiply), [graph(a), graph(b)], std::convert::identity, forward, keep);
+    Tensor::from_primitive::<Autodiff<Flex>>(out)
+}
+
+/// Which product a [`ProductBackward`] differentiates.
+#[derive(Debug, Clone, Copy)]
+enum Multiply {
+    /// [`Engine::tracked`]'s `x W`, through its engine.
+    Linear(Engine),
+    /// [`batched`]'s `a b`.
+    Batched,
+}
+
+impl Multiply {
+    fn apply(&self, a: FlexTensor, b: FlexTensor) -> FlexTensor {
+        match self {
+            Multiply::Linear(engine) => engine.flex_product(plain(a), plain(b)),
+            Multiply::Batched => flex_batched(a, b),
+        }
+    }
+}
+
+/// The backward pass of a product `a b`: its gradient `g` gives `a`'s, `g b^T`, and `b`'s,
+/// `a^T g`, each a product of the same size as the forward's, computed as the forward was
+/// (transposed views, no copies).
 #[derive(Debug)]
-struct ProductBackward(Engine);
+struct ProductBackward(Multiply);
 
 impl Backward<Flex, 2> for ProductBackward {
-    /// `(x, W)`, each kept only where the other factor's gradient is wanted.
+    /// `(a, b)`, each kept only where the other factor's gradient is wanted.
     type State = (Option<FlexTensor>, Option<FlexTensor>);
 
     fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _: &mut Checkpointer) {
-        let [x_node, w_node] = ops.parents;
+        let [a_node, b_node] = ops.parents;
         let g = grads.consume::<Flex>(&ops.node);
-        let (x, w) = ops.state;
-        if let (Some(node), Some(w)) = (x_node, w) {
-            grads.register::<Flex>(node.id, self.0.flex_product(plain(g.clone()), plain(w).transpose()));
+        let (a, b) = ops.state;
+        let transposed = |t: FlexTensor| {
+            let r = t.layout().num_dims();
+            t.transpose(r - 2, r - 1)
+        };
+        if let (Some(node), Some(b)) = (a_node, b) {
+            grads.register::<Flex>(node.id, self.0.apply(g.clone(), transposed(b)));
         }
-        if let (Some(node), Some(x)) = (w_node, x) {
-            grads.register::<Flex>(node.id, self.0.flex_product(plain(x).transpose(), plain(g)));
+        if let (Some(node), Some(a)) = (b_node, a) {
+            grads.register::<Flex>(node.id, self.0.apply(transposed(a), g));
         }
     }
 }
@@ -204,12 +251,7 @@ pub(crate) fn batched<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> Tensor<D> {
     if !a.device().is_autodiff() {
         return Tensor::from_primitive::<Flex>(flex_batched(flex_of(a), flex_of(b)));
     }
-    let forward = |[a, b]: &[FlexTensor; 2]| flex_batched(a.clone(), b.clone());
-    let keep = |[a, b]: [FlexTensor; 2], [a_tracked, b_tracked]: [bool; 2], _: &FlexTensor| {
-        (b_tracked.then_some(a), a_tracked.then_some(b))
-    };
-    let out = node(BatchedBackward, [graph(a), graph(b)], std::convert::identity, forward, keep);
-    Tensor::from_primitive::<Autodiff<Flex>>(out)
+    product_node(Multiply::Batched, a, b)
 }
 
 fn flex_of<const D: usize>(t: Tensor<D>) -> FlexTensor {
@@ -270,25 +312,12 @@ fn crate_batched(a: &FlexTensor, b: &FlexTensor) -> Option<FlexTensor> {
         // `bv`; `out` is the start of this matrix's `m * n` values, rows `n` apart, all of which
         // `gemm` writes (`read_dst` false, `k > 0`).
         unsafe {
-            gemm::gemm(
-                m,
-                n,
-                k,
+            let strides = |s: &[usize]| [s[r - 2] as isize, s[r - 1] as isize];
+            gemm_into(
                 out,
-                1,
-                n as isize,
-                false,
-                av[a0..].as_ptr(),
-                ast[r - 1] as isize,
-                ast[r - 2] as isize,
-                bv[b0..].as_ptr(),
-                bst[r - 1] as isize,
-                bst[r - 2] as isize,
-                0.0,
-                1.0,
-                false,
-                false,
-                false,
+                [m, k, n],
+                (av[a0..].as_ptr(), strides(&ast)),
+                (bv[b0..].as_ptr(), strides(&bst)),
                 parallelism,
             )
         }
@@ -310,32 +339,6 @@ fn crate_batched(a: &FlexTensor, b: &FlexTensor) -> Option<FlexTensor> {
     let mut dims = batch.to_vec();
     dims.extend([m, n]);
     Some(FlexTensor::from_data(TensorData::new(out, dims)))
-}
-
-/// The backward pass of [`batched`]: `g b^T` for `a`, `a^T g` for `b`, through [`flex_batched`]
-/// on transposed views (no copies).
-#[derive(Debug)]
-struct BatchedBackward;
-
-impl Backward<Flex, 2> for BatchedBackward {
-    /// `(a, b)`, each kept only where the other factor's gradient is wanted.
-    type State = (Option<FlexTensor>, Option<FlexTensor>);
-
-    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _: &mut Checkpointer) {
-        let [a_node, b_node] = ops.parents;
-        let g = grads.consume::<Flex>(&ops.node);
-        let (a, b) = ops.state;
-        let last_two = |t: FlexTensor| {
-            let r = t.layout().num_dims();
-            t.transpose(r - 2, r - 1)
-        };
-        if let (Some(node), Some(b)) = (a_node, b) {
-            grads.register::<Flex>(node.id, flex_batched(g.clone(), last_two(b)));
-        }
-        if let (Some(node), Some(a)) = (b_node, a) {
-            grads.register::<Flex>(node.id, flex_batched(last_two(a), g));
-        }
-    }
 }
 
 #[cfg(test)]

@@ -8,7 +8,7 @@ use burn::module::Module;
 use burn::nn::{Embedding, EmbeddingConfig, Linear};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
-use crate::attention::{causal_attention, decode_attention};
+use crate::attention::{causal_attention, causal_segment_attention, decode_attention};
 use crate::config::TextConfig;
 use crate::error::{ModelError, Result};
 use crate::export::{ExportPart, part};
@@ -363,6 +363,21 @@ impl TextModel {
         scale: f64,
     ) -> (Tensor<3>, (Tensor<3>, Tensor<3>)) {
         let (heads, kvh, hd) = (self.heads, self.kv_heads, self.head_dim);
+        if cached.is_none() && q.device().is_autodiff() {
+            // A training step's prompts: the sequences as segments of one batch, token-major
+            // (views of the projections), the kv heads repeated once for all of them.
+            let mut cu = vec![0];
+            cu.extend(packing.new.iter().scan(0, |at, &n| {
+                *at += n;
+                Some(*at)
+            }));
+            let rows = q.dims()[1];
+            let expand = |t: Tensor<3>| {
+                t.swap_dims(0, 1).unsqueeze_dim::<4>(2).repeat_dim(2, heads / kvh).reshape([rows, heads, hd])
+            };
+            let out = causal_segment_attention(q.swap_dims(0, 1), expand(k.clone()), expand(v.clone()), &cu, scale);
+            return (out.swap_dims(0, 1), (k, v));
+        }
         // GQA: query head j uses kv head j / (heads / kv_heads).
         let expand =
             |t: Tensor<3>, total: usize| t.unsqueeze_dim::<4>(1).repeat_dim(1, heads / kvh).reshape([heads, total, hd]);
