@@ -460,22 +460,16 @@ pub(crate) fn gather<const D: usize>(t: Tensor<D>, dim: usize, index: &[usize]) 
         index.iter().all(|&i| i < size && !std::mem::replace(&mut taken[i], true))
     };
     let operands = [operand(&t)];
+    let sources: Vec<Option<usize>> = index.iter().map(|&i| Some(i)).collect();
     match if distinct && !index.is_empty() { path(&operands) } else { Path::Composed } {
         Path::Composed => {
             let device = t.device();
-            let index = index.iter().map(|&i| i as i64).collect::<Vec<_>>();
-            t.select(
-                dim,
-                Tensor::<1, burn::tensor::Int>::from_data(TensorData::new(index.clone(), [index.len()]), &device),
-            )
+            let index: Vec<i64> = index.iter().map(|&i| i as i64).collect();
+            let n = index.len();
+            t.select(dim, Tensor::<1, burn::tensor::Int>::from_data(TensorData::new(index, [n]), &device))
         }
-        Path::Plain => {
-            let t = plain(t);
-            let sources: Vec<Option<usize>> = index.iter().map(|&i| Some(i)).collect();
-            Tensor::from_primitive::<Flex>(gathered(&t, dim, &sources))
-        }
+        Path::Plain => Tensor::from_primitive::<Flex>(gathered(&plain(t), dim, &sources)),
         Path::Graph => {
-            let sources: Vec<Option<usize>> = index.iter().map(|&i| Some(i)).collect();
             let forward = |[t]: &[FlexTensor; 1]| gathered(t, dim, &sources);
             let mut back = vec![None; size];
             for (i, &j) in index.iter().enumerate() {

@@ -93,8 +93,8 @@ impl Engine {
     }
 }
 
-fn flex(t: Tensor<2>) -> FlexTensor {
-    t.try_into_primitive::<Flex>().expect("a flex tensor without autodiff (checked by `for_product`)")
+fn flex<const D: usize>(t: Tensor<D>) -> FlexTensor {
+    t.try_into_primitive::<Flex>().expect("a flex tensor without autodiff (checked by `for_product`, `batched`)")
 }
 
 /// A flex tensor of the graph as a tensor of its own (no autodiff).
@@ -249,13 +249,9 @@ pub(crate) fn batched<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> Tensor<D> {
         return a.matmul(b);
     }
     if !a.device().is_autodiff() {
-        return Tensor::from_primitive::<Flex>(flex_batched(flex_of(a), flex_of(b)));
+        return Tensor::from_primitive::<Flex>(flex_batched(flex(a), flex(b)));
     }
     product_node(Multiply::Batched, a, b)
-}
-
-fn flex_of<const D: usize>(t: Tensor<D>) -> FlexTensor {
-    t.try_into_primitive::<Flex>().expect("a flex tensor without autodiff (checked by `batched`)")
 }
 
 /// The product of `batched` for flex tensors, flex's own where an operand's layout is not one
