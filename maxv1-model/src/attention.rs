@@ -31,7 +31,7 @@ use burn::tensor::module::attention;
 use burn::tensor::ops::AttentionModuleOptions;
 use burn::tensor::{Device, Tensor};
 
-use crate::fused::{Keys, gather, masked_softmax};
+use crate::fused::{Keys, gather, masked_softmax, narrow};
 use crate::product::batched;
 
 /// The most score elements (over all heads) one block holds: 2^24, 64 MiB in f32.
@@ -109,7 +109,7 @@ fn segments(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, cu: &[usize], scale: f64, 
         let per_batch = SCORE_BUDGET / (h * len * len).max(1);
         if per_batch == 0 {
             for _ in starts {
-                let [qs, ks, vs] = [&q, &k, &v].map(|t| t.clone().narrow(0, at, len).swap_dims(0, 1));
+                let [qs, ks, vs] = [&q, &k, &v].map(|t| narrow(t.clone(), 0, at, len).swap_dims(0, 1));
                 outs.push(chunked(qs, ks, vs, scale, causal.then_some(0)).swap_dims(0, 1));
                 at += len;
             }
@@ -117,7 +117,7 @@ fn segments(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, cu: &[usize], scale: f64, 
         }
         for batch in starts.chunks(per_batch) {
             let m = batch.len() * len;
-            let group = |t: &Tensor<3>| t.clone().narrow(0, at, m).reshape([batch.len(), len, h, d]).swap_dims(1, 2);
+            let group = |t: &Tensor<3>| narrow(t.clone(), 0, at, m).reshape([batch.len(), len, h, d]).swap_dims(1, 2);
             let o = sdpa(group(&q), group(&k), group(&v), scale, keys);
             outs.push(o.swap_dims(1, 2).reshape([m, h, d]));
             at += m;

@@ -1,6 +1,6 @@
-//! RMSNorm, SwiGLU's gate and attention's scaled, causally masked softmax as one pass over the
-//! rows each, forward and backward, on flex in f32; and gathers that take no slice twice
-//! ([`gather`]) as parallel copies both ways.
+//! RMSNorm, SwiGLU's gate, attention's scaled, causally masked softmax and the rotary embedding
+//! as one pass over the rows each, forward and backward, on flex in f32; and gathers that take
+//! no slice twice ([`gather`]) and slices ([`narrow`]) whose gradients are parallel copies.
 //!
 //! Burn 0.22 composes them from element-wise tensor operations: RMSNorm from six (`powi`,
 //! `mean_dim`, `add_scalar`, `sqrt`, `div`, `mul`), `silu(a) * b` from three, and under autodiff
@@ -42,6 +42,28 @@ const TASK_ELEMENTS: usize = 1 << 14;
 /// Rows of `n` values per task (at least one).
 fn task_rows(n: usize) -> usize {
     (TASK_ELEMENTS / n.max(1)).max(1)
+}
+
+/// `len` values computed on rayon's workers by `fill`, one chunk of `chunk` values per item of
+/// `inputs` (as many items as chunks), each chunk cleared in its own task just before `fill`
+/// writes it: the output is never cleared as a whole on the calling thread, as `vec![0.0; len]`
+/// is wherever the allocator hands back memory it had before.
+fn par_output<I>(len: usize, chunk: usize, inputs: I, fill: impl Fn(&mut [f32], I::Item) + Sync + Send) -> Vec<f32>
+where
+    I: IndexedParallelIterator,
+{
+    let mut out: Vec<f32> = Vec::with_capacity(len);
+    out.spare_capacity_mut().par_chunks_mut(chunk.max(1)).zip_eq(inputs).for_each(|(o, item)| {
+        o.iter_mut().for_each(|v| {
+            v.write(0.0);
+        });
+        // SAFETY: every value of `o` was written just above, and `f32` has no invalid values.
+        let o = unsafe { &mut *(o as *mut [std::mem::MaybeUninit<f32>] as *mut [f32]) };
+        fill(o, item);
+    });
+    // SAFETY: `zip_eq` ran `fill` over every chunk of the `len` values, each cleared first.
+    unsafe { out.set_len(len) };
+    out
 }
 
 /// Where an operation runs: flex's buffers directly (without autodiff or as one node of its
@@ -169,17 +191,15 @@ fn rms(x: &[f32], eps: f32) -> f32 {
 
 fn rms_forward(x: &[f32], w: &[f32], eps: f32) -> Vec<f32> {
     let n = w.len();
-    let mut out = vec![0.0f32; x.len()];
     let chunk = task_rows(n) * n;
-    out.par_chunks_mut(chunk).zip(x.par_chunks(chunk)).for_each(|(out, x)| {
+    par_output(x.len(), chunk, x.par_chunks(chunk), |out, x| {
         for (o, x) in out.chunks_exact_mut(n).zip(x.chunks_exact(n)) {
             let d = rms(x, eps);
             for ((o, &x), &w) in o.iter_mut().zip(x).zip(w) {
                 *o = x / d * w;
             }
         }
-    });
-    out
+    })
 }
 
 /// `dx`, and `dw` where `want_w`, of [`rms_norm`] (its docs).
@@ -277,15 +297,12 @@ fn sigmoid_f32(x: f32) -> f32 {
 }
 
 fn swiglu_forward(a: &[f32], b: &[f32]) -> Vec<f32> {
-    let mut out = vec![0.0f32; a.len()];
-    out.par_chunks_mut(TASK_ELEMENTS).zip(a.par_chunks(TASK_ELEMENTS).zip(b.par_chunks(TASK_ELEMENTS))).for_each(
-        |(out, (a, b))| {
-            for ((o, &a), &b) in out.iter_mut().zip(a).zip(b) {
-                *o = a * sigmoid_f32(a) * b;
-            }
-        },
-    );
-    out
+    let inputs = a.par_chunks(TASK_ELEMENTS).zip(b.par_chunks(TASK_ELEMENTS));
+    par_output(a.len(), TASK_ELEMENTS, inputs, |out, (a, b)| {
+        for ((o, &a), &b) in out.iter_mut().zip(a).zip(b) {
+            *o = a * sigmoid_f32(a) * b;
+        }
+    })
 }
 
 fn swiglu_backward(a: &[f32], b: &[f32], g: &[f32]) -> (Vec<f32>, Vec<f32>) {
@@ -386,9 +403,8 @@ fn seen(keys: Keys, row: usize, queries: usize, n: usize) -> usize {
 }
 
 fn softmax_forward(s: &[f32], queries: usize, n: usize, scale: f32, keys: Keys) -> Vec<f32> {
-    let mut out = vec![0.0f32; s.len()];
     let rows = task_rows(n);
-    out.par_chunks_mut(rows * n).zip(s.par_chunks(rows * n)).enumerate().for_each(|(task, (out, s))| {
+    par_output(s.len(), rows * n, s.par_chunks(rows * n).enumerate(), |out, (task, s)| {
         for (r, (y, s)) in out.chunks_exact_mut(n).zip(s.chunks_exact(n)).enumerate() {
             let seen = seen(keys, task * rows + r, queries, n);
             let (y, s) = (&mut y[..seen], &s[..seen]);
@@ -400,22 +416,19 @@ fn softmax_forward(s: &[f32], queries: usize, n: usize, scale: f32, keys: Keys) 
             }
             y.iter_mut().for_each(|y| *y /= sum);
         }
-    });
-    out
+    })
 }
 
 fn softmax_backward(y: &[f32], g: &[f32], n: usize, scale: f32) -> Vec<f32> {
-    let mut ds = vec![0.0f32; y.len()];
     let chunk = task_rows(n) * n;
-    ds.par_chunks_mut(chunk).zip(y.par_chunks(chunk).zip(g.par_chunks(chunk))).for_each(|(ds, (y, g))| {
+    par_output(y.len(), chunk, y.par_chunks(chunk).zip(g.par_chunks(chunk)), |ds, (y, g)| {
         for ((ds, y), g) in ds.chunks_exact_mut(n).zip(y.chunks_exact(n)).zip(g.chunks_exact(n)) {
             let dot = y.iter().zip(g).map(|(&y, &g)| f64::from(y) * f64::from(g)).sum::<f64>() as f32;
             for ((ds, &y), &g) in ds.iter_mut().zip(y).zip(g) {
                 *ds = scale * y * (g - dot);
             }
         }
-    });
-    ds
+    })
 }
 
 #[derive(Debug)]
@@ -481,6 +494,27 @@ pub(crate) fn gather<const D: usize>(t: Tensor<D>, dim: usize, index: &[usize]) 
     }
 }
 
+/// `t.narrow(dim, start, len)`, a view as Burn's; under autodiff its gradient is one parallel
+/// pass that writes the output gradient into its place and zeros around it, where Burn's
+/// `slice` backward clears a tensor of the input's size (flex clears and then copies it) and
+/// assigns the slice into it on the calling thread. A range past the axis is Burn's to refuse.
+pub(crate) fn narrow<const D: usize>(t: Tensor<D>, dim: usize, start: usize, len: usize) -> Tensor<D> {
+    let size = t.dims()[dim];
+    let fits = len > 0 && start.checked_add(len).is_some_and(|end| end <= size);
+    match if fits { path(&[operand(&t)]) } else { Path::Composed } {
+        Path::Composed | Path::Plain => t.narrow(dim, start, len),
+        Path::Graph => {
+            let forward = |[t]: &[FlexTensor; 1]| {
+                let view = Tensor::<D>::from_primitive::<Flex>(t.clone()).narrow(dim, start, len);
+                view.try_into_primitive::<Flex>().expect("a view of a flex tensor")
+            };
+            let sources = (0..size).map(|j| (start..start + len).contains(&j).then(|| j - start)).collect();
+            let kernel = GatherBackward { dim, sources };
+            Tensor::from_primitive::<Graph>(node(kernel, [graph(t)], |t| t, forward, |_, _, _| ()))
+        }
+    }
+}
+
 /// The contiguous tensor `t` with axis `dim` rebuilt from `sources`: slice `j` is `t`'s slice
 /// `sources[j]`, or zeros for `None`; the slices copied in parallel into an uncleared output.
 fn gathered(t: &FlexTensor, dim: usize, sources: &[Option<usize>]) -> FlexTensor {
@@ -529,6 +563,100 @@ impl Backward<Flex, 1> for GatherBackward {
         let g = contiguous(grads.consume::<Flex>(&ops.node));
         if let [Some(node)] = ops.parents {
             grads.register::<Flex>(node.id, gathered(&g, self.dim, &self.sources));
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Rotary embedding
+// ---------------------------------------------------------------------------------------------
+
+/// `x * cos + rotate_half(x) * sin` over `x [L, heads, d]` with `cos`, `sin` `[L, 1, d]`, where
+/// `rotate_half` is `[-x2, x1]` over the halves of the last axis (the NeoX layout of
+/// transformers' `rotate_half`).
+///
+/// Fused, per row of `d` values with `h = d / 2`: `y_i = x_i c_i - x_{i+h} s_i` below `h` and
+/// `x_i c_i + x_{i-h} s_i` from it; backward `dx_i = g_i c_i + g_{i+h} s_{i+h}` below `h` and
+/// `g_i c_i - g_{i-h} s_{i-h}` from it. Each value is the two products and the one sum that
+/// Burn's composed operations form (two slices, a negation, a concatenation, two products and a
+/// sum, each a pass over memory forward and backward), so the two agree to the bit. `cos` and
+/// `sin` are constants: where either is tracked, the composed operations run.
+pub(crate) fn rotary(x: Tensor<3>, cos: &Tensor<3>, sin: &Tensor<3>) -> Tensor<3> {
+    let [l, _, d] = x.dims();
+    let table_fits = |t: &Tensor<3>| {
+        t.dims() == [l, 1, d] && t.dtype() == DType::F32 && flex_kernels(&t.device()) && !t.is_require_grad()
+    };
+    let fits = x.shape().num_elements() > 0 && d % 2 == 0 && table_fits(cos) && table_fits(sin);
+    match if fits { path(&[operand(&x)]) } else { Path::Composed } {
+        Path::Composed => composed_rotary(x, cos, sin),
+        Path::Plain => {
+            let (x, cos, sin) = (plain(x), table(cos), table(sin));
+            Tensor::from_primitive::<Flex>(shaped_as(rotary_pass(values(&x), values(&cos), values(&sin), d, 1.0), &x))
+        }
+        Path::Graph => {
+            let (cos, sin) = (table(cos), table(sin));
+            let forward =
+                |[x]: &[FlexTensor; 1]| shaped_as(rotary_pass(values(x), values(&cos), values(&sin), d, 1.0), x);
+            let kernel = RotaryBackward { cos: cos.clone(), sin: sin.clone(), d };
+            Tensor::from_primitive::<Graph>(node(kernel, [graph(x)], contiguous, forward, |_, _, _| ()))
+        }
+    }
+}
+
+fn composed_rotary(x: Tensor<3>, cos: &Tensor<3>, sin: &Tensor<3>) -> Tensor<3> {
+    let [n, h, d] = x.dims();
+    let a = x.clone().narrow(2, 0, d / 2);
+    let b = x.clone().narrow(2, d / 2, d / 2);
+    let rotated = Tensor::cat(vec![b.neg(), a], 2).reshape([n, h, d]);
+    x * cos.clone() + rotated * sin.clone()
+}
+
+/// A cos or sin table's contiguous values on flex, without autodiff.
+fn table(t: &Tensor<3>) -> FlexTensor {
+    let t = if t.device().is_autodiff() { t.clone().inner() } else { t.clone() };
+    plain(t)
+}
+
+/// One pass of the rotation over the rows of `d` values of `x [L, heads, d]`, with `cos` and
+/// `sin` `[L, d]`: `sign` 1 is the forward rotation, -1 its transpose (the backward: the angle
+/// negated, each `s` read at the source's place).
+fn rotary_pass(x: &[f32], cos: &[f32], sin: &[f32], d: usize, sign: f32) -> Vec<f32> {
+    let (heads, h, rows) = (x.len() / cos.len(), d / 2, task_rows(d));
+    let mut out: Vec<f32> = Vec::with_capacity(x.len());
+    out.spare_capacity_mut().par_chunks_mut(rows * d).zip(x.par_chunks(rows * d)).enumerate().for_each(
+        |(task, (out, x))| {
+            for (r, (o, x)) in out.chunks_exact_mut(d).zip(x.chunks_exact(d)).enumerate() {
+                let at = (task * rows + r) / heads * d;
+                let (c, s) = (&cos[at..at + d], &sin[at..at + d]);
+                for i in 0..h {
+                    // Forward: s at the output's place; backward: at the source's.
+                    let (s_lo, s_hi) = if sign > 0.0 { (s[i], s[i + h]) } else { (s[i + h], s[i]) };
+                    o[i].write(x[i] * c[i] + -(sign * x[i + h]) * s_lo);
+                    o[i + h].write(x[i + h] * c[i + h] + (sign * x[i]) * s_hi);
+                }
+            }
+        },
+    );
+    // SAFETY: the chunks cover all `x.len()` values, each row's `d` written above.
+    unsafe { out.set_len(x.len()) };
+    out
+}
+
+#[derive(Debug)]
+struct RotaryBackward {
+    cos: FlexTensor,
+    sin: FlexTensor,
+    d: usize,
+}
+
+impl Backward<Flex, 1> for RotaryBackward {
+    type State = ();
+
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let g = contiguous(grads.consume::<Flex>(&ops.node));
+        if let [Some(node)] = ops.parents {
+            let dx = rotary_pass(values(&g), values(&self.cos), values(&self.sin), self.d, -1.0);
+            grads.register::<Flex>(node.id, shaped_as(dx, &g));
         }
     }
 }
@@ -638,6 +766,50 @@ mod tests {
         let at = |i: Vec<i64>| Tensor::<1, burn::tensor::Int>::from_data(TensorData::new(i.clone(), [i.len()]), &cpu);
         assert_eq!(max_diff(gather(x.clone(), 0, &[4, 0, 2]), x.clone().select(0, at(vec![4, 0, 2]))), 0.0);
         assert_eq!(max_diff(gather(x.clone(), 0, &[1, 1]), x.clone().select(0, at(vec![1, 1]))), 0.0, "a repeat");
+    }
+
+    /// The fused rotation against the composed one, to the bit forward and backward: 300 rows of
+    /// 4 heads (several tasks, each row's angles read at its position); with the input used
+    /// twice (the gradients add, in another order than the composed graph's: within
+    /// [`TOLERANCE`]); without autodiff; and a tracked table goes to the composed operations
+    /// (its gradient exists).
+    #[test]
+    fn the_rotary_embedding_is_the_composed_one_to_the_bit() {
+        let graph = Device::flex().autodiff();
+        let x = leaves([300, 4, 64], 8, 2.0, &graph);
+        let angles = random([300, 1, 64], 9, &graph).mul_scalar(3.0);
+        let (cos, sin) = (angles.clone().cos(), angles.sin());
+        let (ours, burns) = (rotary(x.clone(), &cos, &sin), composed_rotary(x.clone(), &cos, &sin));
+        assert_eq!(max_diff(ours.clone().inner(), burns.clone().inner()), 0.0, "values");
+        let (go, gb) = (backward(ours), backward(burns));
+        assert_eq!(max_diff(x.grad(&go).unwrap(), x.grad(&gb).unwrap()), 0.0, "gradients");
+        let ours = rotary(x.clone(), &cos, &sin) * 3.0 + rotary(x.clone(), &cos, &sin);
+        let burns = composed_rotary(x.clone(), &cos, &sin) * 3.0 + composed_rotary(x.clone(), &cos, &sin);
+        let (go, gb) = (backward(ours), backward(burns));
+        close("gradients of two uses", x.grad(&go).unwrap(), x.grad(&gb).unwrap());
+        let plain_x = x.clone().inner();
+        let (c, s) = (cos.clone().inner(), sin.clone().inner());
+        assert_eq!(max_diff(rotary(plain_x.clone(), &c, &s), composed_rotary(plain_x, &c, &s)), 0.0, "plain");
+        let tracked = cos.require_grad();
+        let g = backward(rotary(x, &tracked, &sin));
+        assert!(tracked.grad(&g).is_some(), "a tracked table's gradient");
+    }
+
+    /// A narrow along each axis against Burn's, values and gradients exactly; two ranges of the
+    /// same input, so the gradients add, as the q, k, v thirds of a fused projection do.
+    #[test]
+    fn a_narrow_is_burns_values_and_gradients() {
+        let graph = Device::flex().autodiff();
+        for dim in 0..3 {
+            let x = leaves([30, 6, 500], 6, 1.0, &graph);
+            let size = x.dims()[dim];
+            let (first, second, len) = (1, size / 3, size / 2);
+            let ours = narrow(x.clone(), dim, first, len) * 2.0 + narrow(x.clone(), dim, second, len);
+            let burns = x.clone().narrow(dim, first, len) * 2.0 + x.clone().narrow(dim, second, len);
+            assert_eq!(max_diff(ours.clone().inner(), burns.clone().inner()), 0.0, "values along {dim}");
+            let (go, gb) = (backward(ours), backward(burns));
+            assert_eq!(max_diff(x.grad(&go).unwrap(), x.grad(&gb).unwrap()), 0.0, "gradients along {dim}");
+        }
     }
 
     /// A causal block whose 300 queries start 10 keys into the sequence, over six tasks (the

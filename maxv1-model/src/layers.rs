@@ -149,17 +149,11 @@ impl Mlp {
     }
 }
 
-/// `[-x2, x1]` over the last axis (the half-split, NeoX, rotary layout).
-pub(crate) fn rotate_half(x: Tensor<3>) -> Tensor<3> {
-    let [n, h, d] = x.dims();
-    let a = x.clone().narrow(2, 0, d / 2);
-    let b = x.narrow(2, d / 2, d / 2);
-    Tensor::cat(vec![b.neg(), a], 2).reshape([n, h, d])
-}
-
-/// `x * cos + rotate_half(x) * sin`: a rotary embedding applied to `[L, heads, head_dim]`.
+/// `x * cos + rotate_half(x) * sin`, `rotate_half` being `[-x2, x1]` over the halves of the
+/// last axis (the NeoX layout): a rotary embedding applied to `[L, heads, head_dim]` with
+/// `cos`, `sin` `[L, 1, head_dim]` (one pass each way on flex, [`crate::fused::rotary`]).
 pub(crate) fn apply_rotary(x: Tensor<3>, cos: &Tensor<3>, sin: &Tensor<3>) -> Tensor<3> {
-    x.clone() * cos.clone() + rotate_half(x) * sin.clone()
+    crate::fused::rotary(x, cos, sin)
 }
 
 #[cfg(test)]
