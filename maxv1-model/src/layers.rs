@@ -149,13 +149,6 @@ impl Mlp {
     }
 }
 
-/// `x * cos + rotate_half(x) * sin`, `rotate_half` being `[-x2, x1]` over the halves of the
-/// last axis (the NeoX layout): a rotary embedding applied to `[L, heads, head_dim]` with
-/// `cos`, `sin` `[L, 1, head_dim]` (one pass each way on flex, [`crate::fused::rotary`]).
-pub(crate) fn apply_rotary(x: Tensor<3>, cos: &Tensor<3>, sin: &Tensor<3>) -> Tensor<3> {
-    crate::fused::rotary(x, cos, sin)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -12,9 +12,9 @@ use crate::attention::{causal_attention, causal_segment_attention, decode_attent
 use crate::config::TextConfig;
 use crate::error::{ModelError, Result};
 use crate::export::{ExportPart, part};
-use crate::fused::gather;
+use crate::fused::{gather, rotary};
 use crate::keys::StoredShapes;
-use crate::layers::{Mlp, RmsNorm, apply_rotary, linear, project};
+use crate::layers::{Mlp, RmsNorm, linear, project};
 
 /// A tensor's values on the host as f32 (any dtype), or a readback error naming `what`.
 pub fn read_back<const D: usize>(t: Tensor<D>, what: &str) -> Result<Vec<f32>> {
@@ -335,8 +335,8 @@ impl TextModel {
         let q = project(&attn.q_proj, h.clone()).reshape([l, heads, hd]);
         let k = project(&attn.k_proj, h.clone()).reshape([l, kvh, hd]);
         let v = project(&attn.v_proj, h).reshape([l, kvh, hd]);
-        let q = apply_rotary(q, &rope.cos, &rope.sin).swap_dims(0, 1);
-        let k = apply_rotary(k, &rope.cos, &rope.sin).swap_dims(0, 1);
+        let q = rotary(q, &rope.cos, &rope.sin).swap_dims(0, 1);
+        let k = rotary(k, &rope.cos, &rope.sin).swap_dims(0, 1);
         let v = v.swap_dims(0, 1);
         let scale = (hd as f64).powf(-0.5);
         let (heads_out, kv) = if let ([1], Some((pk, pv))) = (packing.new, cached) {

@@ -12,9 +12,9 @@ use rand::SeedableRng;
 use crate::attention::segment_attention;
 use crate::config::VisionConfig;
 use crate::export::{ExportPart, part};
-use crate::fused::{gather, narrow};
+use crate::fused::{gather, narrow, rotary};
 use crate::keys::{PATCH_EMBED, StoredShapes};
-use crate::layers::{Mlp, RmsNorm, apply_rotary, linear, project};
+use crate::layers::{Mlp, RmsNorm, linear, project};
 use crate::positions::{vision_rotary_ids, window_layout};
 use crate::weights::{contiguous_transpose, param};
 
@@ -195,7 +195,7 @@ impl VisionTower {
             let qkv = project(&blk.attn.qkv, blk.norm1.forward(x.clone())).reshape([n, 3, self.heads, hd]);
             let third = |t: Tensor<4>, i: usize| narrow(t, 1, i, 1).reshape([n, self.heads, hd]);
             let (q, k, v) = (third(qkv.clone(), 0), third(qkv.clone(), 1), third(qkv, 2));
-            let (q, k) = (apply_rotary(q, &cos, &sin), apply_rotary(k, &cos, &sin));
+            let (q, k) = (rotary(q, &cos, &sin), rotary(k, &cos, &sin));
             // [heads, N, hd]
             let (q, k, v) = (q.swap_dims(0, 1), k.swap_dims(0, 1), v.swap_dims(0, 1));
             let attn = segment_attention(q, k, v, segments, scale).swap_dims(0, 1).reshape([n, self.hidden]);
