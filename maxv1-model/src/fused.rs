@@ -52,18 +52,63 @@ fn par_output<I>(len: usize, chunk: usize, inputs: I, fill: impl Fn(&mut [f32], 
 where
     I: IndexedParallelIterator,
 {
+    par_output_map(len, chunk, inputs, fill).0
+}
+
+/// [`par_output`] whose tasks each return a value too (a weight gradient's partial sum), in
+/// chunk order.
+fn par_output_map<I, R>(
+    len: usize,
+    chunk: usize,
+    inputs: I,
+    fill: impl Fn(&mut [f32], I::Item) -> R + Sync + Send,
+) -> (Vec<f32>, Vec<R>)
+where
+    I: IndexedParallelIterator,
+    R: Send,
+{
     let mut out: Vec<f32> = Vec::with_capacity(len);
-    out.spare_capacity_mut().par_chunks_mut(chunk.max(1)).zip_eq(inputs).for_each(|(o, item)| {
-        o.iter_mut().for_each(|v| {
-            v.write(0.0);
-        });
-        // SAFETY: every value of `o` was written just above, and `f32` has no invalid values.
-        let o = unsafe { &mut *(o as *mut [std::mem::MaybeUninit<f32>] as *mut [f32]) };
-        fill(o, item);
-    });
+    let partial = out.spare_capacity_mut()[..len]
+        .par_chunks_mut(chunk.max(1))
+        .zip_eq(inputs)
+        .map(|(o, item)| fill(cleared(o), item));
+    let partial = partial.collect();
     // SAFETY: `zip_eq` ran `fill` over every chunk of the `len` values, each cleared first.
     unsafe { out.set_len(len) };
-    out
+    (out, partial)
+}
+
+/// Two outputs of `len` values, as [`par_output`] makes one: chunk `i` of each is cleared and
+/// handed to `fill` with the `i`-th item of `inputs`.
+fn par_output_pair<I>(
+    len: usize,
+    chunk: usize,
+    inputs: I,
+    fill: impl Fn(&mut [f32], &mut [f32], I::Item) + Sync + Send,
+) -> (Vec<f32>, Vec<f32>)
+where
+    I: IndexedParallelIterator,
+{
+    let (mut a, mut b): (Vec<f32>, Vec<f32>) = (Vec::with_capacity(len), Vec::with_capacity(len));
+    let chunk = chunk.max(1);
+    let (ca, cb) =
+        (a.spare_capacity_mut()[..len].par_chunks_mut(chunk), b.spare_capacity_mut()[..len].par_chunks_mut(chunk));
+    ca.zip_eq(cb).zip_eq(inputs).for_each(|((a, b), item)| fill(cleared(a), cleared(b), item));
+    // SAFETY: as in `par_output_map`, every chunk of both was cleared and handed to `fill`.
+    unsafe {
+        a.set_len(len);
+        b.set_len(len);
+    }
+    (a, b)
+}
+
+/// `o` cleared to zeros, as initialised values.
+fn cleared(o: &mut [std::mem::MaybeUninit<f32>]) -> &mut [f32] {
+    o.iter_mut().for_each(|v| {
+        v.write(0.0);
+    });
+    // SAFETY: every value of `o` was written just above, and `f32` has no invalid values.
+    unsafe { &mut *(o as *mut [std::mem::MaybeUninit<f32>] as *mut [f32]) }
 }
 
 /// Where an operation runs: flex's buffers directly (without autodiff or as one node of its
@@ -205,27 +250,23 @@ fn rms_forward(x: &[f32], w: &[f32], eps: f32) -> Vec<f32> {
 /// `dx`, and `dw` where `want_w`, of [`rms_norm`] (its docs).
 fn rms_backward(x: &[f32], w: &[f32], g: &[f32], eps: f32, want_w: bool) -> (Vec<f32>, Option<Vec<f32>>) {
     let n = w.len();
-    let mut dx = vec![0.0f32; x.len()];
     let chunk = task_rows(n) * n;
-    let partial: Vec<Vec<f32>> = dx
-        .par_chunks_mut(chunk)
-        .zip(x.par_chunks(chunk).zip(g.par_chunks(chunk)))
-        .map(|(dx, (x, g))| {
-            let mut dw = if want_w { vec![0.0f32; n] } else { Vec::new() };
-            for ((dx, x), g) in dx.chunks_exact_mut(n).zip(x.chunks_exact(n)).zip(g.chunks_exact(n)) {
-                let d = rms(x, eps);
-                let dot: f64 = x.iter().zip(g).zip(w).map(|((&x, &g), &w)| f64::from(g * w) * f64::from(x)).sum();
-                let c = (dot / (n as f64 * f64::from(d).powi(3))) as f32;
-                for (((dx, &x), &g), &w) in dx.iter_mut().zip(x).zip(g).zip(w) {
-                    *dx = g * w / d - x * c;
-                }
-                for ((dw, &x), &g) in dw.iter_mut().zip(x).zip(g) {
-                    *dw += g * x / d;
-                }
+    let inputs = x.par_chunks(chunk).zip(g.par_chunks(chunk));
+    let (dx, partial) = par_output_map(x.len(), chunk, inputs, |dx, (x, g)| {
+        let mut dw = if want_w { vec![0.0f32; n] } else { Vec::new() };
+        for ((dx, x), g) in dx.chunks_exact_mut(n).zip(x.chunks_exact(n)).zip(g.chunks_exact(n)) {
+            let d = rms(x, eps);
+            let dot: f64 = x.iter().zip(g).zip(w).map(|((&x, &g), &w)| f64::from(g * w) * f64::from(x)).sum();
+            let c = (dot / (n as f64 * f64::from(d).powi(3))) as f32;
+            for (((dx, &x), &g), &w) in dx.iter_mut().zip(x).zip(g).zip(w) {
+                *dx = g * w / d - x * c;
             }
-            dw
-        })
-        .collect();
+            for ((dw, &x), &g) in dw.iter_mut().zip(x).zip(g) {
+                *dw += g * x / d;
+            }
+        }
+        dw
+    });
     let dw = want_w.then(|| {
         partial.iter().fold(vec![0.0f32; n], |mut sum, p| {
             sum.iter_mut().zip(p).for_each(|(s, p)| *s += p);
@@ -306,18 +347,14 @@ fn swiglu_forward(a: &[f32], b: &[f32]) -> Vec<f32> {
 }
 
 fn swiglu_backward(a: &[f32], b: &[f32], g: &[f32]) -> (Vec<f32>, Vec<f32>) {
-    let (mut da, mut db) = (vec![0.0f32; a.len()], vec![0.0f32; a.len()]);
     let inputs = a.par_chunks(TASK_ELEMENTS).zip(b.par_chunks(TASK_ELEMENTS)).zip(g.par_chunks(TASK_ELEMENTS));
-    da.par_chunks_mut(TASK_ELEMENTS).zip(db.par_chunks_mut(TASK_ELEMENTS)).zip(inputs).for_each(
-        |((da, db), ((a, b), g))| {
-            for ((((da, db), &a), &b), &g) in da.iter_mut().zip(db.iter_mut()).zip(a).zip(b).zip(g) {
-                let s = sigmoid_f32(a);
-                *da = g * b * s * (1.0 + a * (1.0 - s));
-                *db = g * a * s;
-            }
-        },
-    );
-    (da, db)
+    par_output_pair(a.len(), TASK_ELEMENTS, inputs, |da, db, ((a, b), g)| {
+        for ((((da, db), &a), &b), &g) in da.iter_mut().zip(db.iter_mut()).zip(a).zip(b).zip(g) {
+            let s = sigmoid_f32(a);
+            *da = g * b * s * (1.0 + a * (1.0 - s));
+            *db = g * a * s;
+        }
+    })
 }
 
 #[derive(Debug)]

@@ -94,6 +94,38 @@ struct Packing<'a> {
     new: &'a [usize],
 }
 
+/// The rows whose final state a pass returns: every new row, or the last `last[s]` new rows of
+/// each sequence `s` (none at all: the pass only fills the cache). Only the last layer gains:
+/// every layer below feeds its keys and values to the rows above, but the last layer's
+/// attention output and MLP at a row nobody reads are work thrown away (a prompt whose
+/// placeholders or answer follow reads only its cache; transformers computes them anyway).
+#[derive(Debug, Clone, Copy)]
+enum Rows<'a> {
+    All,
+    Last(&'a [usize]),
+}
+
+impl Rows<'_> {
+    /// The rows wanted of each sequence of `packing`.
+    fn per_sequence(self, packing: Packing<'_>) -> Vec<usize> {
+        match self {
+            Rows::All => packing.new.to_vec(),
+            Rows::Last(last) => last.to_vec(),
+        }
+    }
+}
+
+/// The packed row indices of the last `last[s]` of each sequence's `new[s]` rows.
+fn last_rows(new: &[usize], last: &[usize]) -> Vec<usize> {
+    let mut at = 0;
+    let mut rows = Vec::with_capacity(last.iter().sum());
+    for (&n, &t) in new.iter().zip(last) {
+        rows.extend(at + n - t..at + n);
+        at += n;
+    }
+    rows
+}
+
 fn layers_without_autodiff(layers: &[(Tensor<3>, Tensor<3>)]) -> Vec<(Tensor<3>, Tensor<3>)> {
     layers.iter().map(|(k, v)| (k.clone().without_autodiff(), v.clone().without_autodiff())).collect()
 }
@@ -235,9 +267,37 @@ impl TextModel {
 
     fn hidden_states_of(&self, x: Tensor<2>, positions: &[[i64; 3]], cache: &mut KvCache, all: bool) -> Vec<Tensor<2>> {
         let l = x.dims()[0];
-        let out = self.run(x, positions, Packing { past: &[cache.len], new: &[l] }, &mut cache.layers, all);
+        let out = self.run(x, positions, Packing { past: &[cache.len], new: &[l] }, &mut cache.layers, all, Rows::All);
         cache.len += l;
         out
+    }
+
+    /// The final states `[last, D]` of the last `last` rows of `x` (new tokens after those in
+    /// `cache`, appended to it): [`TextModel::hidden`]'s last rows, the last layer computing no
+    /// other row's output.
+    pub fn hidden_last(
+        &self,
+        x: Tensor<2>,
+        positions: &[[i64; 3]],
+        cache: &mut KvCache,
+        last: usize,
+    ) -> Result<Tensor<2>> {
+        let l = x.dims()[0];
+        if last == 0 || last > l || positions.len() != l {
+            return Err(ModelError::Pack(format!("the last {last} of {l} rows at {} positions", positions.len())));
+        }
+        let packing = Packing { past: &[cache.len], new: &[l] };
+        let mut out = self.run(x, positions, packing, &mut cache.layers, false, Rows::Last(&[last]));
+        cache.len += l;
+        Ok(out.pop().expect("the final state"))
+    }
+
+    /// The keys and values of `x` (new tokens after those in `cache`) appended to the cache, no
+    /// final state: a prompt whose placeholders come in another pass.
+    pub fn fill_cache(&self, x: Tensor<2>, positions: &[[i64; 3]], cache: &mut KvCache) {
+        let l = x.dims()[0];
+        self.run(x, positions, Packing { past: &[cache.len], new: &[l] }, &mut cache.layers, false, Rows::Last(&[0]));
+        cache.len += l;
     }
 
     /// [`TextModel::hidden`] over several sequences packed along the rows: `new[s]` rows of
@@ -253,20 +313,63 @@ impl TextModel {
         new: &[usize],
         cache: &mut PackedKvCache,
     ) -> Result<Tensor<2>> {
-        let rows = x.dims()[0];
-        if new.iter().sum::<usize>() != rows || positions.len() != rows || new.contains(&0) {
+        let out = self.packed(x, positions, new, Rows::All, cache)?;
+        Ok(out.expect("every row's final state"))
+    }
+
+    /// [`TextModel::hidden_packed`]'s rows for the last `last[s]` rows of each sequence `s`
+    /// only (`[sum of last, D]`, sequence after sequence), the last layer computing no other
+    /// row's output.
+    pub fn hidden_packed_last(
+        &self,
+        x: Tensor<2>,
+        positions: &[[i64; 3]],
+        new: &[usize],
+        last: &[usize],
+        cache: &mut PackedKvCache,
+    ) -> Result<Tensor<2>> {
+        if last.len() != new.len() || last.iter().zip(new).any(|(t, n)| t > n) || last.iter().all(|&t| t == 0) {
+            return Err(ModelError::Pack(format!("the last {last:?} rows of sequences of {new:?} new tokens")));
+        }
+        let out = self.packed(x, positions, new, Rows::Last(last), cache)?;
+        Ok(out.expect("a final state for the rows asked"))
+    }
+
+    /// [`TextModel::fill_cache`] over packed sequences: each sequence's keys and values
+    /// appended to `cache`, no final state.
+    pub fn fill_cache_packed(
+        &self,
+        x: Tensor<2>,
+        positions: &[[i64; 3]],
+        new: &[usize],
+        cache: &mut PackedKvCache,
+    ) -> Result<()> {
+        self.packed(x, positions, new, Rows::Last(&vec![0; new.len()]), cache).map(|_| ())
+    }
+
+    /// A packed pass whose final states are `rows` (none where no row is asked for).
+    fn packed(
+        &self,
+        x: Tensor<2>,
+        positions: &[[i64; 3]],
+        new: &[usize],
+        rows: Rows<'_>,
+        cache: &mut PackedKvCache,
+    ) -> Result<Option<Tensor<2>>> {
+        let n = x.dims()[0];
+        if new.iter().sum::<usize>() != n || positions.len() != n || new.contains(&0) {
             return Err(ModelError::Pack(format!(
-                "{rows} rows and {} positions for sequences of {new:?} new tokens (each at least 1)",
+                "{n} rows and {} positions for sequences of {new:?} new tokens (each at least 1)",
                 positions.len()
             )));
         }
         let past = match cache.seqs.len() {
             0 => vec![0; new.len()],
-            n if n == new.len() => cache.seqs.clone(),
-            n => return Err(ModelError::Pack(format!("a cache of {n} sequences for {} sequences", new.len()))),
+            k if k == new.len() => cache.seqs.clone(),
+            k => return Err(ModelError::Pack(format!("a cache of {k} sequences for {} sequences", new.len()))),
         };
         let packing = Packing { past: &past, new };
-        let out = self.run(x, positions, packing, &mut cache.layers, false).pop().expect("the final state");
+        let out = self.run(x, positions, packing, &mut cache.layers, false, rows).pop();
         cache.seqs = past.iter().zip(new).map(|(p, n)| p + n).collect();
         Ok(out)
     }
@@ -286,7 +389,8 @@ impl TextModel {
     }
 
     /// The decoder layers and the final norm over the sequences of `packing`, whose keys and
-    /// values are `layers`, updated; with `all`, the input of every layer too.
+    /// values are `layers`, updated; with `all`, the input of every layer too. The final state
+    /// is that of `rows` (absent where no row is asked for).
     fn run(
         &self,
         x: Tensor<2>,
@@ -294,15 +398,19 @@ impl TextModel {
         packing: Packing<'_>,
         layers: &mut Vec<(Tensor<3>, Tensor<3>)>,
         all: bool,
+        rows: Rows<'_>,
     ) -> Vec<Tensor<2>> {
         let rope = self.rope(positions, &x.device());
         let mut hidden = Vec::new();
         if all {
             hidden.push(x.clone());
         }
-        let mut x = x;
+        let mut x = Some(x);
+        let top = self.layers.len().saturating_sub(1);
         for li in 0..self.layers.len() {
-            let (out, kv) = self.layer_forward(li, x, &rope, layers.get(li), packing);
+            let wanted = if li == top { rows } else { Rows::All };
+            let input = x.take().expect("a layer below the top returns every row");
+            let (out, kv) = self.layer_forward(li, input, &rope, layers.get(li), packing, wanted);
             x = out;
             if li < layers.len() {
                 layers[li] = kv;
@@ -310,16 +418,16 @@ impl TextModel {
                 layers.push(kv);
             }
             if all && li + 1 < self.layers.len() {
-                hidden.push(x.clone());
+                hidden.extend(x.clone());
             }
         }
-        hidden.push(self.norm.forward(x));
+        hidden.extend(x.map(|x| self.norm.forward(x)));
         hidden
     }
 
     /// Decoder layer `li` over `x` (the new tokens of `packing`'s sequences at `rope`'s
-    /// positions), their cached tokens' keys and values `cached`: the layer's output and the
-    /// keys and values of all tokens, packed.
+    /// positions), their cached tokens' keys and values `cached`: the layer's output at `rows`
+    /// (none where no row is asked for) and the keys and values of all tokens, packed.
     fn layer_forward(
         &self,
         li: usize,
@@ -327,84 +435,113 @@ impl TextModel {
         rope: &Rope,
         cached: Option<&(Tensor<3>, Tensor<3>)>,
         packing: Packing<'_>,
-    ) -> (Tensor<2>, (Tensor<3>, Tensor<3>)) {
+        rows: Rows<'_>,
+    ) -> (Option<Tensor<2>>, (Tensor<3>, Tensor<3>)) {
         let [l, d] = x.dims();
         let (hd, heads, kvh) = (self.head_dim, self.heads, self.kv_heads);
         let layer = &self.layers[li];
         let (h, attn) = (layer.input_layernorm.forward(x.clone()), &layer.self_attn);
-        let q = project(&attn.q_proj, h.clone()).reshape([l, heads, hd]);
         let k = project(&attn.k_proj, h.clone()).reshape([l, kvh, hd]);
-        let v = project(&attn.v_proj, h).reshape([l, kvh, hd]);
-        let q = rotary(q, &rope.cos, &rope.sin).swap_dims(0, 1);
+        let v = project(&attn.v_proj, h.clone()).reshape([l, kvh, hd]);
         let k = rotary(k, &rope.cos, &rope.sin).swap_dims(0, 1);
         let v = v.swap_dims(0, 1);
-        let scale = (hd as f64).powf(-0.5);
-        let (heads_out, kv) = if let ([1], Some((pk, pv))) = (packing.new, cached) {
-            let (k, v) = (Tensor::cat(vec![pk.clone(), k], 1), Tensor::cat(vec![pv.clone(), v], 1));
-            (decode_attention(q, k.clone(), v.clone(), scale).reshape([1, d]), (k, v))
-        } else {
-            let (out, kv) = self.packed_causal_attention(q, (k, v), cached, packing, scale);
-            (out.swap_dims(0, 1).reshape([l, d]), kv)
+        let queries = rows.per_sequence(packing);
+        let m: usize = queries.iter().sum();
+        let (x, h, rope) = match rows {
+            Rows::Last(last) if m < l => {
+                let picked = last_rows(packing.new, last);
+                (gather(x, 0, &picked), gather(h, 0, &picked), rope.rows(&picked))
+            }
+            _ => (x, h, rope.clone()),
         };
+        let q = (m > 0).then(|| {
+            let q = project(&attn.q_proj, h).reshape([m, heads, hd]);
+            rotary(q, &rope.cos, &rope.sin).swap_dims(0, 1)
+        });
+        let scale = (hd as f64).powf(-0.5);
+        let (heads_out, kv) = match (q, packing.new, cached) {
+            (Some(q), [1], Some((pk, pv))) => {
+                let (k, v) = (Tensor::cat(vec![pk.clone(), k], 1), Tensor::cat(vec![pv.clone(), v], 1));
+                (Some(decode_attention(q, k.clone(), v.clone(), scale).reshape([1, d])), (k, v))
+            }
+            (q, _, _) => {
+                let (out, kv) = self.packed_causal_attention(q, (k, v), cached, packing, &queries, scale);
+                (out.map(|o| o.swap_dims(0, 1).reshape([m, d])), kv)
+            }
+        };
+        let Some(heads_out) = heads_out else { return (None, kv) };
         let x = x + project(&attn.o_proj, heads_out);
         let x = x.clone() + layer.mlp.forward(layer.post_attention_layernorm.forward(x));
-        (x, kv)
+        (Some(x), kv)
     }
 
-    /// Causal attention of each packed sequence's new queries over its cached and new keys
-    /// (`[heads, rows, hd]` queries, `[kv_heads, rows, hd]` new keys and values): the output
-    /// `[heads, rows, hd]` and every sequence's keys and values, packed.
+    /// Causal attention of each packed sequence's queries over its cached and new keys
+    /// (`[heads, sum of queries, hd]` queries, the last `queries[s]` rows of each sequence's new
+    /// ones; `[kv_heads, rows, hd]` new keys and values): the output `[heads, sum of queries, hd]`
+    /// (none without queries) and every sequence's keys and values, packed.
     fn packed_causal_attention(
         &self,
-        q: Tensor<3>,
+        q: Option<Tensor<3>>,
         (k, v): (Tensor<3>, Tensor<3>),
         cached: Option<&(Tensor<3>, Tensor<3>)>,
         packing: Packing<'_>,
+        queries: &[usize],
         scale: f64,
-    ) -> (Tensor<3>, (Tensor<3>, Tensor<3>)) {
+    ) -> (Option<Tensor<3>>, (Tensor<3>, Tensor<3>)) {
         let (heads, kvh, hd) = (self.heads, self.kv_heads, self.head_dim);
-        if cached.is_none() && q.device().is_autodiff() {
-            // A training step's prompts: the sequences as segments of one batch, token-major
-            // (views of the projections), the kv heads repeated once for all of them.
-            let mut cu = vec![0];
-            cu.extend(packing.new.iter().scan(0, |at, &n| {
-                *at += n;
-                Some(*at)
-            }));
-            let rows = q.dims()[1];
-            let expand = |t: Tensor<3>| {
-                t.swap_dims(0, 1).unsqueeze_dim::<4>(2).repeat_dim(2, heads / kvh).reshape([rows, heads, hd])
-            };
-            let out = causal_segment_attention(q.swap_dims(0, 1), expand(k.clone()), expand(v.clone()), &cu, scale);
-            return (out.swap_dims(0, 1), (k, v));
+        if q.is_none() && cached.is_none() {
+            // No row asks for an output and nothing was cached: the new keys are the cache.
+            return (None, (k, v));
+        }
+        if let (Some(q), None) = (&q, cached)
+            && q.device().is_autodiff()
+            && queries == packing.new
+        {
+            return (Some(self.segment_prompts(q.clone(), (&k, &v), packing, scale)), (k, v));
         }
         // GQA: query head j uses kv head j / (heads / kv_heads).
         let expand =
             |t: Tensor<3>, total: usize| t.unsqueeze_dim::<4>(1).repeat_dim(1, heads / kvh).reshape([heads, total, hd]);
         let (mut outs, mut keys, mut values) = (Vec::new(), Vec::new(), Vec::new());
-        let (mut at_past, mut at_new) = (0, 0);
-        for (&p, &n) in packing.past.iter().zip(packing.new) {
-            let (ks, vs) = match cached {
-                Some((pk, pv)) if p > 0 => (
-                    Tensor::cat(vec![pk.clone().narrow(1, at_past, p), k.clone().narrow(1, at_new, n)], 1),
-                    Tensor::cat(vec![pv.clone().narrow(1, at_past, p), v.clone().narrow(1, at_new, n)], 1),
-                ),
-                _ => (k.clone().narrow(1, at_new, n), v.clone().narrow(1, at_new, n)),
-            };
-            let qs = q.clone().narrow(1, at_new, n);
-            outs.push(causal_attention(qs, expand(ks.clone(), p + n), expand(vs.clone(), p + n), p, scale));
+        let (mut at_past, mut at_new, mut at_query) = (0, 0, 0);
+        for ((&p, &n), &t) in packing.past.iter().zip(packing.new).zip(queries) {
+            let (ks, vs) = sequence_kv((&k, &v), cached, (at_past, p), (at_new, n));
+            if let Some(q) = q.as_ref().filter(|_| t > 0) {
+                let qs = q.clone().narrow(1, at_query, t);
+                outs.push(causal_attention(qs, expand(ks.clone(), p + n), expand(vs.clone(), p + n), p + n - t, scale));
+            }
             if cached.is_some() {
                 keys.push(ks);
                 values.push(vs);
             }
-            (at_past, at_new) = (at_past + p, at_new + n);
+            (at_past, at_new, at_query) = (at_past + p, at_new + n, at_query + t);
         }
-        let one = |mut parts: Vec<Tensor<3>>| {
-            if parts.len() == 1 { parts.pop().expect("one") } else { Tensor::cat(parts, 1) }
-        };
         // Nothing was cached: the new keys are already packed sequence after sequence.
         let kv = if keys.is_empty() { (k, v) } else { (one(keys), one(values)) };
-        (one(outs), kv)
+        ((!outs.is_empty()).then(|| one(outs)), kv)
+    }
+
+    /// A training step's prompts (every row a query, nothing cached): the sequences as causal
+    /// segments of one batch, token-major (views of the projections), the kv heads repeated once
+    /// for all of them. Returns `[heads, rows, hd]`.
+    fn segment_prompts(
+        &self,
+        q: Tensor<3>,
+        (k, v): (&Tensor<3>, &Tensor<3>),
+        packing: Packing<'_>,
+        scale: f64,
+    ) -> Tensor<3> {
+        let (heads, kvh, hd) = (self.heads, self.kv_heads, self.head_dim);
+        let mut cu = vec![0];
+        cu.extend(packing.new.iter().scan(0, |at, &n| {
+            *at += n;
+            Some(*at)
+        }));
+        let rows = q.dims()[1];
+        let expand = |t: &Tensor<3>| {
+            t.clone().swap_dims(0, 1).unsqueeze_dim::<4>(2).repeat_dim(2, heads / kvh).reshape([rows, heads, hd])
+        };
+        causal_segment_attention(q.swap_dims(0, 1), expand(k), expand(v), &cu, scale).swap_dims(0, 1)
     }
 
     /// Decoder layers in the model.
@@ -413,19 +550,45 @@ impl TextModel {
     }
 
     /// Decoder layer `li` over a whole sequence `x` at `rope`'s positions, no cache: the unit
-    /// that [`crate::planner::layer_checkpointing`] recomputes in the backward pass.
+    /// that [`crate::planner::layer_checkpointing`] recomputes in the backward pass. With
+    /// `last`, the output of the last `last` rows only (`[last, D]`, `last` taken within `1..=L`).
     ///
     /// # Shapes
-    /// `x`: `[L, D]` -> `[L, D]`
-    pub fn layer(&self, li: usize, x: Tensor<2>, rope: &Rope) -> Tensor<2> {
+    /// `x`: `[L, D]` -> `[L, D]`, or `[last, D]`
+    pub fn layer(&self, li: usize, x: Tensor<2>, rope: &Rope, last: Option<usize>) -> Tensor<2> {
         let l = x.dims()[0];
-        self.layer_forward(li, x, rope, None, Packing { past: &[0], new: &[l] }).0
+        let tail = [last.unwrap_or(l).clamp(1, l)];
+        let rows = if last.is_some() { Rows::Last(&tail) } else { Rows::All };
+        let out = self.layer_forward(li, x, rope, None, Packing { past: &[0], new: &[l] }, rows).0;
+        out.expect("at least one row")
     }
 
     /// The final norm (the state the heads read).
     pub fn final_norm(&self, x: Tensor<2>) -> Tensor<2> {
         self.norm.forward(x)
     }
+}
+
+/// One sequence's keys and values: its `p` cached ones at `at_past` of `cached` (when there
+/// are any) followed by its `n` new ones at `at_new`.
+fn sequence_kv(
+    (k, v): (&Tensor<3>, &Tensor<3>),
+    cached: Option<&(Tensor<3>, Tensor<3>)>,
+    (at_past, p): (usize, usize),
+    (at_new, n): (usize, usize),
+) -> (Tensor<3>, Tensor<3>) {
+    match cached {
+        Some((pk, pv)) if p > 0 => (
+            Tensor::cat(vec![pk.clone().narrow(1, at_past, p), k.clone().narrow(1, at_new, n)], 1),
+            Tensor::cat(vec![pv.clone().narrow(1, at_past, p), v.clone().narrow(1, at_new, n)], 1),
+        ),
+        _ => (k.clone().narrow(1, at_new, n), v.clone().narrow(1, at_new, n)),
+    }
+}
+
+/// The parts concatenated along the token axis (the one part as it is).
+fn one(mut parts: Vec<Tensor<3>>) -> Tensor<3> {
+    if parts.len() == 1 { parts.pop().expect("one") } else { Tensor::cat(parts, 1) }
 }
 
 /// M-RoPE's cos and sin `[L, 1, head_dim]` for the positions of a sequence.
@@ -439,5 +602,10 @@ impl Rope {
     /// The same tables without autodiff (for a forward pass on the model's `valid()` twin).
     pub fn inner(&self) -> Rope {
         Rope { cos: self.cos.clone().inner(), sin: self.sin.clone().inner() }
+    }
+
+    /// The tables of the given rows, in that order.
+    fn rows(&self, rows: &[usize]) -> Rope {
+        Rope { cos: gather(self.cos.clone(), 0, rows), sin: gather(self.sin.clone(), 0, rows) }
     }
 }

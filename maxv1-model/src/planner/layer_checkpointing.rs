@@ -38,9 +38,13 @@ pub struct CheckpointedPass<'a> {
     features: Tensor<2>,
     /// The input of each decoder layer, without autodiff.
     inputs: Vec<Tensor<2>>,
-    /// The last layer's output, a leaf that requires its gradient: the head's segment starts here.
+    /// The last layer's output at the `last` rows, a leaf that requires its gradient: the
+    /// head's segment starts here.
     top: Tensor<2>,
     rope: Rope,
+    /// The sequence's last rows the loss reads (the placeholders, or the answer's and the row
+    /// before it).
+    last: usize,
 }
 
 /// Whether any parameter of a module trains.
@@ -71,25 +75,28 @@ impl MaxV1 {
         features: Option<Tensor<2>>,
     ) -> Result<(Tensor<2>, CheckpointedPass<'a>)> {
         self.check_waypoint_sample(s)?;
-        let pass = self.checkpointed_forward(s, Some(prev), features)?;
+        let pass = self.checkpointed_forward(s, Some(prev), features, NUM_WAYPOINTS)?;
         let h = self.vlm.model.language_model.final_norm(pass.top.clone());
-        Ok((self.waypoint_head.decode(h.narrow(0, s.prompt_len, NUM_WAYPOINTS)), pass))
+        Ok((self.waypoint_head.decode(h), pass))
     }
 
     /// [`MaxV1::answer_logits`] checkpointed a layer at a time.
     pub fn checkpointed_answer_logits<'a>(&self, s: &'a Sample) -> Result<(Tensor<2>, CheckpointedPass<'a>)> {
         let n = super::answer_tokens(s)?;
-        let pass = self.checkpointed_forward(s, None, None)?;
+        // The last n + 1 rows (prompt_len - 1 ..= L - 1), of which all but the last predict.
+        let pass = self.checkpointed_forward(s, None, None, n + 1)?;
         let h = self.vlm.model.language_model.final_norm(pass.top.clone());
-        Ok((self.vlm.logits(h.narrow(0, s.prompt_len - 1, n)), pass))
+        Ok((self.vlm.logits(h.narrow(0, 0, n)), pass))
     }
 
-    /// The forward pass without a graph (the model without autodiff), keeping each layer's input.
+    /// The forward pass without a graph (the model without autodiff), keeping each layer's
+    /// input; the top layer's output for the sequence's `last` rows only (the rows the loss reads).
     fn checkpointed_forward<'a>(
         &self,
         s: &'a Sample,
         prev: Option<Tensor<2>>,
         features: Option<Tensor<2>>,
+        last: usize,
     ) -> Result<CheckpointedPass<'a>> {
         let plain = self.valid();
         let features = match features {
@@ -105,9 +112,9 @@ impl MaxV1 {
         let mut inputs = Vec::with_capacity(lm.num_layers());
         for li in 0..lm.num_layers() {
             inputs.push(x.clone());
-            x = lm.layer(li, x, &plain_rope);
+            x = lm.layer(li, x, &plain_rope, (li + 1 == lm.num_layers()).then_some(last));
         }
-        Ok(CheckpointedPass { sample: s, prev, features, inputs, top: x.autodiff().require_grad(), rope })
+        Ok(CheckpointedPass { sample: s, prev, features, inputs, top: x.autodiff().require_grad(), rope, last })
     }
 
     /// The decoder's input of `s`: with `prev`, a waypoint sample's.
@@ -132,7 +139,8 @@ impl MaxV1 {
         while let Some(input) = inputs.pop() {
             let Some(g) = from_above else { break };
             let x = input.autodiff().require_grad();
-            let out = lm.layer(inputs.len(), x.clone(), &pass.rope);
+            let li = inputs.len();
+            let out = lm.layer(li, x.clone(), &pass.rope, (li + 1 == lm.num_layers()).then_some(pass.last));
             let mut grads = (out * g.autodiff()).sum().backward();
             from_above = x.grad_remove(&mut grads);
             sum.accumulate(self, GradientsParams::from_grads(grads, self));

@@ -147,7 +147,7 @@ impl MaxV1 {
         self.check_waypoint_sample(s)?;
         let emb = self.prompt_input(s, features)?;
         let mut cache = KvCache::default();
-        self.vlm.hidden(emb, &s.positions[..s.prompt_len], &mut cache);
+        self.vlm.model.language_model.fill_cache(emb, &s.positions[..s.prompt_len], &mut cache);
         Ok(cache)
     }
 
@@ -204,13 +204,10 @@ impl MaxV1 {
         Ok(token + self.waypoint_head.encode(prev))
     }
 
-    /// Prefills the prompt of `s` into `cache`; returns the final hidden state of its last token.
-    fn prefill(&self, s: &Sample, cache: &mut KvCache) -> Result<Tensor<2>> {
-        let device = self.device();
-        let ids = &s.ids[..s.prompt_len];
-        let emb = self.embed(s, ids, &device)?;
-        let h = self.vlm.hidden(emb, &s.positions[..s.prompt_len], cache);
-        Ok(h.narrow(0, s.prompt_len - 1, 1))
+    /// The decoder's input for the prompt of `s` at inference: its token embeddings with the
+    /// image's vision features in the image rows.
+    fn prefill_input(&self, s: &Sample) -> Result<Tensor<2>> {
+        self.embed(s, &s.ids[..s.prompt_len], &self.device())
     }
 
     /// Next waypoint prediction at inference: prefill the image and prompt once, then 10 cached
@@ -219,9 +216,10 @@ impl MaxV1 {
     pub fn decode_waypoints(&self, s: &Sample) -> Result<[[f32; 2]; NUM_WAYPOINTS]> {
         let device = self.device();
         let mut cache = KvCache::default();
-        self.prefill(s, &mut cache)?;
-        let token =
-            self.vlm.model.language_model.embed(&[self.waypoint_token_id as u32], self.image_token_id as u32, None)?;
+        // The placeholders read only the prompt's cache.
+        let lm = &self.vlm.model.language_model;
+        lm.fill_cache(self.prefill_input(s)?, &s.positions[..s.prompt_len], &mut cache);
+        let token = lm.embed(&[self.waypoint_token_id as u32], self.image_token_id as u32, None)?;
         let mut prev = Tensor::<2>::zeros([1, 2], &device);
         let mut out = [[0.0f32; 2]; NUM_WAYPOINTS];
         for (t, slot) in out.iter_mut().enumerate() {
@@ -245,15 +243,17 @@ impl MaxV1 {
         let device = self.device();
         let n = answer_tokens(s)?;
         let emb = self.embed(s, &s.ids, &device)?;
-        let h = self.vlm.hidden(emb, &s.positions, &mut KvCache::default());
-        Ok(self.vlm.logits(h.narrow(0, s.prompt_len - 1, n)))
+        // The last n + 1 rows: prompt_len - 1 ..= L - 1, of which all but the last predict.
+        let h = self.vlm.model.language_model.hidden_last(emb, &s.positions, &mut KvCache::default(), n + 1)?;
+        Ok(self.vlm.logits(h.narrow(0, 0, n)))
     }
 
     /// Text baseline, inference: greedy decoding with the KV cache until a token of `stop` or
     /// `max_new` tokens; returns the generated ids (without the stop token).
     pub fn generate_text(&self, s: &Sample, max_new: usize, stop: &[u32]) -> Result<Vec<u32>> {
         let mut cache = KvCache::default();
-        let h = self.prefill(s, &mut cache)?;
+        let lm = &self.vlm.model.language_model;
+        let h = lm.hidden_last(self.prefill_input(s)?, &s.positions[..s.prompt_len], &mut cache, 1)?;
         let last = read_back(self.vlm.logits(h), "logits")?;
         let first_pos = s.prompt_len as i64 + s.rope_delta;
         self.vlm.greedy(&last, first_pos, max_new, stop, self.image_token_id as u32, &mut cache)

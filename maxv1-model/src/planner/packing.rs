@@ -50,7 +50,7 @@ impl MaxV1 {
             samples.iter().flat_map(|s| s.positions[..s.prompt_len].iter().copied()).collect();
         let lens: Vec<usize> = samples.iter().map(|s| s.prompt_len).collect();
         let mut cache = PackedKvCache::default();
-        self.vlm.model.language_model.hidden_packed(Tensor::cat(rows, 0), &positions, &lens, &mut cache)?;
+        self.vlm.model.language_model.fill_cache_packed(Tensor::cat(rows, 0), &positions, &lens, &mut cache)?;
         Ok(cache)
     }
 
@@ -100,14 +100,16 @@ impl MaxV1 {
         }
         let positions: Vec<[i64; 3]> = samples.iter().flat_map(|s| s.positions.iter().copied()).collect();
         let lens: Vec<usize> = samples.iter().map(|s| s.ids.len()).collect();
+        // Each sample's last n + 1 rows (prompt_len - 1 ..= L - 1), of which all but the last
+        // predict: row r of sample s's answer block predicts ids[prompt_len + r].
+        let last: Vec<usize> = answers.iter().map(|n| n + 1).collect();
         let lm = &self.vlm.model.language_model;
-        let h = lm.hidden_packed(Tensor::cat(rows, 0), &positions, &lens, &mut PackedKvCache::default())?;
-        // Row r of sample s's answer block predicts ids[prompt_len + r].
+        let h = lm.hidden_packed_last(Tensor::cat(rows, 0), &positions, &lens, &last, &mut PackedKvCache::default())?;
         let mut at = 0;
         let mut picked = Vec::with_capacity(samples.len());
-        for (s, &n) in samples.iter().zip(&answers) {
-            picked.push(h.clone().narrow(0, at + s.prompt_len - 1, n));
-            at += s.ids.len();
+        for &n in &answers {
+            picked.push(h.clone().narrow(0, at, n));
+            at += n + 1;
         }
         let logits = self.vlm.logits(Tensor::cat(picked, 0));
         let mut out = Vec::with_capacity(samples.len());
