@@ -266,8 +266,20 @@ impl TextModel {
     }
 
     fn hidden_states_of(&self, x: Tensor<2>, positions: &[[i64; 3]], cache: &mut KvCache, all: bool) -> Vec<Tensor<2>> {
+        self.one_sequence(x, positions, cache, all, Rows::All)
+    }
+
+    /// One sequence's pass after the tokens in `cache`, appending to it (see [`TextModel::run`]).
+    fn one_sequence(
+        &self,
+        x: Tensor<2>,
+        positions: &[[i64; 3]],
+        cache: &mut KvCache,
+        all: bool,
+        rows: Rows<'_>,
+    ) -> Vec<Tensor<2>> {
         let l = x.dims()[0];
-        let out = self.run(x, positions, Packing { past: &[cache.len], new: &[l] }, &mut cache.layers, all, Rows::All);
+        let out = self.run(x, positions, Packing { past: &[cache.len], new: &[l] }, &mut cache.layers, all, rows);
         cache.len += l;
         out
     }
@@ -286,18 +298,14 @@ impl TextModel {
         if last == 0 || last > l || positions.len() != l {
             return Err(ModelError::Pack(format!("the last {last} of {l} rows at {} positions", positions.len())));
         }
-        let packing = Packing { past: &[cache.len], new: &[l] };
-        let mut out = self.run(x, positions, packing, &mut cache.layers, false, Rows::Last(&[last]));
-        cache.len += l;
+        let mut out = self.one_sequence(x, positions, cache, false, Rows::Last(&[last]));
         Ok(out.pop().expect("the final state"))
     }
 
     /// The keys and values of `x` (new tokens after those in `cache`) appended to the cache, no
     /// final state: a prompt whose placeholders come in another pass.
     pub fn fill_cache(&self, x: Tensor<2>, positions: &[[i64; 3]], cache: &mut KvCache) {
-        let l = x.dims()[0];
-        self.run(x, positions, Packing { past: &[cache.len], new: &[l] }, &mut cache.layers, false, Rows::Last(&[0]));
-        cache.len += l;
+        self.one_sequence(x, positions, cache, false, Rows::Last(&[0]));
     }
 
     /// [`TextModel::hidden`] over several sequences packed along the rows: `new[s]` rows of

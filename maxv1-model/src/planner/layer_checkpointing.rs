@@ -26,7 +26,7 @@ use burn::tensor::{Gradients, Tensor};
 
 use super::{MaxV1, NUM_WAYPOINTS, Sample};
 use crate::error::Result;
-use crate::text::Rope;
+use crate::text::{Rope, TextModel};
 
 /// What a checkpointed forward pass keeps for its backward pass.
 #[derive(Debug)]
@@ -45,6 +45,11 @@ pub struct CheckpointedPass<'a> {
     /// The sequence's last rows the loss reads (the placeholders, or the answer's and the row
     /// before it).
     last: usize,
+}
+
+/// The rows layer `li` computes: the `last` rows the loss reads at the top layer, all below it.
+fn top_rows(lm: &TextModel, li: usize, last: usize) -> Option<usize> {
+    (li + 1 == lm.num_layers()).then_some(last)
 }
 
 /// Whether any parameter of a module trains.
@@ -112,7 +117,7 @@ impl MaxV1 {
         let mut inputs = Vec::with_capacity(lm.num_layers());
         for li in 0..lm.num_layers() {
             inputs.push(x.clone());
-            x = lm.layer(li, x, &plain_rope, (li + 1 == lm.num_layers()).then_some(last));
+            x = lm.layer(li, x, &plain_rope, top_rows(lm, li, last));
         }
         Ok(CheckpointedPass { sample: s, prev, features, inputs, top: x.autodiff().require_grad(), rope, last })
     }
@@ -140,7 +145,7 @@ impl MaxV1 {
             let Some(g) = from_above else { break };
             let x = input.autodiff().require_grad();
             let li = inputs.len();
-            let out = lm.layer(li, x.clone(), &pass.rope, (li + 1 == lm.num_layers()).then_some(pass.last));
+            let out = lm.layer(li, x.clone(), &pass.rope, top_rows(lm, li, pass.last));
             let mut grads = (out * g.autodiff()).sum().backward();
             from_above = x.grad_remove(&mut grads);
             sum.accumulate(self, GradientsParams::from_grads(grads, self));
