@@ -14,10 +14,11 @@
 //! pass (the gradients as in the module docs of each kernel).
 //!
 //! The blocks are fixed by the shape, not the thread count, and a weight's gradient sums the
-//! blocks' partial sums in block order, so the values do not depend on the machine. They differ
-//! from the composed operations by float summation order only; where the fused kernels do not
-//! apply (another backend, bf16, Burn's own gradient checkpointing) the composed operations run,
-//! and the tests check the two against each other, values and gradients.
+//! blocks' partial sums in block order, so the values do not depend on the machine (nor on
+//! whether the CPU has AVX2: the `widened!` loops give the same bits). They differ from the composed
+//! operations by float summation order and the exponential's last bit ([`exp`]) only; where the
+//! fused kernels do not apply (another backend, bf16, Burn's own gradient checkpointing) the
+//! composed operations run, and the tests check the two against each other, values and gradients.
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
@@ -30,6 +31,33 @@ use burn::tensor::{BackendPrimitive, DType, Device, Float, FloatDType, Tensor, T
 use rayon::prelude::*;
 
 use crate::device::flex_kernels;
+
+/// `fn name(args) body`, compiled twice: as written (the default target has SSE2 only) and for
+/// AVX2, which it runs where the CPU has it. Only for loops without FMA-contractible arithmetic
+/// the compiler could fuse differently: Rust never contracts `a * b + c`, so both give the same
+/// values, eight lanes at a time instead of four.
+macro_rules! widened {
+    ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
+        $(#[$meta])*
+        $vis fn $name($($arg: $ty),*) {
+            #[inline(always)]
+            fn each($($arg: $ty),*) $body
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx2")]
+            unsafe fn avx2($($arg: $ty),*) {
+                each($($arg),*)
+            }
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU has just been found to have AVX2.
+                return unsafe { avx2($($arg),*) };
+            }
+            each($($arg),*)
+        }
+    };
+}
+
+mod exp;
 
 type Graph = Autodiff<Flex>;
 
@@ -327,34 +355,41 @@ fn composed_swiglu<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> Tensor<D> {
     a.clone().mul(sigmoid(a)).mul(b)
 }
 
-/// burn-flex's sigmoid (`ops/activation.rs`), exact at both ends.
+/// burn-flex's sigmoid (`ops/activation.rs`), exact at both ends: `1 / (1 + e^-x)` for
+/// `x >= 0`, `e^x / (1 + e^x)` below, as one expression without a branch so its loops vectorise.
+#[inline(always)]
 fn sigmoid_f32(x: f32) -> f32 {
-    if x >= 0.0 {
-        1.0 / (1.0 + (-x).exp())
-    } else {
-        let e = x.exp();
-        e / (1.0 + e)
-    }
+    let e = exp::exp(-x.abs());
+    let numerator = if x >= 0.0 { 1.0 } else { e };
+    numerator / (1.0 + e)
 }
 
 fn swiglu_forward(a: &[f32], b: &[f32]) -> Vec<f32> {
     let inputs = a.par_chunks(TASK_ELEMENTS).zip(b.par_chunks(TASK_ELEMENTS));
-    par_output(a.len(), TASK_ELEMENTS, inputs, |out, (a, b)| {
+    par_output(a.len(), TASK_ELEMENTS, inputs, |out, (a, b)| swiglu_values(out, a, b))
+}
+
+widened! {
+    fn swiglu_values(out: &mut [f32], a: &[f32], b: &[f32]) {
         for ((o, &a), &b) in out.iter_mut().zip(a).zip(b) {
             *o = a * sigmoid_f32(a) * b;
         }
-    })
+    }
 }
 
 fn swiglu_backward(a: &[f32], b: &[f32], g: &[f32]) -> (Vec<f32>, Vec<f32>) {
     let inputs = a.par_chunks(TASK_ELEMENTS).zip(b.par_chunks(TASK_ELEMENTS)).zip(g.par_chunks(TASK_ELEMENTS));
-    par_output_pair(a.len(), TASK_ELEMENTS, inputs, |da, db, ((a, b), g)| {
+    par_output_pair(a.len(), TASK_ELEMENTS, inputs, |da, db, ((a, b), g)| swiglu_gradients(da, db, a, b, g))
+}
+
+widened! {
+    fn swiglu_gradients(da: &mut [f32], db: &mut [f32], a: &[f32], b: &[f32], g: &[f32]) {
         for ((((da, db), &a), &b), &g) in da.iter_mut().zip(db.iter_mut()).zip(a).zip(b).zip(g) {
             let s = sigmoid_f32(a);
             *da = g * b * s * (1.0 + a * (1.0 - s));
             *db = g * a * s;
         }
-    })
+    }
 }
 
 #[derive(Debug)]
@@ -446,10 +481,13 @@ fn softmax_forward(s: &[f32], queries: usize, n: usize, scale: f32, keys: Keys) 
             let seen = seen(keys, task * rows + r, queries, n);
             let (y, s) = (&mut y[..seen], &s[..seen]);
             let max = s.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v * scale));
-            let mut sum = 0.0f32;
             for (y, &s) in y.iter_mut().zip(s) {
-                *y = (s * scale - max).exp();
-                sum += *y;
+                *y = s * scale - max;
+            }
+            exp::exp_in_place(y);
+            let mut sum = 0.0f32;
+            for &y in y.iter() {
+                sum += y;
             }
             y.iter_mut().for_each(|y| *y /= sum);
         }
@@ -770,6 +808,26 @@ mod tests {
         let cpu = Device::flex();
         let (a, b) = (random([5, 7], 3, &cpu), random([5, 7], 4, &cpu));
         close("values without autodiff", swiglu(a.clone(), b.clone()), composed_swiglu(a, b));
+    }
+
+    /// The SwiGLU loops, eight lanes wide where the CPU has AVX2, give the bits of the one-value
+    /// expression; and a NaN gate stays NaN.
+    #[test]
+    fn swiglu_loops_give_the_one_value_bits() {
+        let n = 1003;
+        let a: Vec<f32> = (0..n).map(|i| (i as f32 - 500.0) * 0.037).chain([f32::NAN]).collect();
+        let (b, g): (Vec<f32>, Vec<f32>) = a.iter().map(|&a| (0.5 - a * 0.1, 1.0 + a * 0.01)).unzip();
+        let mut y = vec![0.0; n + 1];
+        swiglu_values(&mut y, &a, &b);
+        let (mut da, mut db) = (vec![0.0; n + 1], vec![0.0; n + 1]);
+        swiglu_gradients(&mut da, &mut db, &a, &b, &g);
+        for i in 0..n {
+            let s = std::hint::black_box(sigmoid_f32(a[i]));
+            assert_eq!(y[i].to_bits(), (a[i] * s * b[i]).to_bits(), "y at {i}");
+            assert_eq!(da[i].to_bits(), (g[i] * b[i] * s * (1.0 + a[i] * (1.0 - s))).to_bits(), "da at {i}");
+            assert_eq!(db[i].to_bits(), (g[i] * a[i] * s).to_bits(), "db at {i}");
+        }
+        assert!(y[n].is_nan() && da[n].is_nan() && db[n].is_nan());
     }
 
     /// A gather along each axis against Burn's `select`, values and gradients exactly (copies,
