@@ -33,9 +33,11 @@ use rayon::prelude::*;
 use crate::device::flex_kernels;
 
 /// `fn name(args) body`, compiled twice: as written (the default target has SSE2 only) and for
-/// AVX2, which it runs where the CPU has it. Only for loops without FMA-contractible arithmetic
-/// the compiler could fuse differently: Rust never contracts `a * b + c`, so both give the same
-/// values, eight lanes at a time instead of four.
+/// AVX2, which it runs where the CPU has it. For element-wise loops (the kernels here, the
+/// trainer's AdamW update): Rust never contracts `a * b + c` into an FMA, and a vector lane
+/// rounds as the scalar operation does, so both give the same bits, eight lanes at a time
+/// instead of four. The arguments are taken by value or reference as written.
+#[macro_export]
 macro_rules! widened {
     ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
         $(#[$meta])*

@@ -18,7 +18,8 @@
 //! every weight, gradient and both moments were a sixth of the main thread's work (`perf
 //! record` of `benches/train_step.rs`). The pass computes each element with the same f32
 //! operations in the same order as burn-optim's `adamw.rs` @ 0.22.1, so the two agree to the
-//! bit (tested).
+//! bit (tested), four or eight lanes at a time (`maxv1_model::widened!`: AVX2 where the CPU has
+//! it).
 
 use burn::optim::{
     AdamW, AdamWConfig, AdamWState, AdaptiveMomentumState, LearningRate, Optimizer, RecordState, StateSink,
@@ -171,19 +172,44 @@ fn fused_step<const D: usize>(
     let (c1, c2) = (1f32 - b1.powi(t), 1f32 - b2.powi(t));
     let decay_rate = lr * f64::from(hyper.weight_decay);
     let keep = (decay_rate != 0.0).then_some((1.0 - decay_rate) as f32);
-    let lr = lr as f32;
+    let step = Step { b1, b2, f1, f2, c1, c2, epsilon: hyper.epsilon, lr: lr as f32, keep, first };
     let moments = m1.par_chunks_mut(TASK_ELEMENTS).zip(m2.par_chunks_mut(TASK_ELEMENTS));
-    p.par_chunks_mut(TASK_ELEMENTS).zip(moments).zip(g.par_chunks(TASK_ELEMENTS)).for_each(|((p, (m1, m2)), g)| {
-        for (((p, m1), m2), &g) in p.iter_mut().zip(m1.iter_mut()).zip(m2.iter_mut()).zip(g) {
-            (*m1, *m2) = if first { (g * f1, g * g * f2) } else { (*m1 * b1 + g * f1, *m2 * b2 + g * g * f2) };
-            let delta = (*m1 / c1) / ((*m2 / c2).sqrt() + hyper.epsilon);
-            let decayed = keep.map_or(*p, |k| *p * k);
-            *p = decayed - delta * lr;
-        }
-    });
+    p.par_chunks_mut(TASK_ELEMENTS)
+        .zip(moments)
+        .zip(g.par_chunks(TASK_ELEMENTS))
+        .for_each(|((p, (m1, m2)), g)| update(p, m1, m2, g, step));
     let tensor = |v: Vec<f32>| Tensor::<D>::from_data(TensorData::new(v, shape.clone()), &device);
     let momentum = AdaptiveMomentumState { time, moment_1: tensor(m1), moment_2: tensor(m2), max_moment_2: None };
     (tensor(p), AdamWState { momentum })
+}
+
+/// The scalars of one step, by value: captured by reference, the loop read them (and `first`)
+/// from memory at every element, since its slices might alias them, and did not vectorise.
+#[derive(Clone, Copy)]
+struct Step {
+    b1: f32,
+    b2: f32,
+    f1: f32,
+    f2: f32,
+    c1: f32,
+    c2: f32,
+    epsilon: f32,
+    lr: f32,
+    keep: Option<f32>,
+    first: bool,
+}
+
+maxv1_model::widened! {
+    /// One chunk of [`fused_step`]'s update.
+    fn update(p: &mut [f32], m1: &mut [f32], m2: &mut [f32], g: &[f32], step: Step) {
+        let Step { b1, b2, f1, f2, c1, c2, epsilon, lr, keep, first } = step;
+        for (((p, m1), m2), &g) in p.iter_mut().zip(m1.iter_mut()).zip(m2.iter_mut()).zip(g) {
+            (*m1, *m2) = if first { (g * f1, g * g * f2) } else { (*m1 * b1 + g * f1, *m2 * b2 + g * g * f2) };
+            let delta = (*m1 / c1) / ((*m2 / c2).sqrt() + epsilon);
+            let decayed = keep.map_or(*p, |k| *p * k);
+            *p = decayed - delta * lr;
+        }
+    }
 }
 
 #[cfg(test)]
