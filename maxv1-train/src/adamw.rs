@@ -183,8 +183,9 @@ fn fused_step<const D: usize>(
     (tensor(p), AdamWState { momentum })
 }
 
-/// The scalars of one step, by value: captured by reference, the loop read them (and `first`)
-/// from memory at every element, since its slices might alias them, and did not vectorise.
+/// The scalars of one step, passed by value so that the loop keeps them in registers and
+/// vectorises: behind a reference they might alias the slices it writes, and it would read
+/// them (and `first`) from memory at every element.
 #[derive(Clone, Copy)]
 struct Step {
     b1: f32,
