@@ -139,10 +139,9 @@ impl QwenVl {
         TextOutput { hidden_states, logits }
     }
 
-    /// The final normalised hidden state `[L, D]` only, no logits: the waypoint head reads
-    /// hidden states, and a `[L, 151936]` logits matrix would dominate the cost of a step.
-    pub fn hidden(&self, x: Tensor<2>, positions: &[[i64; 3]], cache: &mut KvCache) -> Tensor<2> {
-        self.model.language_model.hidden(x, positions, cache)
+    /// The language model (the decoder the vision features feed).
+    pub fn language_model(&self) -> &TextModel {
+        &self.model.language_model
     }
 
     /// The LM head (the tied embedding when there is no `lm_head`): `[L, D] -> [L, vocab rows]`.
@@ -175,7 +174,7 @@ impl QwenVl {
             }
             let pos = first_pos + out.len() as i64 - 1;
             let x = self.model.language_model.embed(&[next], image_token_id, None)?;
-            next = argmax(&read_back(self.logits(self.hidden(x, &[[pos; 3]], cache)), "logits")?);
+            next = argmax(&read_back(self.logits(self.model.language_model.hidden(x, &[[pos; 3]], cache)), "logits")?);
         }
         Ok(out)
     }

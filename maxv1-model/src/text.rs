@@ -559,16 +559,20 @@ impl TextModel {
 
     /// Decoder layer `li` over a whole sequence `x` at `rope`'s positions, no cache: the unit
     /// that [`crate::planner::layer_checkpointing`] recomputes in the backward pass. With
-    /// `last`, the output of the last `last` rows only (`[last, D]`, `last` taken within `1..=L`).
+    /// `last`, the output of the last `last` rows only (`[last, D]`); `last` outside `1..=L`
+    /// is refused, as by [`TextModel::hidden_last`].
     ///
     /// # Shapes
     /// `x`: `[L, D]` -> `[L, D]`, or `[last, D]`
-    pub fn layer(&self, li: usize, x: Tensor<2>, rope: &Rope, last: Option<usize>) -> Tensor<2> {
+    pub fn layer(&self, li: usize, x: Tensor<2>, rope: &Rope, last: Option<usize>) -> Result<Tensor<2>> {
         let l = x.dims()[0];
-        let tail = [last.unwrap_or(l).clamp(1, l)];
+        let tail = [last.unwrap_or(l)];
+        if tail[0] == 0 || tail[0] > l {
+            return Err(ModelError::Pack(format!("the last {} of {l} rows of layer {li}", tail[0])));
+        }
         let rows = if last.is_some() { Rows::Last(&tail) } else { Rows::All };
         let out = self.layer_forward(li, x, rope, None, Packing { past: &[0], new: &[l] }, rows).0;
-        out.expect("at least one row")
+        Ok(out.expect("at least one row"))
     }
 
     /// The final norm (the state the heads read).

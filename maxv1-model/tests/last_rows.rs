@@ -43,16 +43,22 @@ fn rel_diff(a: &[f32], b: &[f32]) -> f32 {
 }
 
 fn lm(model: &MaxV1) -> &TextModel {
-    &model.vlm.model.language_model
+    model.vlm.language_model()
+}
+
+/// `check(device, decoder, hidden size)` on the tiny model, with and without autodiff.
+fn on_both_devices(check: impl Fn(&Device, &TextModel, usize)) {
+    for device in [Device::flex(), Device::flex().autodiff()] {
+        let m = model(&device);
+        let lm = lm(&m);
+        check(&device, lm, lm.embedding().dims()[1]);
+    }
 }
 
 #[test]
 fn the_last_rows_and_the_cache_are_the_whole_passs() {
-    for device in [Device::flex(), Device::flex().autodiff()] {
-        let m = model(&device);
-        let lm = lm(&m);
-        let d = lm.embedding().dims()[1];
-        let (x, next) = (input(12, d, 1, &device), input(4, d, 2, &device));
+    on_both_devices(|device, lm, d| {
+        let (x, next) = (input(12, d, 1, device), input(4, d, 2, device));
         let mut whole = KvCache::default();
         let full = values(lm.hidden(x.clone(), &positions(0, 12), &mut whole).narrow(0, 9, 3));
         let mut part = KvCache::default();
@@ -72,17 +78,14 @@ fn the_last_rows_and_the_cache_are_the_whole_passs() {
         let want = values(lm.hidden(step.clone(), &positions(12, 1), &mut whole.clone()));
         let got = values(lm.hidden_last(step, &positions(12, 1), &mut filled.clone(), 1).unwrap());
         assert!(rel_diff(&want, &got) <= 1e-6, "{device:?}");
-    }
+    });
 }
 
 #[test]
 fn packed_sequences_give_each_its_last_rows_and_cache() {
-    for device in [Device::flex(), Device::flex().autodiff()] {
-        let m = model(&device);
-        let lm = lm(&m);
-        let d = lm.embedding().dims()[1];
+    on_both_devices(|device, lm, d| {
         let new = [5, 7, 4];
-        let x = input(16, d, 3, &device);
+        let x = input(16, d, 3, device);
         let pos: Vec<[i64; 3]> = new.iter().flat_map(|&n| positions(0, n)).collect();
         let mut whole = PackedKvCache::default();
         let full = lm.hidden_packed(x.clone(), &pos, &new, &mut whole).unwrap();
@@ -94,12 +97,12 @@ fn packed_sequences_give_each_its_last_rows_and_cache() {
         let mut filled = PackedKvCache::default();
         lm.fill_cache_packed(x, &pos, &new, &mut filled).unwrap();
         assert_eq!(filled.seq_lens(), new);
-        let (more, after) = ([1, 2, 1], input(4, d, 4, &device));
+        let (more, after) = ([1, 2, 1], input(4, d, 4, device));
         let pos_after: Vec<[i64; 3]> = new.iter().zip(more).flat_map(|(&p, n)| positions(p, n)).collect();
         let a = lm.hidden_packed(after.clone(), &pos_after, &more, &mut whole.clone()).unwrap();
         let b = lm.hidden_packed(after, &pos_after, &more, &mut filled.clone()).unwrap();
         assert_eq!(values(a), values(b), "{device:?}: the packed cache differs");
-    }
+    });
 }
 
 #[test]
@@ -124,8 +127,8 @@ fn the_last_rows_have_the_whole_passs_gradients() {
     // The same through one layer, as layer checkpointing recomputes the top one.
     let rope = lm.rope(&positions(0, 12), &device);
     let top = lm.num_layers() - 1;
-    let a = values(lm.layer(top, x.clone(), &rope, None).narrow(0, 10, 2));
-    let b = values(lm.layer(top, x, &rope, Some(2)));
+    let a = values(lm.layer(top, x.clone(), &rope, None).unwrap().narrow(0, 10, 2));
+    let b = values(lm.layer(top, x, &rope, Some(2)).unwrap());
     assert!(rel_diff(&a, &b) <= 1e-6);
 }
 
@@ -148,5 +151,11 @@ fn rows_a_pass_does_not_have_are_refused() {
             .unwrap_err(),
     );
     assert!(m.contains("the last [2, 1] rows of sequences of [1, 2]"), "{m}");
-    assert!(lm.hidden_packed_last(x, &positions(0, 3), &[1, 2], &[0, 0], &mut PackedKvCache::default()).is_err());
+    assert!(
+        lm.hidden_packed_last(x.clone(), &positions(0, 3), &[1, 2], &[0, 0], &mut PackedKvCache::default()).is_err()
+    );
+    let rope = lm.rope(&positions(0, 3), &device);
+    let m = pack(lm.layer(1, x.clone(), &rope, Some(4)).unwrap_err());
+    assert!(m.contains("the last 4 of 3 rows of layer 1"), "{m}");
+    assert!(lm.layer(1, x, &rope, Some(0)).is_err());
 }

@@ -151,7 +151,7 @@ fn a_pack_that_does_not_add_up_is_refused() {
     let m = pack(model.packed_waypoints_after(&refs[..2], fed(1), &cache).unwrap_err());
     assert!(m.contains("[1, 10, 2] for 2 samples"), "{m}");
     // The decoder's rows against the sequences' lengths.
-    let lm = &model.vlm.model.language_model;
+    let lm = model.vlm.language_model();
     let x = lm.embed(&[5, 6, 7], 0, None).unwrap();
     let mut fresh = maxv1_model::text::PackedKvCache::default();
     let m = pack(lm.hidden_packed(x.clone(), &[[0; 3]; 3], &[2, 2], &mut fresh).unwrap_err());

@@ -165,7 +165,7 @@ fn kv_cache_decoding_equals_full_recomputation() {
     let dir = fixtures().join("tiny/untied");
     let cfg = QwenVlConfig::from_file(&dir.join("config.json")).unwrap();
     let vlm = Backbone::load(&dir, &device).unwrap().vlm;
-    let text = &vlm.model.language_model;
+    let text = vlm.language_model();
     // A text-only sequence: positions are arange on all three axes.
     let ids: Vec<u32> = vec![5, 17, 42, 99, 3, 250, 77, 12, 8, 301];
     let pos = |i: usize| [i as i64; 3];

@@ -81,17 +81,17 @@ impl MaxV1 {
     ) -> Result<(Tensor<2>, CheckpointedPass<'a>)> {
         self.check_waypoint_sample(s)?;
         let pass = self.checkpointed_forward(s, Some(prev), features, NUM_WAYPOINTS)?;
-        let h = self.vlm.model.language_model.final_norm(pass.top.clone());
+        let h = self.vlm.language_model().final_norm(pass.top.clone());
         Ok((self.waypoint_head.decode(h), pass))
     }
 
     /// [`MaxV1::answer_logits`] checkpointed a layer at a time.
     pub fn checkpointed_answer_logits<'a>(&self, s: &'a Sample) -> Result<(Tensor<2>, CheckpointedPass<'a>)> {
         let n = super::answer_tokens(s)?;
-        // The last n + 1 rows (prompt_len - 1 ..= L - 1), of which all but the last predict.
-        let pass = self.checkpointed_forward(s, None, None, n + 1)?;
-        let h = self.vlm.model.language_model.final_norm(pass.top.clone());
-        Ok((self.vlm.logits(h.narrow(0, 0, n)), pass))
+        // The last n rows fed (prompt_len - 1 ..= L - 2) predict the answer's n tokens.
+        let pass = self.checkpointed_forward(s, None, None, n)?;
+        let h = self.vlm.language_model().final_norm(pass.top.clone());
+        Ok((self.vlm.logits(h), pass))
     }
 
     /// The forward pass without a graph (the model without autodiff), keeping each layer's
@@ -111,13 +111,14 @@ impl MaxV1 {
         let mut x = plain.decoder_input(s, prev.clone().map(Tensor::inner), features.clone())?;
         // Built once on the autodiff device, for the backward's recomputed layers; the forward
         // pass takes the same tables without autodiff.
-        let rope = self.vlm.model.language_model.rope(&s.positions, &self.device());
+        let fed = if prev.is_some() { s.ids.len() } else { super::answer_input_rows(s) };
+        let rope = self.vlm.language_model().rope(&s.positions[..fed], &self.device());
         let plain_rope = rope.inner();
-        let lm = &plain.vlm.model.language_model;
+        let lm = plain.vlm.language_model();
         let mut inputs = Vec::with_capacity(lm.num_layers());
         for li in 0..lm.num_layers() {
             inputs.push(x.clone());
-            x = lm.layer(li, x, &plain_rope, top_rows(lm, li, last));
+            x = lm.layer(li, x, &plain_rope, top_rows(lm, li, last))?;
         }
         Ok(CheckpointedPass { sample: s, prev, features, inputs, top: x.autodiff().require_grad(), rope, last })
     }
@@ -126,7 +127,10 @@ impl MaxV1 {
     fn decoder_input(&self, s: &Sample, prev: Option<Tensor<2>>, features: Tensor<2>) -> Result<Tensor<2>> {
         match prev {
             Some(prev) => self.waypoint_input(s, prev, features),
-            None => self.vlm.model.language_model.embed(&s.ids, self.image_token_id as u32, Some(features)),
+            None => {
+                let ids = &s.ids[..super::answer_input_rows(s)];
+                self.vlm.language_model().embed(ids, self.image_token_id as u32, Some(features))
+            }
         }
     }
 
@@ -135,7 +139,7 @@ impl MaxV1 {
     /// [`MaxV1::checkpointed_answer_logits`] returned with `pass`: the head's gradients from
     /// `grads`, then each decoder layer's from the top down, then the decoder input's.
     pub fn checkpointed_backward(&self, pass: CheckpointedPass<'_>, mut grads: Gradients) -> Result<GradientsParams> {
-        let lm = &self.vlm.model.language_model;
+        let lm = self.vlm.language_model();
         let mut sum = GradientsAccumulator::new();
         let mut from_above = pass.top.grad_remove(&mut grads);
         sum.accumulate(self, GradientsParams::from_grads(grads, self));
@@ -145,7 +149,7 @@ impl MaxV1 {
             let Some(g) = from_above else { break };
             let x = input.autodiff().require_grad();
             let li = inputs.len();
-            let out = lm.layer(li, x.clone(), &pass.rope, top_rows(lm, li, pass.last));
+            let out = lm.layer(li, x.clone(), &pass.rope, top_rows(lm, li, pass.last))?;
             let mut grads = (out * g.autodiff()).sum().backward();
             from_above = x.grad_remove(&mut grads);
             sum.accumulate(self, GradientsParams::from_grads(grads, self));

@@ -52,6 +52,12 @@ fn answer_tokens(s: &Sample) -> Result<usize> {
     }
 }
 
+/// The rows of a text-baseline sample fed to the decoder: all but the last token, which is
+/// only ever a target (the row that would read it predicts past the answer).
+fn answer_input_rows(s: &Sample) -> usize {
+    s.ids.len() - 1
+}
+
 /// The trainable Max-V1 model: the Qwen2.5-VL backbone and the waypoint head. Module paths
 /// are checkpoint keys below `vlm.` (`vlm.model.language_model.layers.0.self_attn.q_proj`) and
 /// in the head's file (`waypoint_head.enc1`).
@@ -147,7 +153,7 @@ impl MaxV1 {
         self.check_waypoint_sample(s)?;
         let emb = self.prompt_input(s, features)?;
         let mut cache = KvCache::default();
-        self.vlm.model.language_model.fill_cache(emb, &s.positions[..s.prompt_len], &mut cache);
+        self.vlm.language_model().fill_cache(emb, &s.positions[..s.prompt_len], &mut cache);
         Ok(cache)
     }
 
@@ -159,7 +165,7 @@ impl MaxV1 {
             return Err(ModelError::PromptCache { cached: cache.len, prompt: s.prompt_len });
         }
         let emb = self.placeholder_input(s, prev)?;
-        let h = self.vlm.hidden(emb, &s.positions[s.prompt_len..], &mut cache.clone());
+        let h = self.vlm.language_model().hidden(emb, &s.positions[s.prompt_len..], &mut cache.clone());
         Ok(self.waypoint_head.decode(h))
     }
 
@@ -193,14 +199,14 @@ impl MaxV1 {
     /// `features` in the image rows.
     fn prompt_input(&self, s: &Sample, features: Tensor<2>) -> Result<Tensor<2>> {
         let ids = &s.ids[..s.prompt_len];
-        self.vlm.model.language_model.embed(ids, self.image_token_id as u32, Some(features))
+        self.vlm.language_model().embed(ids, self.image_token_id as u32, Some(features))
     }
 
     /// The placeholders' rows of [`MaxV1::waypoint_input`]: each placeholder's embedding plus
     /// the encoding of the waypoint fed to it.
     fn placeholder_input(&self, s: &Sample, prev: Tensor<2>) -> Result<Tensor<2>> {
         let ids = &s.ids[s.prompt_len..];
-        let token = self.vlm.model.language_model.embed(ids, self.image_token_id as u32, None)?;
+        let token = self.vlm.language_model().embed(ids, self.image_token_id as u32, None)?;
         Ok(token + self.waypoint_head.encode(prev))
     }
 
@@ -217,14 +223,14 @@ impl MaxV1 {
         let device = self.device();
         let mut cache = KvCache::default();
         // The placeholders read only the prompt's cache.
-        let lm = &self.vlm.model.language_model;
+        let lm = self.vlm.language_model();
         lm.fill_cache(self.prefill_input(s)?, &s.positions[..s.prompt_len], &mut cache);
         let token = lm.embed(&[self.waypoint_token_id as u32], self.image_token_id as u32, None)?;
         let mut prev = Tensor::<2>::zeros([1, 2], &device);
         let mut out = [[0.0f32; 2]; NUM_WAYPOINTS];
         for (t, slot) in out.iter_mut().enumerate() {
             let pos = (s.prompt_len + t) as i64 + s.rope_delta;
-            let h = self.vlm.hidden(token.clone() + self.waypoint_head.encode(prev), &[[pos; 3]], &mut cache);
+            let h = lm.hidden(token.clone() + self.waypoint_head.encode(prev), &[[pos; 3]], &mut cache);
             let w = self.waypoint_head.decode(h);
             let v = read_back(w.clone(), "waypoints")?;
             if !v.iter().all(|x| x.is_finite()) {
@@ -242,17 +248,18 @@ impl MaxV1 {
     pub fn answer_logits(&self, s: &Sample) -> Result<Tensor<2>> {
         let device = self.device();
         let n = answer_tokens(s)?;
-        let emb = self.embed(s, &s.ids, &device)?;
-        // The last n + 1 rows: prompt_len - 1 ..= L - 1, of which all but the last predict.
-        let h = self.vlm.model.language_model.hidden_last(emb, &s.positions, &mut KvCache::default(), n + 1)?;
-        Ok(self.vlm.logits(h.narrow(0, 0, n)))
+        let fed = answer_input_rows(s);
+        let emb = self.embed(s, &s.ids[..fed], &device)?;
+        // The last n rows fed, prompt_len - 1 ..= L - 2, predict the answer's n tokens.
+        let h = self.vlm.language_model().hidden_last(emb, &s.positions[..fed], &mut KvCache::default(), n)?;
+        Ok(self.vlm.logits(h))
     }
 
     /// Text baseline, inference: greedy decoding with the KV cache until a token of `stop` or
     /// `max_new` tokens; returns the generated ids (without the stop token).
     pub fn generate_text(&self, s: &Sample, max_new: usize, stop: &[u32]) -> Result<Vec<u32>> {
         let mut cache = KvCache::default();
-        let lm = &self.vlm.model.language_model;
+        let lm = self.vlm.language_model();
         let h = lm.hidden_last(self.prefill_input(s)?, &s.positions[..s.prompt_len], &mut cache, 1)?;
         let last = read_back(self.vlm.logits(h), "logits")?;
         let first_pos = s.prompt_len as i64 + s.rope_delta;

@@ -50,7 +50,7 @@ impl MaxV1 {
             samples.iter().flat_map(|s| s.positions[..s.prompt_len].iter().copied()).collect();
         let lens: Vec<usize> = samples.iter().map(|s| s.prompt_len).collect();
         let mut cache = PackedKvCache::default();
-        self.vlm.model.language_model.fill_cache_packed(Tensor::cat(rows, 0), &positions, &lens, &mut cache)?;
+        self.vlm.language_model().fill_cache_packed(Tensor::cat(rows, 0), &positions, &lens, &mut cache)?;
         Ok(cache)
     }
 
@@ -82,10 +82,10 @@ impl MaxV1 {
             ids.extend_from_slice(&s.ids[s.prompt_len..]);
             positions.extend_from_slice(&s.positions[s.prompt_len..]);
         }
-        let token = self.vlm.model.language_model.embed(&ids, self.image_token_id as u32, None)?;
+        let token = self.vlm.language_model().embed(&ids, self.image_token_id as u32, None)?;
         let emb = token + self.waypoint_head.encode(prev.reshape([b * NUM_WAYPOINTS, 2]));
         let new = vec![NUM_WAYPOINTS; b];
-        let h = self.vlm.model.language_model.hidden_packed(emb, &positions, &new, &mut cache.clone())?;
+        let h = self.vlm.language_model().hidden_packed(emb, &positions, &new, &mut cache.clone())?;
         Ok(self.waypoint_head.decode(h).reshape([b, NUM_WAYPOINTS, 2]))
     }
 
@@ -94,24 +94,19 @@ impl MaxV1 {
     pub fn packed_answer_logits(&self, samples: &[&Sample]) -> Result<Vec<Tensor<2>>> {
         let answers = samples.iter().map(|s| super::answer_tokens(s)).collect::<Result<Vec<_>>>()?;
         let features = self.packed_vision_features(samples)?;
+        // Each sample fed all but its answer's last token (a target only); its last n rows
+        // (prompt_len - 1 ..= L - 2) predict: row r of its block predicts ids[prompt_len + r].
+        let lens: Vec<usize> = samples.iter().map(|s| super::answer_input_rows(s)).collect();
         let mut rows = Vec::with_capacity(samples.len());
-        for (s, f) in samples.iter().zip(features) {
-            rows.push(self.vlm.model.language_model.embed(&s.ids, self.image_token_id as u32, Some(f))?);
+        for ((s, f), &fed) in samples.iter().zip(features).zip(&lens) {
+            rows.push(self.vlm.language_model().embed(&s.ids[..fed], self.image_token_id as u32, Some(f))?);
         }
-        let positions: Vec<[i64; 3]> = samples.iter().flat_map(|s| s.positions.iter().copied()).collect();
-        let lens: Vec<usize> = samples.iter().map(|s| s.ids.len()).collect();
-        // Each sample's last n + 1 rows (prompt_len - 1 ..= L - 1), of which all but the last
-        // predict: row r of sample s's answer block predicts ids[prompt_len + r].
-        let last: Vec<usize> = answers.iter().map(|n| n + 1).collect();
-        let lm = &self.vlm.model.language_model;
-        let h = lm.hidden_packed_last(Tensor::cat(rows, 0), &positions, &lens, &last, &mut PackedKvCache::default())?;
-        let mut at = 0;
-        let mut picked = Vec::with_capacity(samples.len());
-        for &n in &answers {
-            picked.push(h.clone().narrow(0, at, n));
-            at += n + 1;
-        }
-        let logits = self.vlm.logits(Tensor::cat(picked, 0));
+        let positions: Vec<[i64; 3]> =
+            samples.iter().zip(&lens).flat_map(|(s, &fed)| s.positions[..fed].iter().copied()).collect();
+        let lm = self.vlm.language_model();
+        let h =
+            lm.hidden_packed_last(Tensor::cat(rows, 0), &positions, &lens, &answers, &mut PackedKvCache::default())?;
+        let logits = self.vlm.logits(h);
         let mut out = Vec::with_capacity(samples.len());
         let mut row = 0;
         for n in answers {
