@@ -560,12 +560,15 @@ impl TextModel {
     /// Decoder layer `li` over a whole sequence `x` at `rope`'s positions, no cache: the unit
     /// that [`crate::planner::layer_checkpointing`] recomputes in the backward pass. With
     /// `last`, the output of the last `last` rows only (`[last, D]`); `last` outside `1..=L`
-    /// is refused, as by [`TextModel::hidden_last`].
+    /// is refused, as by [`TextModel::hidden_last`], and so is a layer the decoder lacks.
     ///
     /// # Shapes
     /// `x`: `[L, D]` -> `[L, D]`, or `[last, D]`
     pub fn layer(&self, li: usize, x: Tensor<2>, rope: &Rope, last: Option<usize>) -> Result<Tensor<2>> {
-        let l = x.dims()[0];
+        let (l, layers) = (x.dims()[0], self.layers.len());
+        if li >= layers {
+            return Err(ModelError::Pack(format!("layer {li} of a decoder of {layers} layers")));
+        }
         let tail = [last.unwrap_or(l)];
         if tail[0] == 0 || tail[0] > l {
             return Err(ModelError::Pack(format!("the last {} of {l} rows of layer {li}", tail[0])));

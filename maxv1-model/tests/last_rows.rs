@@ -157,5 +157,8 @@ fn rows_a_pass_does_not_have_are_refused() {
     let rope = lm.rope(&positions(0, 3), &device);
     let m = pack(lm.layer(1, x.clone(), &rope, Some(4)).unwrap_err());
     assert!(m.contains("the last 4 of 3 rows of layer 1"), "{m}");
-    assert!(lm.layer(1, x, &rope, Some(0)).is_err());
+    assert!(lm.layer(1, x.clone(), &rope, Some(0)).is_err());
+    let layers = lm.num_layers();
+    let m = pack(lm.layer(layers, x, &rope, None).unwrap_err());
+    assert!(m.contains(&format!("layer {layers} of a decoder of {layers} layers")), "{m}");
 }
