@@ -115,6 +115,15 @@ impl Rows<'_> {
     }
 }
 
+/// Refuses a request for the last `last` of `l` rows unless `1 <= last <= l`; `context` says
+/// of what, in the error.
+fn within_rows(last: usize, l: usize, context: std::fmt::Arguments<'_>) -> Result<()> {
+    if last == 0 || last > l {
+        return Err(ModelError::Pack(format!("the last {last} of {l} rows {context}")));
+    }
+    Ok(())
+}
+
 /// The packed row indices of the last `last[s]` of each sequence's `new[s]` rows.
 fn last_rows(new: &[usize], last: &[usize]) -> Vec<usize> {
     let mut at = 0;
@@ -295,7 +304,8 @@ impl TextModel {
         last: usize,
     ) -> Result<Tensor<2>> {
         let l = x.dims()[0];
-        if last == 0 || last > l || positions.len() != l {
+        within_rows(last, l, format_args!("at {} positions", positions.len()))?;
+        if positions.len() != l {
             return Err(ModelError::Pack(format!("the last {last} of {l} rows at {} positions", positions.len())));
         }
         let mut out = self.one_sequence(x, positions, cache, false, Rows::Last(&[last]));
@@ -570,9 +580,7 @@ impl TextModel {
             return Err(ModelError::Pack(format!("layer {li} of a decoder of {layers} layers")));
         }
         let tail = [last.unwrap_or(l)];
-        if tail[0] == 0 || tail[0] > l {
-            return Err(ModelError::Pack(format!("the last {} of {l} rows of layer {li}", tail[0])));
-        }
+        within_rows(tail[0], l, format_args!("of layer {li}"))?;
         let rows = if last.is_some() { Rows::Last(&tail) } else { Rows::All };
         let out = self.layer_forward(li, x, rope, None, Packing { past: &[0], new: &[l] }, rows).0;
         Ok(out.expect("at least one row"))

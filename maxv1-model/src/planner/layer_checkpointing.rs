@@ -111,8 +111,8 @@ impl MaxV1 {
         let mut x = plain.decoder_input(s, prev.clone().map(Tensor::inner), features.clone())?;
         // Built once on the autodiff device, for the backward's recomputed layers; the forward
         // pass takes the same tables without autodiff.
-        let fed = if prev.is_some() { s.ids.len() } else { super::answer_input_rows(s) };
-        let rope = self.vlm.language_model().rope(&s.positions[..fed], &self.device());
+        // The rows decoder_input fed (a text answer's last token is not).
+        let rope = self.vlm.language_model().rope(&s.positions[..x.dims()[0]], &self.device());
         let plain_rope = rope.inner();
         let lm = plain.vlm.language_model();
         let mut inputs = Vec::with_capacity(lm.num_layers());
