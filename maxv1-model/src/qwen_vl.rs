@@ -165,6 +165,7 @@ impl QwenVl {
         image_token_id: u32,
         cache: &mut KvCache,
     ) -> Result<Vec<u32>> {
+        let lm = self.language_model();
         let mut out = Vec::with_capacity(max_new);
         let mut next = argmax(last);
         while !stop.contains(&next) && out.len() < max_new {
@@ -173,8 +174,8 @@ impl QwenVl {
                 break;
             }
             let pos = first_pos + out.len() as i64 - 1;
-            let x = self.model.language_model.embed(&[next], image_token_id, None)?;
-            next = argmax(&read_back(self.logits(self.model.language_model.hidden(x, &[[pos; 3]], cache)), "logits")?);
+            let x = lm.embed(&[next], image_token_id, None)?;
+            next = argmax(&read_back(self.logits(lm.hidden(x, &[[pos; 3]], cache)), "logits")?);
         }
         Ok(out)
     }

@@ -127,10 +127,7 @@ impl MaxV1 {
     fn decoder_input(&self, s: &Sample, prev: Option<Tensor<2>>, features: Tensor<2>) -> Result<Tensor<2>> {
         match prev {
             Some(prev) => self.waypoint_input(s, prev, features),
-            None => {
-                let ids = &s.ids[..super::answer_input_rows(s)];
-                self.vlm.language_model().embed(ids, self.image_token_id as u32, Some(features))
-            }
+            None => self.vlm.language_model().embed(s.answer_input().0, self.image_token_id as u32, Some(features)),
         }
     }
 

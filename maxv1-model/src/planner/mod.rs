@@ -52,12 +52,6 @@ fn answer_tokens(s: &Sample) -> Result<usize> {
     }
 }
 
-/// The rows of a text-baseline sample fed to the decoder: all but the last token, which is
-/// only ever a target (the row that would read it predicts past the answer).
-fn answer_input_rows(s: &Sample) -> usize {
-    s.ids.len() - 1
-}
-
 /// The trainable Max-V1 model: the Qwen2.5-VL backbone and the waypoint head. Module paths
 /// are checkpoint keys below `vlm.` (`vlm.model.language_model.layers.0.self_attn.q_proj`) and
 /// in the head's file (`waypoint_head.enc1`).
@@ -248,10 +242,10 @@ impl MaxV1 {
     pub fn answer_logits(&self, s: &Sample) -> Result<Tensor<2>> {
         let device = self.device();
         let n = answer_tokens(s)?;
-        let fed = answer_input_rows(s);
-        let emb = self.embed(s, &s.ids[..fed], &device)?;
+        let (ids, positions) = s.answer_input();
+        let emb = self.embed(s, ids, &device)?;
         // The last n rows fed, prompt_len - 1 ..= L - 2, predict the answer's n tokens.
-        let h = self.vlm.language_model().hidden_last(emb, &s.positions[..fed], &mut KvCache::default(), n)?;
+        let h = self.vlm.language_model().hidden_last(emb, positions, &mut KvCache::default(), n)?;
         Ok(self.vlm.logits(h))
     }
 

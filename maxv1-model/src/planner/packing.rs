@@ -96,13 +96,13 @@ impl MaxV1 {
         let features = self.packed_vision_features(samples)?;
         // Each sample fed all but its answer's last token (a target only); its last n rows
         // (prompt_len - 1 ..= L - 2) predict: row r of its block predicts ids[prompt_len + r].
-        let lens: Vec<usize> = samples.iter().map(|s| super::answer_input_rows(s)).collect();
+        let fed: Vec<(&[u32], &[[i64; 3]])> = samples.iter().map(|s| s.answer_input()).collect();
         let mut rows = Vec::with_capacity(samples.len());
-        for ((s, f), &fed) in samples.iter().zip(features).zip(&lens) {
-            rows.push(self.vlm.language_model().embed(&s.ids[..fed], self.image_token_id as u32, Some(f))?);
+        for (&(ids, _), f) in fed.iter().zip(features) {
+            rows.push(self.vlm.language_model().embed(ids, self.image_token_id as u32, Some(f))?);
         }
-        let positions: Vec<[i64; 3]> =
-            samples.iter().zip(&lens).flat_map(|(s, &fed)| s.positions[..fed].iter().copied()).collect();
+        let lens: Vec<usize> = fed.iter().map(|(ids, _)| ids.len()).collect();
+        let positions: Vec<[i64; 3]> = fed.iter().flat_map(|(_, p)| p.iter().copied()).collect();
         let lm = self.vlm.language_model();
         let h =
             lm.hidden_packed_last(Tensor::cat(rows, 0), &positions, &lens, &answers, &mut PackedKvCache::default())?;

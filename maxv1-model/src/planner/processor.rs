@@ -68,6 +68,15 @@ pub struct Sample {
     pub prompt_len: usize,
 }
 
+impl Sample {
+    /// The ids and positions a text-baseline training pass feeds the decoder: all but the last
+    /// token, which is only ever a target (the row that would read it predicts past the answer).
+    pub fn answer_input(&self) -> (&[u32], &[[i64; 3]]) {
+        let fed = self.ids.len().saturating_sub(1);
+        (&self.ids[..fed], &self.positions[..fed])
+    }
+}
+
 /// What follows the prompt in a [`Sample`].
 #[derive(Debug, Clone, Copy)]
 pub enum Answer<'a> {
