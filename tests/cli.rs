@@ -131,9 +131,8 @@ fn demo_quick_trains_a_model_that_beats_the_mean_trajectory() {
     let l2 = |r: &serde_json::Value| r["l2_avg"]["avg"].as_f64().unwrap();
     let (model, mean, zero) =
         (l2(&report["model"]), l2(&report["baselines"]["mean"]), l2(&report["baselines"]["zero"]));
-    // The tiny model learned to look: more than 25 % better than the mean trajectory on
-    // held-out scenes (the bar for `--quick`; it measures -39 % on AVX2 cores with each
-    // micro-batch one packed pass, -35 % there and -33 % on AVX-512 ones before,
+    // The tiny model learned to look: more than 25 % better than the mean trajectory on its 32
+    // held-out scenes (the bar for `--quick`; it measures -41 % on Zen 5 cores,
     // docs/synthetic-world.md).
     assert!(model < 0.75 * mean, "model {model} vs mean trajectory {mean}");
     assert!(mean < zero && l2(&report["baselines"]["oracle_world"]) < 0.5 * mean, "{report}");

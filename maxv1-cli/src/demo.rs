@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use clap::Args;
+use maxv1_data::sampler::SamplingMode;
 use maxv1_data::waypoints::HeadingCategory;
 use maxv1_eval::report::{GroupL2, Report, table_header, table_row};
 use maxv1_train::demo::{DemoConfig, DemoEvent, DemoObserver, DemoReport, run_demo};
@@ -20,7 +21,7 @@ pub struct DemoArgs {
     /// Output folder (world, indexes, report.json).
     #[arg(long, default_value = "maxv1-demo")]
     pub out: PathBuf,
-    /// Half the world (40 scenes instead of 80): half the training steps, for a fast look.
+    /// A smaller world (128 training + 32 held-out scenes instead of 320 + 64), for a fast look.
     #[arg(long)]
     pub quick: bool,
     /// World and training seed.
@@ -29,7 +30,7 @@ pub struct DemoArgs {
     /// Also train and evaluate the text baseline (waypoints as text, cross-entropy).
     #[arg(long)]
     pub with_text_baseline: bool,
-    /// Training epochs (default 2).
+    /// Training epochs (default 1).
     #[arg(long)]
     pub epochs: Option<usize>,
     #[command(flatten)]
@@ -63,6 +64,14 @@ impl DemoObserver for Printer {
                     counts_line(trainable)
                 );
                 println!("    by the heading rule (yaw change >= 10 deg at 3 s): {}", counts_line(by_heading));
+                println!(
+                    "    drawn {}",
+                    match sampler.mode {
+                        SamplingMode::Uniform =>
+                            "uniformly: every sample once an epoch (the paper's p = 1/n_i loses on this world)",
+                        _ => "by balanced sampling: p = 1/n_i",
+                    }
+                );
                 let counts = sampler.category_counts();
                 for c in HeadingCategory::ALL {
                     let n = counts[c as usize];
@@ -78,7 +87,7 @@ impl DemoObserver for Printer {
             }
             DemoEvent::Training(cfg) => {
                 println!(
-                    "    {} epoch(s), batch {}{}, AdamW lr {:.0e} (warmup {}, cosine), scheduled sampling p_ss {:.1} +{:.1}/epoch (cap {:.1}), balanced sampling",
+                    "    {} epoch(s), batch {}{}, AdamW lr {:.0e} (warmup {}, cosine), scheduled sampling p_ss {:.1} +{:.1}/epoch (cap {:.1}), {}",
                     cfg.epochs,
                     cfg.samples_per_step(),
                     match cfg.devices.len() {
@@ -89,7 +98,8 @@ impl DemoObserver for Printer {
                     cfg.warmup_steps,
                     cfg.scheduled_sampling.start,
                     cfg.scheduled_sampling.per_epoch,
-                    cfg.scheduled_sampling.cap
+                    cfg.scheduled_sampling.cap,
+                    if cfg.balanced_sampling { "balanced sampling" } else { "uniform draws" }
                 );
                 self.training = Some(Progress::new(false, false));
             }

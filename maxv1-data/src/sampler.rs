@@ -61,9 +61,14 @@ impl BalancedSampler {
         self.counts
     }
 
-    /// Probability of drawing sample `i` in one with-replacement draw.
+    /// Probability that one draw is sample `i`: its balanced weight over the total for the
+    /// weighted modes (for [`SamplingMode::WithoutReplacement`], of the first draw), `1/n` for
+    /// [`SamplingMode::Uniform`].
     pub fn probability(&self, i: usize) -> f64 {
-        self.weights[i] / self.cumulative.last().copied().unwrap_or(1.0)
+        match self.mode {
+            SamplingMode::Uniform => 1.0 / self.weights.len() as f64,
+            _ => self.weights[i] / self.cumulative.last().copied().unwrap_or(1.0),
+        }
     }
 
     /// The sample indices of one epoch.
@@ -172,9 +177,11 @@ mod tests {
             assert_ne!(a.epoch(2), a.epoch(3));
             assert_ne!(a.epoch(2), BalancedSampler::new(&cats, mode, 12).epoch(2));
         }
-        let u = BalancedSampler::new(&cats, SamplingMode::Uniform, 1).epoch(0);
-        let mut sorted = u.clone();
+        let uniform = BalancedSampler::new(&cats, SamplingMode::Uniform, 1);
+        let mut sorted = uniform.epoch(0);
         sorted.sort();
         assert_eq!(sorted, (0..1000).collect::<Vec<_>>());
+        // Every sample once: a wait sample is as likely as a straight one.
+        assert_eq!((uniform.probability(0), uniform.probability(999)), (1e-3, 1e-3));
     }
 }

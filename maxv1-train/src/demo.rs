@@ -37,7 +37,8 @@ use crate::trainer::{Observer, Summary, train};
 pub struct DemoConfig {
     /// Output folder (world, indexes, runs, pictures, `report.json`).
     pub out: PathBuf,
-    /// Half the world (40 scenes instead of 80): half the training steps, for a fast look.
+    /// A smaller world ([`DEMO_QUICK_SCENES`] instead of [`DEMO_SCENES`]): fewer training steps and
+    /// held-out samples, for a fast look.
     pub quick: bool,
     /// World and training seed.
     pub seed: u64,
@@ -57,10 +58,15 @@ pub const DEMO_MARKER: &str = ".maxv1-demo";
 pub const DEMO_PICTURES: usize = 6;
 /// Frame size of the demo's world (px).
 pub const DEMO_FRAME: (u32, u32) = (256, 144);
-/// Epochs of the demo's training run: at the tiny preset's image budget the second one takes
-/// the held-out L2 from -19 % to -39 % against the mean trajectory, a third adds nothing
-/// (docs/synthetic-world.md).
-pub const DEMO_EPOCHS: usize = 2;
+/// Epochs of the demo's training run: one pass over 320 scenes generalises better than two over
+/// 64 (docs/synthetic-world.md, "How the demo trains").
+pub const DEMO_EPOCHS: usize = 1;
+/// Scenes of the demo's world: (training, held out). The held-out scenes are as many as the
+/// demo could afford to score: with 16 of them one trained model measured -51 % against the
+/// mean trajectory where 64 measure -32 % (docs/synthetic-world.md).
+pub const DEMO_SCENES: (usize, usize) = (320, 64);
+/// Scenes of `--quick`'s world: (training, held out).
+pub const DEMO_QUICK_SCENES: (usize, usize) = (128, 32);
 
 /// `report.json`: every row of the held-out table, the training run, the category counts and
 /// the time each stage took.
@@ -115,8 +121,8 @@ pub enum DemoEvent<'a> {
     World { summary: &'a SynthSummary, seconds: f64 },
     /// Both indexes are written.
     Indexed { train: &'a [IndexRecord], val: &'a [IndexRecord], train_path: &'a Path, val_path: &'a Path },
-    /// Balanced sampling over the trainable samples (`left_out`: with no valid future step),
-    /// and the heading rule's categories of the same samples.
+    /// How training draws the trainable samples (`left_out`: with no valid future step), and
+    /// the heading rule's categories of the same samples.
     Sampling {
         trainable: &'a [IndexRecord],
         left_out: usize,
@@ -169,15 +175,19 @@ pub fn demo_train_config(c: &DemoConfig, mode: Mode, name: &str) -> TrainConfig 
         mode,
         epochs: c.epochs.unwrap_or(DEMO_EPOCHS),
         // The full demo sees the frames as rendered (256x144 -> 252x140, 45 image tokens), where
-        // the far lamp and the lane width are a few pixels wide; `--quick`, with half the data
-        // and half the steps, keeps the tiny preset's 25,088-pixel budget (196x112, 28 tokens):
-        // more tokens need more training than it has (docs/synthetic-world.md).
+        // the far lamp and the lane width are a few pixels wide; `--quick`, with 40 % of the
+        // data and of the steps, keeps the tiny preset's 25,088-pixel budget (196x112, 28
+        // tokens), with which the earlier demo's smaller world did better (docs/synthetic-world.md).
         max_pixels: (!c.quick).then_some(u64::from(DEMO_FRAME.0 * DEMO_FRAME.1)),
         batch_size: 8 / replicas,
         devices: if replicas > 1 { vec![p.index.unwrap_or(0); replicas] } else { p.index.into_iter().collect() },
         lr: if mode == Mode::Text { 2e-3 } else { 1e-3 },
         warmup_steps: 20,
         schedule: LrSchedule::Cosine,
+        // Every sample once, in a shuffled order: on this world the paper's balanced draws
+        // (p = 1/n_i, the default of `maxv1 train`) train a tiny model that turns where the road
+        // goes straight, worse in L2 and in collisions (docs/synthetic-world.md).
+        balanced_sampling: false,
         seed: c.seed,
         backend: p.backend,
         precision: p.precision,
@@ -206,17 +216,20 @@ fn claim_folder(out: &Path) -> Result<()> {
         .map_err(|e| TrainError::io(&marker, e))
 }
 
-/// The world: `scenes` scenes x 40 keyframes at 256x144, a fifth held out.
+/// The world: [`DEMO_SCENES`] (or [`DEMO_QUICK_SCENES`]) x 40 keyframes at 256x144.
 fn world_config(c: &DemoConfig) -> SynthConfig {
+    let (train, held_out) = if c.quick { DEMO_QUICK_SCENES } else { DEMO_SCENES };
     SynthConfig {
-        scenes: if c.quick { 40 } else { 80 },
+        scenes: train + held_out,
         samples_per_scene: 40,
         width: DEMO_FRAME.0,
         height: DEMO_FRAME.1,
         seed: c.seed,
         version: DEMO_VERSION.into(),
-        val_fraction: 0.2,
-        lidar_azimuth_steps: 64,
+        val_fraction: held_out as f64 / (train + held_out) as f64,
+        // The demo reads no point cloud: a quarter of the default sweep keeps the world's
+        // LIDAR_TOP files at 180 MB instead of 570.
+        lidar_azimuth_steps: 16,
         tables_only: false,
         full_rig: false,
         // The demo owns its folder: a second run replaces the world it wrote the first time.
@@ -279,11 +292,13 @@ pub fn run_demo(c: &DemoConfig, obs: &mut dyn DemoObserver, stop: &AtomicBool) -
     let (train_path, val_path) = (c.out.join("train.jsonl"), c.out.join("val.jsonl"));
     obs.event(DemoEvent::Indexed { train: &train_index, val: &val, train_path: &train_path, val_path: &val_path });
 
-    stage(obs, "balanced sampling by heading category (p = 1/n_i)");
+    let cfg = demo_train_config(c, Mode::Regression, "model");
+    stage(obs, "heading categories of the training samples, and how training draws them");
     // As training draws them: samples with no valid future step (scene ends) left out.
     let trainable: Vec<IndexRecord> = train_index.iter().filter(|r| r.has_future()).cloned().collect();
     let cats: Vec<HeadingCategory> = trainable.iter().map(|r| r.category).collect();
-    let sampler = BalancedSampler::new(&cats, SamplingMode::WithReplacement, c.seed);
+    let mode = if cfg.balanced_sampling { SamplingMode::WithReplacement } else { SamplingMode::Uniform };
+    let sampler = BalancedSampler::new(&cats, mode, c.seed);
     // The paper's "heading direction" rule on the same samples, for comparison.
     let mut by_heading = index_split(c, Split::Train, "train-heading.jsonl", CategoryRule::Heading, obs)?;
     by_heading.retain(IndexRecord::has_future);
@@ -291,7 +306,6 @@ pub fn run_demo(c: &DemoConfig, obs: &mut dyn DemoObserver, stop: &AtomicBool) -
     obs.event(DemoEvent::Sampling { trainable: &trainable, left_out, by_heading: &by_heading, sampler: &sampler });
 
     stage(obs, "training a tiny Qwen2.5-VL-architecture model from scratch: next waypoint prediction, L2 loss");
-    let cfg = demo_train_config(c, Mode::Regression, "model");
     let trained = train_timed(&cfg, obs, stop, &mut timings, "train")?;
     let text_cfg = c.with_text_baseline.then(|| demo_train_config(c, Mode::Text, "text-baseline"));
     if let Some(tc) = &text_cfg {
