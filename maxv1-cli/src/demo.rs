@@ -30,7 +30,7 @@ pub struct DemoArgs {
     /// Also train and evaluate the text baseline (waypoints as text, cross-entropy).
     #[arg(long)]
     pub with_text_baseline: bool,
-    /// Training epochs (default 1).
+    /// Training epochs (default 1; 2 with --quick).
     #[arg(long)]
     pub epochs: Option<usize>,
     #[command(flatten)]

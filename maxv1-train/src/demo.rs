@@ -44,7 +44,7 @@ pub struct DemoConfig {
     pub seed: u64,
     /// Also train and evaluate the text baseline.
     pub with_text_baseline: bool,
-    /// Training epochs (default [`DEMO_EPOCHS`]).
+    /// Training epochs (default [`DEMO_EPOCHS`], [`DEMO_QUICK_EPOCHS`] with `quick`).
     pub epochs: Option<usize>,
     /// Where the model runs.
     pub placement: Placement,
@@ -61,6 +61,9 @@ pub const DEMO_FRAME: (u32, u32) = (256, 144);
 /// Epochs of the demo's training run: one pass over 320 scenes generalises better than two over
 /// 64 (docs/synthetic-world.md, "How the demo trains").
 pub const DEMO_EPOCHS: usize = 1;
+/// Epochs of `--quick`'s run: one pass over its 128 scenes leaves some seeds' models unable to
+/// wait at a light (-24 % against the mean trajectory), two do not (-38 to -44 %).
+pub const DEMO_QUICK_EPOCHS: usize = 2;
 /// Scenes of the demo's world: (training, held out). The held-out scenes are as many as the
 /// demo could afford to score: with 16 of them one trained model measured -51 % against the
 /// mean trajectory where 64 measure -32 % (docs/synthetic-world.md).
@@ -173,10 +176,10 @@ pub fn demo_train_config(c: &DemoConfig, mode: Mode, name: &str) -> TrainConfig 
         dataroot: c.out.join("world"),
         out: c.out.join(name),
         mode,
-        epochs: c.epochs.unwrap_or(DEMO_EPOCHS),
+        epochs: c.epochs.unwrap_or(if c.quick { DEMO_QUICK_EPOCHS } else { DEMO_EPOCHS }),
         // The full demo sees the frames as rendered (256x144 -> 252x140, 45 image tokens), where
         // the far lamp and the lane width are a few pixels wide; `--quick`, with 40 % of the
-        // data and of the steps, keeps the tiny preset's 25,088-pixel budget (196x112, 28
+        // data, keeps the tiny preset's 25,088-pixel budget (196x112, 28
         // tokens), with which the earlier demo's smaller world did better (docs/synthetic-world.md).
         max_pixels: (!c.quick).then_some(u64::from(DEMO_FRAME.0 * DEMO_FRAME.1)),
         batch_size: 8 / replicas,
