@@ -5,6 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use maxv1_data::prompt::Description;
+use maxv1_data::sampler::SamplingMode;
 use maxv1_model::device::{Backend, Precision};
 use maxv1_model::export::SaveDtype;
 use maxv1_model::hub::ModelSource;
@@ -371,6 +372,12 @@ impl TrainConfig {
     /// The device index of each replica (one entry without data parallelism).
     pub fn device_indices(&self) -> Vec<Option<usize>> {
         if self.devices.is_empty() { vec![None] } else { self.devices.iter().map(|&i| Some(i)).collect() }
+    }
+
+    /// How an epoch draws the training samples: balanced (p = 1/n_i, with replacement) or a
+    /// plain shuffle.
+    pub fn sampling_mode(&self) -> SamplingMode {
+        if self.balanced_sampling { SamplingMode::WithReplacement } else { SamplingMode::Uniform }
     }
 
     /// Samples of one optimizer step: `batch_size x grad_accum x replicas`.

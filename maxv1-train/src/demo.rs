@@ -11,7 +11,7 @@ use std::time::Instant;
 use maxv1_data::dataset::{IndexSource, prepare_index};
 use maxv1_data::index::{IndexOptions, IndexRecord};
 use maxv1_data::prompt::Description;
-use maxv1_data::sampler::{BalancedSampler, SamplingMode};
+use maxv1_data::sampler::BalancedSampler;
 use maxv1_data::splits::Split;
 use maxv1_data::synth::{SynthConfig, SynthSummary, generate};
 use maxv1_data::waypoints::{CategoryRule, CategoryThresholds, HeadingCategory, Trajectory};
@@ -179,8 +179,8 @@ pub fn demo_train_config(c: &DemoConfig, mode: Mode, name: &str) -> TrainConfig 
         epochs: c.epochs.unwrap_or(if c.quick { DEMO_QUICK_EPOCHS } else { DEMO_EPOCHS }),
         // The full demo sees the frames as rendered (256x144 -> 252x140, 45 image tokens), where
         // the far lamp and the lane width are a few pixels wide; `--quick`, with 40 % of the
-        // data, keeps the tiny preset's 25,088-pixel budget (196x112, 28
-        // tokens), with which the earlier demo's smaller world did better (docs/synthetic-world.md).
+        // data, keeps the tiny preset's 25,088-pixel budget (196x112, 28 tokens), with which the
+        // earlier demo's smaller world did better (docs/synthetic-world.md).
         max_pixels: (!c.quick).then_some(u64::from(DEMO_FRAME.0 * DEMO_FRAME.1)),
         batch_size: 8 / replicas,
         devices: if replicas > 1 { vec![p.index.unwrap_or(0); replicas] } else { p.index.into_iter().collect() },
@@ -300,8 +300,7 @@ pub fn run_demo(c: &DemoConfig, obs: &mut dyn DemoObserver, stop: &AtomicBool) -
     // As training draws them: samples with no valid future step (scene ends) left out.
     let trainable: Vec<IndexRecord> = train_index.iter().filter(|r| r.has_future()).cloned().collect();
     let cats: Vec<HeadingCategory> = trainable.iter().map(|r| r.category).collect();
-    let mode = if cfg.balanced_sampling { SamplingMode::WithReplacement } else { SamplingMode::Uniform };
-    let sampler = BalancedSampler::new(&cats, mode, c.seed);
+    let sampler = BalancedSampler::new(&cats, cfg.sampling_mode(), c.seed);
     // The paper's "heading direction" rule on the same samples, for comparison.
     let mut by_heading = index_split(c, Split::Train, "train-heading.jsonl", CategoryRule::Heading, obs)?;
     by_heading.retain(IndexRecord::has_future);

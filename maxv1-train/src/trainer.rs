@@ -15,7 +15,7 @@ use burn::optim::ModuleOptimizer;
 use burn::tensor::Device;
 use maxv1_data::index::{IndexRecord, read_index};
 use maxv1_data::prompt::PromptBuilder;
-use maxv1_data::sampler::{BalancedSampler, SamplingMode};
+use maxv1_data::sampler::BalancedSampler;
 use maxv1_data::waypoints::HeadingCategory;
 use maxv1_eval::l2::Horizons;
 use maxv1_eval::plot::plot_curves;
@@ -384,8 +384,7 @@ fn load_data(cfg: &TrainConfig) -> Result<TrainData> {
     }
     let prompts = PromptBuilder { description: cfg.description };
     let categories: Vec<HeadingCategory> = records.iter().map(|r| r.category).collect();
-    let mode = if cfg.balanced_sampling { SamplingMode::WithReplacement } else { SamplingMode::Uniform };
-    let sampler = BalancedSampler::new(&categories, mode, cfg.seed);
+    let sampler = BalancedSampler::new(&categories, cfg.sampling_mode(), cfg.seed);
     let source =
         Arc::new(ExampleSource { records, dataroot: cfg.dataroot.clone(), prompts, depth: depth(&cfg.dataroot)? });
     if !cfg.skip_bad_samples {
