@@ -15,6 +15,14 @@ pub mod world;
 
 pub use tables::{SynthConfig, SynthSummary, generate};
 
+/// `v.floor() as i64` without libm's `floor` (the baseline x86-64 target has no rounding
+/// instruction, and the renderer floors twice per ground pixel): the same value for every `v`,
+/// infinities and NaN included.
+pub(crate) fn floor_i64(v: f64) -> i64 {
+    let t = v as i64;
+    if (t as f64) > v { t.saturating_sub(1) } else { t }
+}
+
 use std::path::Path;
 
 use crate::dataset::{IndexSource, prepare_index};

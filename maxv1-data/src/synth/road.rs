@@ -105,17 +105,23 @@ pub struct RoadGrid {
     cells: Vec<Vec<Vertex>>,
 }
 
-/// A vertex indexed in a cell, its position beside it (one memory read per candidate).
+/// A vertex indexed in a cell, its position beside it (one memory read per candidate). A
+/// cell's vertices are grouped by line and, within a line, nearest to the cell first, so that
+/// a look-up stops reading a line once no vertex left can be nearer than the best so far.
 #[derive(Debug, Clone, Copy)]
 struct Vertex {
     line: u16,
     index: u32,
     xy: [f64; 2],
+    /// Squared distance from the vertex to the cell (0 inside it): no point of the cell is nearer.
+    gap2: f64,
+    /// Where the cell's next line starts.
+    line_end: u32,
 }
 
 /// The grid cell holding `p`.
 fn cell_key(p: [f64; 2], cell: f64) -> (i64, i64) {
-    ((p[0] / cell).floor() as i64, (p[1] / cell).floor() as i64)
+    (super::floor_i64(p[0] / cell), super::floor_i64(p[1] / cell))
 }
 
 impl RoadGrid {
@@ -150,8 +156,19 @@ impl RoadGrid {
                         continue;
                     }
                     let (i, j) = ((cx + dx - lo.0) as usize, (cy + dy - lo.1) as usize);
-                    cells[i * rows + j].push(Vertex { line: li as u16, index: vi as u32, xy: *p });
+                    let v = Vertex { line: li as u16, index: vi as u32, xy: *p, gap2: gx * gx + gy * gy, line_end: 0 };
+                    cells[i * rows + j].push(v);
                 }
+            }
+        }
+        for c in &mut cells {
+            c.sort_by(|a, b| a.line.cmp(&b.line).then(a.gap2.total_cmp(&b.gap2)).then(a.index.cmp(&b.index)));
+            let mut end = c.len();
+            for k in (0..c.len()).rev() {
+                if k + 1 < c.len() && c[k + 1].line != c[k].line {
+                    end = k + 1;
+                }
+                c[k].line_end = end as u32;
             }
         }
         RoadGrid { cell, reach, origin: lo, rows, cells }
@@ -171,13 +188,22 @@ impl RoadGrid {
     pub fn frenet(&self, lines: &[RoadLine], p: [f64; 2], out: &mut Vec<(usize, f64, f64)>) {
         out.clear();
         let cands = self.cell_of(p);
-        // Nearest candidate vertex per line.
+        // Nearest candidate vertex per line, the first in the line's order on a tie.
         let mut best = [(f64::INFINITY, 0u32); MAX_LINES];
-        for &Vertex { line: li, index: vi, xy: q } in cands {
-            let d2 = (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2);
-            if (li as usize) < best.len() && d2 < best[li as usize].0 {
-                best[li as usize] = (d2, vi);
+        let mut k = 0;
+        while let Some(v) = cands.get(k) {
+            let b = &mut best[v.line as usize];
+            // Every vertex left of this line is at least `gap2` away (up to rounding, for
+            // which the margin is a billionth): none can be nearer than `b`, nor tie with it.
+            if v.gap2 > b.0 * (1.0 + 1e-9) + 1e-12 {
+                k = v.line_end as usize;
+                continue;
             }
+            let d2 = (v.xy[0] - p[0]).powi(2) + (v.xy[1] - p[1]).powi(2);
+            if d2 < b.0 || (d2 == b.0 && v.index < b.1) {
+                *b = (d2, v.index);
+            }
+            k += 1;
         }
         for (li, &(d2, vi)) in best.iter().enumerate() {
             if d2 > self.reach * self.reach {
