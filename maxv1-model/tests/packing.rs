@@ -18,6 +18,13 @@ fn tied() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny/tied")
 }
 
+/// The tied fixture's processor in `mode` and its planner on `device` (head seed 7).
+fn planner(mode: Mode, device: &Device) -> (Processor, MaxV1) {
+    let proc = Processor::from_dir(&tied(), mode, false).unwrap();
+    let model = MaxV1::load(&tied(), &proc, 7, device).unwrap();
+    (proc, model)
+}
+
 /// The fixture's 168x112 frame, and a 224x140 resize of it (16 x 10 patches: windows cut at
 /// the right and bottom edges).
 fn images() -> [image::RgbImage; 2] {
@@ -56,8 +63,7 @@ fn rel_diff(a: &[f32], b: &[f32]) -> f32 {
 #[test]
 fn a_packed_micro_batch_gives_each_sample_its_own_waypoints_and_gradients() {
     let device = Device::flex().autodiff();
-    let proc = Processor::from_dir(&tied(), Mode::Regression, false).unwrap();
-    let model = MaxV1::load(&tied(), &proc, 7, &device).unwrap();
+    let (proc, model) = planner(Mode::Regression, &device);
     let all = samples(&proc);
     let refs: Vec<&Sample> = all.iter().collect();
     assert!(all[0].prompt_len != all[1].prompt_len && all[1].prompt_len != all[2].prompt_len);
@@ -93,11 +99,57 @@ fn a_packed_micro_batch_gives_each_sample_its_own_waypoints_and_gradients() {
     assert_eq!(assert_same_gradients(&model, &one_by_one, &together), params);
 }
 
+/// The sequential pass (scheduled sampling's first pass read literally): fed its own
+/// predictions it is inference, and fed inputs chosen regardless of them it is the one-pass
+/// placeholders of those inputs; `feed` hears the prediction of the placeholder before.
+#[test]
+fn a_sequential_pass_feeds_each_placeholder_what_feed_chose_after_the_one_before() {
+    let device = Device::flex();
+    let (proc, model) = planner(Mode::Regression, &device);
+    let all = samples(&proc);
+    let refs: Vec<&Sample> = all.iter().collect();
+    let cache = model.packed_prompt_cache(&refs, model.packed_vision_features(&refs).unwrap()).unwrap();
+    let flat = |w: &[[f32; 2]; NUM_WAYPOINTS]| w.iter().flatten().copied().collect::<Vec<f32>>();
+
+    let mut heard = Vec::new();
+    let own = model
+        .packed_waypoints_fed(&refs, &cache, |t, predicted| {
+            heard.push((t, predicted.to_vec()));
+            predicted.to_vec()
+        })
+        .unwrap();
+    for (k, s) in all.iter().enumerate() {
+        let alone = model.decode_waypoints(s).unwrap();
+        assert!(rel_diff(&flat(&own[k]), &flat(&alone)) <= 1e-5, "sample {k}: {:?} vs {alone:?}", own[k]);
+    }
+    assert_eq!(heard.iter().map(|(t, _)| *t).collect::<Vec<_>>(), (1..NUM_WAYPOINTS).collect::<Vec<_>>());
+    for (t, predicted) in &heard {
+        assert_eq!(predicted, &own.iter().map(|w| w[t - 1]).collect::<Vec<_>>(), "heard at {t}");
+    }
+
+    // Inputs that ignore the predictions: the rows of `prev`, placeholder 0 fed (0, 0).
+    let chosen = |k: usize, t: usize| -> [f32; 2] {
+        let v = values(prev(k, &device));
+        if t == 0 { [0.0, 0.0] } else { [v[2 * t], v[2 * t + 1]] }
+    };
+    let fixed = model.packed_waypoints_fed(&refs, &cache, |t, _| (0..3).map(|k| chosen(k, t)).collect()).unwrap();
+    let rows: Vec<f32> = (0..3).flat_map(|k| (0..NUM_WAYPOINTS).flat_map(move |t| chosen(k, t))).collect();
+    let fed = Tensor::<3>::from_data(TensorData::new(rows, [3, NUM_WAYPOINTS, 2]), &device);
+    let once = values(model.packed_waypoints_after(&refs, fed, &cache).unwrap());
+    let fixed: Vec<f32> = fixed.iter().flat_map(flat).collect();
+    assert!(rel_diff(&fixed, &once) <= 1e-5, "{fixed:?} vs {once:?}");
+
+    // A feed that answers for the wrong number of samples is refused, naming both.
+    let e = model.packed_waypoints_fed(&refs, &cache, |_, _| vec![[0.0; 2]; 2]).unwrap_err().to_string();
+    assert!(e.contains("2 waypoints fed to 3 samples"), "{e}");
+    let e = model.packed_waypoints_fed(&refs[..2], &cache, |_, p| p.to_vec()).unwrap_err().to_string();
+    assert!(e.contains("for prompts of"), "{e}");
+}
+
 #[test]
 fn a_packed_text_batch_gives_each_sample_its_own_answer_logits_and_gradients() {
     let device = Device::flex().autodiff();
-    let proc = Processor::from_dir(&tied(), Mode::Text, false).unwrap();
-    let model = MaxV1::load(&tied(), &proc, 7, &device).unwrap();
+    let (proc, model) = planner(Mode::Text, &device);
     let [small, wide] = images();
     let all: Vec<Sample> = [
         (&small, "You want turn left.", "[(1.2, 0.1), (2.5, 0.4)]"),
@@ -127,8 +179,7 @@ fn a_packed_text_batch_gives_each_sample_its_own_answer_logits_and_gradients() {
 #[test]
 fn a_pack_that_does_not_add_up_is_refused() {
     let device = Device::flex();
-    let proc = Processor::from_dir(&tied(), Mode::Regression, false).unwrap();
-    let model = MaxV1::load(&tied(), &proc, 7, &device).unwrap();
+    let (proc, model) = planner(Mode::Regression, &device);
     let all = samples(&proc);
     let refs: Vec<&Sample> = all.iter().collect();
     let features = model.packed_vision_features(&refs).unwrap();

@@ -16,6 +16,7 @@ use maxv1_data::waypoints::HeadingCategory;
 use maxv1_loss::distance_loss;
 use maxv1_model::planner::{Answer, MaxV1, Mode, NUM_WAYPOINTS, Processor};
 use maxv1_train::adamw::{Hyper, ResumableAdamW};
+use maxv1_train::config::FirstPassMode;
 use maxv1_train::examples::Example;
 use maxv1_train::gradients::MultiDeviceOptim;
 use maxv1_train::micro_batch::MicroBatch;
@@ -75,6 +76,7 @@ fn bench(c: &mut Criterion) {
             examples: vec![example.clone(); n],
             mode: Mode::Regression,
             p_ss: 0.0,
+            first_pass: FirstPassMode::Sequential,
             seed: 0,
             step: 0,
             first: n * index,

@@ -65,11 +65,33 @@ pub struct ScheduledSamplingConfig {
     pub per_epoch: f64,
     /// Upper bound.
     pub cap: f64,
+    /// How the first pass makes the predictions that are fed: `teacher_forced` (the default)
+    /// or `sequential`.
+    pub first_pass: FirstPassMode,
+}
+
+/// How scheduled sampling's first pass (no gradient) predicts the waypoints it may feed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FirstPassMode {
+    /// One placeholder after the other, each fed the mixed input chosen before it, so that the
+    /// prediction fed at t - 1 is the model's from its own mixed history (the paper's equations
+    /// for ŵ_k and w'_{k-1}); a run of predictions fed in a row compounds as at inference.
+    Sequential,
+    /// All ten placeholders in one pass under teacher forcing: each prediction fed was made
+    /// from the ground truth before it, so a prediction fed is one step off the truth at most.
+    TeacherForced,
 }
 
 impl Default for ScheduledSamplingConfig {
     fn default() -> Self {
-        ScheduledSamplingConfig { enabled: true, start: 0.4, per_epoch: 0.1, cap: 0.6 }
+        ScheduledSamplingConfig {
+            enabled: true,
+            start: 0.4,
+            per_epoch: 0.1,
+            cap: 0.6,
+            first_pass: FirstPassMode::TeacherForced,
+        }
     }
 }
 
@@ -87,6 +109,22 @@ pub struct AugmentConfig {
     /// Probability that a draw is mirrored left-right (image, waypoints' y, the words left and
     /// right of the prompt).
     pub mirror: f64,
+}
+
+/// `grad_clip`: a norm, `null` or the word `"none"` (no clipping).
+fn norm_or_none<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Option<f32>, D::Error> {
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum Clip {
+        Norm(f32),
+        Word(String),
+    }
+    match Option::<Clip>::deserialize(d)? {
+        None => Ok(None),
+        Some(Clip::Norm(v)) => Ok(Some(v)),
+        Some(Clip::Word(w)) if w == "none" => Ok(None),
+        Some(Clip::Word(w)) => Err(serde::de::Error::custom(format!("\"{w}\" is neither a norm nor \"none\""))),
+    }
 }
 
 /// Every setting of a training run.
@@ -136,7 +174,9 @@ pub struct TrainConfig {
     pub warmup_steps: usize,
     /// Shape after warmup.
     pub schedule: LrSchedule,
-    /// Clip the global gradient norm (PyTorch's `clip_grad_norm_`); none: no clipping.
+    /// Clip the global gradient norm (PyTorch's `clip_grad_norm_`); none (`"none"` in TOML and
+    /// `--set`, which have no null; `null` in JSON): no clipping.
+    #[serde(deserialize_with = "norm_or_none")]
     pub grad_clip: Option<f32>,
     /// Scheduled sampling schedule.
     pub scheduled_sampling: ScheduledSamplingConfig,
@@ -281,6 +321,9 @@ impl TrainConfig {
         }
         if !(self.checkpoint_minutes.is_finite() && self.checkpoint_minutes >= 0.0) {
             return bad("checkpoint_minutes must be a number of minutes >= 0 (0: off)");
+        }
+        if self.grad_clip.is_some_and(|c| !(c.is_finite() && c > 0.0)) {
+            return bad("grad_clip must be a positive norm, or \"none\" for no clipping");
         }
         if !(self.lr.is_finite() && self.lr > 0.0) {
             return bad("lr must be a positive number");
@@ -445,15 +488,36 @@ mod tests {
         assert!(e.contains("unknown key 'scheduled_sampling.capp'"), "{e}");
         let e = c.set("batch_size", "eight").unwrap_err().to_string();
         assert!(e.contains("batch_size") && e.contains("eight"), "{e}");
+        c.set("grad_clip", "none").unwrap();
+        assert_eq!(c.grad_clip, None);
+        c.set("grad_clip", "2.5").unwrap();
+        assert_eq!(c.grad_clip, Some(2.5));
+        let e = c.set("grad_clip", "off").unwrap_err().to_string();
+        assert!(e.contains("\"off\" is neither a norm nor \"none\""), "{e}");
+        c.set("grad_clip", "-1").unwrap();
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("grad_clip must be a positive norm"), "{e}");
+        c.set("grad_clip", "1.0").unwrap();
+        assert_eq!(c.scheduled_sampling.first_pass, FirstPassMode::TeacherForced);
+        c.set("scheduled_sampling.first_pass", "sequential").unwrap();
+        assert_eq!(c.scheduled_sampling.first_pass, FirstPassMode::Sequential);
+        let e = c.set("scheduled_sampling.first_pass", "free_running").unwrap_err().to_string();
+        assert!(e.contains("free_running") && e.contains("sequential"), "{e}");
     }
 
     #[test]
     fn files_in_both_formats_and_unknown_keys() {
         let d = tempfile::tempdir().unwrap();
         let t = d.path().join("run.toml");
-        std::fs::write(&t, "lr = 2e-5\nbatch_size = 4\n[scheduled_sampling]\ncap = 0.5\n").unwrap();
+        std::fs::write(&t, "lr = 2e-5\nbatch_size = 4\ngrad_clip = \"none\"\n[scheduled_sampling]\ncap = 0.5\n")
+            .unwrap();
         let c = TrainConfig::from_file(&t).unwrap();
         assert_eq!((c.lr, c.batch_size, c.scheduled_sampling.cap, c.epochs), (2e-5, 4, 0.5, 1));
+        // No clipping survives the run's JSON copy (null) and a file that does not name it clips.
+        assert_eq!(c.grad_clip, None);
+        let back: TrainConfig = serde_json::from_str(&serde_json::to_string(&c).unwrap()).unwrap();
+        assert_eq!(back.grad_clip, None);
+        assert_eq!(serde_json::from_str::<TrainConfig>("{}").unwrap().grad_clip, Some(1.0));
         let j = d.path().join("run.json");
         std::fs::write(&j, r#"{"mode": "text", "epochs": 8}"#).unwrap();
         assert_eq!(TrainConfig::from_file(&j).unwrap().mode, Mode::Text);

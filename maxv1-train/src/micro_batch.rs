@@ -10,11 +10,12 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 use maxv1_loss::{IGNORE_INDEX, distance_loss, next_token_cross_entropy};
 use maxv1_model::planner::layer_checkpointing::CheckpointedPass;
 use maxv1_model::planner::{MaxV1, Mode, NUM_WAYPOINTS, Sample};
-use maxv1_model::text::read_back;
+use maxv1_model::text::{PackedKvCache, read_back};
 
+use crate::config::FirstPassMode;
 use crate::error::Result;
 use crate::examples::Example;
-use crate::scheduled_sampling::{mix, stream, teacher_forcing};
+use crate::scheduled_sampling::{SequentialMix, mix, stream, teacher_forcing};
 
 /// One micro-batch and what its loss needs to know.
 #[derive(Debug, Clone)]
@@ -27,6 +28,8 @@ pub struct MicroBatch {
     pub mode: Mode,
     /// Scheduled-sampling probability.
     pub p_ss: f64,
+    /// How scheduled sampling's first pass predicts.
+    pub first_pass: FirstPassMode,
     /// Run seed (scheduled-sampling draws).
     pub seed: u64,
     /// Optimizer step (scheduled-sampling draws).
@@ -133,19 +136,10 @@ fn packed_waypoint_loss(model: &MaxV1, b: &MicroBatch) -> Result<(Tensor<1>, Mic
     let mut outcome = MicroOutcome { index: b.index, loss: 0.0, fed: 0, eligible: 0 };
     let samples: Vec<&Sample> = b.examples.iter().map(|ex| &ex.sample).collect();
     let cache = model.packed_prompt_cache(&samples, model.packed_vision_features(&samples)?)?;
-    let teacher: Vec<_> = b.examples.iter().map(|ex| teacher_forcing(&ex.target)).collect();
     let prev = match first_pass(model, b) {
-        None => teacher,
+        None => b.examples.iter().map(|ex| teacher_forcing(&ex.target)).collect(),
         Some(FirstPass { model: m, .. }) => {
-            let first =
-                m.packed_waypoints_after(&samples, tensor3(&teacher, &m.device()), &cache.without_autodiff())?;
-            let first = read_back(first, "the first pass of the micro-batch")?;
-            let each = first.chunks_exact(2 * NUM_WAYPOINTS);
-            let mut mixed = Vec::with_capacity(samples.len());
-            for (k, (ex, pred)) in b.examples.iter().zip(each).enumerate() {
-                mixed.push(scheduled_inputs(b, k, ex, pred, &mut outcome));
-            }
-            mixed
+            first_pass_inputs(&m, b, 0, &b.examples, &cache.without_autodiff(), &mut outcome)?
         }
     };
     for ex in &b.examples {
@@ -155,6 +149,54 @@ fn packed_waypoint_loss(model: &MaxV1, b: &MicroBatch) -> Result<(Tensor<1>, Mic
     let loss = waypoint_loss(pred, &b.examples);
     outcome.loss = loss.clone().into_scalar::<f64>();
     Ok((loss, outcome))
+}
+
+/// Scheduled sampling's inputs of `examples`, the micro-batch's samples from its `k0`-th on,
+/// from the first pass on `m` (the model without autodiff) after their prompts held in
+/// `cache`, the draws counted into `outcome`.
+fn first_pass_inputs(
+    m: &MaxV1,
+    b: &MicroBatch,
+    k0: usize,
+    examples: &[Example],
+    cache: &PackedKvCache,
+    outcome: &mut MicroOutcome,
+) -> Result<Vec<[[f32; 2]; NUM_WAYPOINTS]>> {
+    let samples: Vec<&Sample> = examples.iter().map(|ex| &ex.sample).collect();
+    if b.first_pass == FirstPassMode::Sequential {
+        return sequential_inputs(m, b, k0, examples, &samples, cache, outcome);
+    }
+    let teacher: Vec<_> = examples.iter().map(|ex| teacher_forcing(&ex.target)).collect();
+    let first = m.packed_waypoints_after(&samples, tensor3(&teacher, &m.device()), cache)?;
+    let first = read_back(first, "the first pass of the micro-batch")?;
+    let each = first.chunks_exact(2 * NUM_WAYPOINTS);
+    Ok(examples
+        .iter()
+        .zip(each)
+        .enumerate()
+        .map(|(k, (ex, pred))| scheduled_inputs(b, k0 + k, ex, pred, outcome))
+        .collect())
+}
+
+/// [`first_pass_inputs`] of the sequential first pass: each sample's draws made placeholder
+/// after placeholder as the pass predicts ([`MaxV1::packed_waypoints_fed`]).
+fn sequential_inputs(
+    m: &MaxV1,
+    b: &MicroBatch,
+    k0: usize,
+    examples: &[Example],
+    samples: &[&Sample],
+    cache: &PackedKvCache,
+    outcome: &mut MicroOutcome,
+) -> Result<Vec<[[f32; 2]; NUM_WAYPOINTS]>> {
+    let mut mixes = vec![SequentialMix::new(b.p_ss); examples.len()];
+    let mut rngs: Vec<_> = (0..examples.len()).map(|k| stream(b.seed, b.step, b.first + k0 + k)).collect();
+    m.packed_waypoints_fed(samples, cache, |t, predicted| {
+        let each = mixes.iter_mut().zip(&mut rngs).zip(examples).zip(predicted);
+        each.map(|(((mx, rng), ex), p)| mx.feed(t, &ex.target, &ex.valid, *p, rng)).collect()
+    })?;
+    outcome.fed += mixes.iter().map(|mx| mx.inputs.from_prediction).sum::<usize>();
+    Ok(mixes.into_iter().map(|mx| mx.inputs.prev).collect())
 }
 
 /// Placeholders of `ex` that scheduled sampling could feed a prediction.
@@ -199,21 +241,19 @@ fn checkpointed_sample_loss<'a>(
         return checkpointed_text_loss(model, ex);
     }
     let device = model.device();
-    let tf = teacher_forcing(&ex.target);
     outcome.eligible += eligible(ex);
     // A layer at a time: the first pass runs whole, and a frozen vision tower's features from
     // it serve the training pass too.
     let mut features = None;
     let prev = match inference {
-        None => tf,
+        None => teacher_forcing(&ex.target),
         Some(FirstPass { model: m, reuse_features }) => {
             let image = m.vision_features(&ex.sample);
             if *reuse_features {
                 features = Some(image.clone().autodiff());
             }
-            let first = m.forward_waypoints_from(&ex.sample, tensor2(&tf, &m.device()), image)?;
-            let first = read_back(first, &format!("the first pass of {}", ex.token))?;
-            scheduled_inputs(b, k, ex, &first, outcome)
+            let cache = m.packed_prompt_cache(&[&ex.sample], vec![image])?;
+            first_pass_inputs(m, b, k, std::slice::from_ref(ex), &cache, outcome)?[0]
         }
     };
     let (pred, pass) = model.checkpointed_waypoints(&ex.sample, tensor2(&prev, &device), features)?;

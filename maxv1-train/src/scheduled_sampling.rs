@@ -1,8 +1,11 @@
 //! Scheduled sampling for the transformer (paper section "Next Waypoint Prediction"): the
 //! input of placeholder t is the model's own prediction of `w_{t-1}` with probability p_ss,
 //! else the ground truth. One training step runs two passes: a first pass without gradient
-//! under teacher forcing gives the predictions, then the inputs are mixed per position and the
-//! second, trained pass uses the mixture.
+//! gives the predictions and mixes the inputs per position, then the second, trained pass is
+//! fed the mixture. The first pass runs all ten placeholders at once under teacher forcing
+//! ([`mix`]; the default), or one after the other, so that the prediction fed at t - 1 is the
+//! model's from the mixed inputs before it, as the paper writes ŵ_k = M(T, V, w'_0, ...,
+//! w'_{k-1}) ([`SequentialMix`]; `scheduled_sampling.first_pass = "sequential"`).
 
 use maxv1_model::planner::NUM_WAYPOINTS;
 use rand::{RngExt, SeedableRng};
@@ -40,19 +43,51 @@ pub fn mix(
     p: f64,
     rng: &mut impl rand::Rng,
 ) -> MixedInputs {
-    let mut prev = teacher_forcing(gt);
-    let mut from_prediction = 0;
+    let mut m = SequentialMix::new(p);
     for t in 1..NUM_WAYPOINTS {
+        m.feed(t, gt, valid, pred[t - 1], rng);
+    }
+    m.inputs
+}
+
+/// [`mix`] one placeholder at a time, for a first pass that predicts placeholder t - 1 from
+/// the inputs mixed before it ([`crate::config::FirstPassMode::Sequential`]): the same draws
+/// in the same order, so fed the same predictions it chooses the same inputs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SequentialMix {
+    /// The inputs chosen so far (`prev[0] = (0, 0)`; the others (0, 0) until fed).
+    pub inputs: MixedInputs,
+    p: f64,
+}
+
+impl SequentialMix {
+    /// Nothing fed yet.
+    pub fn new(p: f64) -> SequentialMix {
+        SequentialMix { inputs: MixedInputs { prev: [[0.0; 2]; NUM_WAYPOINTS], from_prediction: 0 }, p }
+    }
+
+    /// Chooses the input of placeholder `t` (1..=9) given the prediction at `t - 1`, and returns it.
+    pub fn feed(
+        &mut self,
+        t: usize,
+        gt: &[[f32; 2]; NUM_WAYPOINTS],
+        valid: &[bool; NUM_WAYPOINTS],
+        predicted: [f32; 2],
+        rng: &mut impl rand::Rng,
+    ) -> [f32; 2] {
         // Always draw, so the stream does not depend on the data.
         let u: f64 = rng.random();
-        if !valid[t - 1] {
-            prev[t] = pred[t - 1];
-        } else if u < p {
-            prev[t] = pred[t - 1];
-            from_prediction += 1;
-        }
+        let fed = if !valid[t - 1] {
+            predicted
+        } else if u < self.p {
+            self.inputs.from_prediction += 1;
+            predicted
+        } else {
+            gt[t - 1]
+        };
+        self.inputs.prev[t] = fed;
+        fed
     }
-    MixedInputs { prev, from_prediction }
 }
 
 #[cfg(test)]

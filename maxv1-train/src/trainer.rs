@@ -581,6 +581,7 @@ impl<'a> Run<'a> {
                 examples,
                 mode: cfg.mode,
                 p_ss,
+                first_pass: cfg.scheduled_sampling.first_pass,
                 seed: cfg.seed,
                 step: self.state.step,
                 first: index * cfg.batch_size,

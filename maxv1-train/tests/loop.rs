@@ -402,3 +402,51 @@ fn a_mirrored_draw_is_the_sample_seen_in_a_mirror() {
     assert_eq!(m.sample.ids, expected.ids);
     assert_ne!(m.sample.ids, plain.sample.ids);
 }
+
+/// Scheduled sampling's sequential first pass at p_ss = 1 feeds every placeholder the model's
+/// own prediction from its own inputs before, so the trained pass is inference and its loss the
+/// distance of inference's waypoints, with or without checkpointing; the teacher-forced first
+/// pass at p_ss = 1 feeds predictions made from the truth, which is another loss.
+#[test]
+fn the_sequential_first_pass_at_p_one_trains_on_the_inference_waypoints() {
+    use burn::module::Module;
+    use burn::tensor::Device;
+    use maxv1_data::waypoints::HeadingCategory;
+    use maxv1_model::planner::{Answer, MaxV1, Mode, NUM_WAYPOINTS, Processor};
+    use maxv1_train::config::FirstPassMode;
+    use maxv1_train::examples::Example;
+    use maxv1_train::micro_batch::{MicroBatch, micro_step};
+
+    let tmp = tempfile::tempdir().unwrap();
+    let img = maxv1_model::presets::bench_model("tiny", tmp.path()).unwrap();
+    let processor = Processor::from_dir(tmp.path(), Mode::Regression, false).unwrap();
+    let model = MaxV1::load(tmp.path(), &processor, 0, &Device::flex().autodiff()).unwrap();
+    let sample = processor.encode(&img, "Drive.", Answer::Waypoints).unwrap();
+    let target: [[f32; 2]; NUM_WAYPOINTS] = std::array::from_fn(|t| [2.0 * (t + 1) as f32, 0.3 * t as f32]);
+    // A partial future: the last two steps have no ground truth (always fed the prediction).
+    let valid: [bool; NUM_WAYPOINTS] = std::array::from_fn(|t| t < 8);
+    let example = Example { token: "t".into(), category: HeadingCategory::Straight, sample, target, valid };
+    let batch = |first_pass, checkpointed| MicroBatch {
+        index: 0,
+        examples: vec![example.clone(); 2],
+        mode: Mode::Regression,
+        p_ss: 1.0,
+        first_pass,
+        seed: 3,
+        step: 1,
+        first: 0,
+        divisor: 1.0,
+        checkpointed,
+    };
+    let inferred = model.valid().decode_waypoints(&example.sample).unwrap();
+    let expected: f64 =
+        (0..8).map(|t| (0..2).map(|i| f64::from(inferred[t][i] - target[t][i]).powi(2)).sum::<f64>()).sum();
+    for checkpointed in [false, true] {
+        let (_, o) = micro_step(&model, &batch(FirstPassMode::Sequential, checkpointed)).unwrap();
+        assert!((o.loss - expected).abs() <= 1e-4 * expected, "checkpointed {checkpointed}: {} vs {expected}", o.loss);
+        // Placeholders 1..=8 follow a step with ground truth: each could be, and was, fed.
+        assert_eq!((o.fed, o.eligible), (16, 16));
+    }
+    let (_, o) = micro_step(&model, &batch(FirstPassMode::TeacherForced, false)).unwrap();
+    assert!((o.loss - expected).abs() > 1e-2 * expected, "{} vs {expected}", o.loss);
+}

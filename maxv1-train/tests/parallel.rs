@@ -12,7 +12,7 @@ use common::steps;
 use maxv1_data::waypoints::HeadingCategory;
 use maxv1_model::planner::{Answer, MaxV1, Mode, NUM_WAYPOINTS, Processor};
 use maxv1_train::checkpoint::resolve;
-use maxv1_train::config::TrainConfig;
+use maxv1_train::config::{FirstPassMode, ScheduledSamplingConfig, TrainConfig};
 use maxv1_train::examples::Example;
 use maxv1_train::gradients::{MultiDeviceOptim, StepGradients};
 use maxv1_train::micro_batch::MicroBatch;
@@ -29,6 +29,12 @@ fn files(run: &std::path::Path) -> (Vec<u8>, Vec<u8>) {
 
 #[test]
 fn two_replicas_equal_one_device_accumulating_their_micro_batches() {
+    for first_pass in [FirstPassMode::TeacherForced, FirstPassMode::Sequential] {
+        replicas_equal_one_device(first_pass);
+    }
+}
+
+fn replicas_equal_one_device(first_pass: FirstPassMode) {
     let tmp = tempfile::tempdir().unwrap();
     let (root, index, _) = common::world(tmp.path(), 2, 12, 9);
     let no = AtomicBool::new(false);
@@ -38,6 +44,7 @@ fn two_replicas_equal_one_device_accumulating_their_micro_batches() {
         max_steps: Some(6),
         epochs: 5,
         grad_accum: 2,
+        scheduled_sampling: ScheduledSamplingConfig { first_pass, ..Default::default() },
         ..common::tiny_run(&root, &index, &tmp.path().join("single"))
     };
     train(&single, false, &mut Quiet, &no).unwrap();
@@ -58,9 +65,9 @@ fn two_replicas_equal_one_device_accumulating_their_micro_batches() {
         // Each step is batch_size x grad_accum x replicas = 4 samples, in both runs.
         assert_eq!(y.categories.values().sum::<usize>(), 4, "step {}", y.step);
     }
-    assert!(a.iter().any(|s| s.ss_fraction > 0.0), "scheduled sampling was not exercised");
+    assert!(a.iter().any(|s| s.ss_fraction > 0.0), "scheduled sampling was not exercised ({first_pass:?})");
     assert!(a[5].loss != a[0].loss);
-    assert!(files(&single.out) == files(&parallel_cfg.out), "weights after 6 steps differ");
+    assert!(files(&single.out) == files(&parallel_cfg.out), "weights after 6 steps differ ({first_pass:?})");
 }
 
 #[test]
@@ -104,6 +111,7 @@ fn the_sharded_optimizer_spreads_the_sums_and_updates_like_the_main_device() {
         examples: vec![example.clone()],
         mode: Mode::Regression,
         p_ss: 0.0,
+        first_pass: FirstPassMode::Sequential,
         seed: 0,
         step: 0,
         first: index,

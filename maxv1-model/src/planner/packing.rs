@@ -7,11 +7,11 @@
 //! while each projection and MLP is one product over the whole micro-batch instead of one per
 //! sample (transformers trains a batch as one `[B, L]` pass the same way).
 
-use burn::tensor::Tensor;
+use burn::tensor::{Tensor, TensorData};
 
 use super::{MaxV1, NUM_WAYPOINTS, Sample};
 use crate::error::{ModelError, Result};
-use crate::text::PackedKvCache;
+use crate::text::{PackedKvCache, read_back};
 
 impl MaxV1 {
     /// The vision features of each sample's image (`[image tokens, D]` each), from one pass of
@@ -65,13 +65,7 @@ impl MaxV1 {
         cache: &PackedKvCache,
     ) -> Result<Tensor<3>> {
         let b = samples.len();
-        let prompts: Vec<usize> = samples.iter().map(|s| s.prompt_len).collect();
-        if cache.seq_lens() != prompts {
-            return Err(ModelError::Pack(format!(
-                "a cache of {:?} tokens for prompts of {prompts:?}",
-                cache.seq_lens()
-            )));
-        }
+        check_prompts_cached(samples, cache)?;
         if prev.dims() != [b, NUM_WAYPOINTS, 2] {
             return Err(ModelError::Pack(format!("fed waypoints {:?} for {b} samples", prev.dims())));
         }
@@ -87,6 +81,51 @@ impl MaxV1 {
         let new = vec![NUM_WAYPOINTS; b];
         let h = self.vlm.language_model().hidden_packed(emb, &positions, &new, &mut cache.clone())?;
         Ok(self.waypoint_head.decode(h).reshape([b, NUM_WAYPOINTS, 2]))
+    }
+
+    /// The waypoints (metres) of each sample's placeholders decoded one after the other after
+    /// the prompts held in `cache` ([`MaxV1::packed_prompt_cache`] of the same samples; it is
+    /// left as it was), placeholder 0 fed (0, 0) and placeholder t >= 1 fed `feed(t, predicted)`,
+    /// `predicted` holding each sample's prediction at placeholder t - 1: what it returns, one
+    /// waypoint per sample, is what that placeholder reads. Scheduled sampling's first pass as
+    /// the paper's equations read (the prediction fed at t - 1 made from the inputs mixed
+    /// before it); [`MaxV1::packed_waypoints_after`] of the inputs `feed` chose gives the same
+    /// predictions up to float summation order.
+    pub fn packed_waypoints_fed(
+        &self,
+        samples: &[&Sample],
+        cache: &PackedKvCache,
+        mut feed: impl FnMut(usize, &[[f32; 2]]) -> Vec<[f32; 2]>,
+    ) -> Result<Vec<[[f32; 2]; NUM_WAYPOINTS]>> {
+        let b = samples.len();
+        check_prompts_cached(samples, cache)?;
+        for s in samples {
+            self.check_waypoint_sample(s)?;
+        }
+        let device = self.device();
+        let lm = self.vlm.language_model();
+        let mut cache = cache.clone();
+        let mut fed = vec![[0.0f32; 2]; b];
+        let mut out = vec![[[0.0f32; 2]; NUM_WAYPOINTS]; b];
+        for t in 0..NUM_WAYPOINTS {
+            let ids: Vec<u32> = samples.iter().map(|s| s.ids[s.prompt_len + t]).collect();
+            let positions: Vec<[i64; 3]> = samples.iter().map(|s| s.positions[s.prompt_len + t]).collect();
+            let prev = Tensor::<2>::from_data(TensorData::new(fed.concat(), [b, 2]), &device);
+            let emb = lm.embed(&ids, self.image_token_id as u32, None)? + self.waypoint_head.encode(prev);
+            let h = lm.hidden_packed(emb, &positions, &vec![1; b], &mut cache)?;
+            let w = read_back(self.waypoint_head.decode(h), "the waypoints of a sequential pass")?;
+            let predicted: Vec<[f32; 2]> = w.chunks_exact(2).map(|p| [p[0], p[1]]).collect();
+            for (row, p) in out.iter_mut().zip(&predicted) {
+                row[t] = *p;
+            }
+            if t + 1 < NUM_WAYPOINTS {
+                fed = feed(t + 1, &predicted);
+                if fed.len() != b {
+                    return Err(ModelError::Pack(format!("{} waypoints fed to {b} samples", fed.len())));
+                }
+            }
+        }
+        Ok(out)
     }
 
     /// [`MaxV1::answer_logits`] of each text-baseline sample of a micro-batch, from one packed
@@ -115,4 +154,13 @@ impl MaxV1 {
         }
         Ok(out)
     }
+}
+
+/// Refuses a packed cache that does not hold exactly the prompts of `samples`.
+fn check_prompts_cached(samples: &[&Sample], cache: &PackedKvCache) -> Result<()> {
+    let prompts: Vec<usize> = samples.iter().map(|s| s.prompt_len).collect();
+    if cache.seq_lens() != prompts {
+        return Err(ModelError::Pack(format!("a cache of {:?} tokens for prompts of {prompts:?}", cache.seq_lens())));
+    }
+    Ok(())
 }
