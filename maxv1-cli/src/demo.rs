@@ -7,7 +7,10 @@ use clap::Args;
 use maxv1_data::sampler::SamplingMode;
 use maxv1_data::waypoints::HeadingCategory;
 use maxv1_eval::report::{GroupL2, Report, table_header, table_row};
-use maxv1_train::demo::{DemoConfig, DemoEvent, DemoObserver, DemoReport, run_demo};
+use maxv1_train::demo::{
+    DEMO_EPOCHS, DEMO_QUICK_EPOCHS, DEMO_QUICK_SCENES, DEMO_SCENES, DemoConfig, DemoEvent, DemoObserver, DemoReport,
+    run_demo,
+};
 use maxv1_train::trainer::Observer;
 
 use crate::placement::DeviceArgs;
@@ -21,7 +24,7 @@ pub struct DemoArgs {
     /// Output folder (world, indexes, report.json).
     #[arg(long, default_value = "maxv1-demo")]
     pub out: PathBuf,
-    /// A smaller world (128 training + 32 held-out scenes instead of 320 + 64), for a fast look.
+    /// A smaller world, for a fast look (its sizes: [`with_constants`]).
     #[arg(long)]
     pub quick: bool,
     /// World and training seed.
@@ -30,11 +33,24 @@ pub struct DemoArgs {
     /// Also train and evaluate the text baseline (waypoints as text, cross-entropy).
     #[arg(long)]
     pub with_text_baseline: bool,
-    /// Training epochs (default 1; 2 with --quick).
+    /// Training epochs (the defaults: [`with_constants`]).
     #[arg(long)]
     pub epochs: Option<usize>,
     #[command(flatten)]
     pub placement: DeviceArgs,
+}
+
+/// `maxv1 demo`'s help with the world sizes and epochs the demo runs, from its constants.
+pub fn with_constants(cmd: clap::Command) -> clap::Command {
+    let ((train, held_out), (quick_train, quick_held_out)) = (DEMO_SCENES, DEMO_QUICK_SCENES);
+    cmd.mut_arg("quick", |a| {
+        a.help(format!(
+            "A smaller world ({quick_train} training + {quick_held_out} held-out scenes instead of {train} + {held_out}), for a fast look"
+        ))
+    })
+    .mut_arg("epochs", |a| {
+        a.help(format!("Training epochs (default {DEMO_EPOCHS}; {DEMO_QUICK_EPOCHS} with --quick)"))
+    })
 }
 
 /// Prints the demo as it goes: a line or a table per stage, a bar while training.

@@ -72,7 +72,7 @@ enum Command {
 
 /// The command line as parsed and as `--help` shows it.
 pub fn command() -> clap::Command {
-    Cli::command().mut_subcommand("train", train::with_config_defaults)
+    Cli::command().mut_subcommand("train", train::with_config_defaults).mut_subcommand("demo", demo::with_constants)
 }
 
 /// Parses `args` (program name first) and runs the subcommand.
@@ -178,5 +178,17 @@ mod tests {
         }
         // Flags that are no configuration key get no invented default.
         assert!(!entry("resume").contains("[default"), "{}", entry("resume"));
+    }
+
+    #[test]
+    fn demo_help_gives_the_world_and_epochs_the_demo_runs() {
+        use maxv1_train::demo::{DEMO_EPOCHS, DEMO_QUICK_EPOCHS, DEMO_QUICK_SCENES, DEMO_SCENES};
+        let help = super::command().find_subcommand_mut("demo").unwrap().render_help().to_string();
+        let sizes = format!(
+            "({} training + {} held-out scenes instead of {} + {})",
+            DEMO_QUICK_SCENES.0, DEMO_QUICK_SCENES.1, DEMO_SCENES.0, DEMO_SCENES.1
+        );
+        assert!(help.contains(&sizes), "{help}");
+        assert!(help.contains(&format!("(default {DEMO_EPOCHS}; {DEMO_QUICK_EPOCHS} with --quick)")), "{help}");
     }
 }
