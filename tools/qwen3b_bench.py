@@ -12,6 +12,10 @@ Qwen2.5-VL-3B architecture, and transformers' load, prefill and logits on it, to
                   over the prompt, logits for every position as transformers computes them),
                   prints the peak RSS, and writes the prompt's ids and its last 16 logit rows;
                   `--decode N` then times N greedy cached steps (`maxv1 inspect --generate N`).
+  load DIR        times `from_pretrained` alone (`--precision f32 | bf16`) and prints the memory it
+                  holds then (anonymous and file-backed: in bf16 transformers keeps the parameters in
+                  the mapped shards, copying nothing), then the time to read every parameter once
+                  (where the deferred page reads are paid).
   train DIR       one LoRA training step of the planner on it, timed (`train` below).
   compare REF DUMP   REF from `run --out`, DUMP from `maxv1 inspect --dump`: the largest
                   difference on those rows relative to the largest logit, and the argmax of each.
@@ -22,6 +26,8 @@ Usage (torch 2.15, transformers 5.27.1, one process at a time on an idle machine
       --prompt "You want turn left." --attn sdpa --out /tmp/ref.safetensors
   maxv1 inspect --model /tmp/qwen3b --image frame.png --prompt "You want turn left." --dump /tmp/dump.safetensors
   python tools/qwen3b_bench.py compare /tmp/ref.safetensors /tmp/dump.safetensors
+  OMP_NUM_THREADS=2 python tools/qwen3b_bench.py load /tmp/qwen3b --precision bf16   # against the load
+      # time `maxv1 inspect --model /tmp/qwen3b --precision bf16 ...` prints first
   OMP_NUM_THREADS=2 python tools/qwen3b_bench.py train /tmp/qwen3b --image frame.png --prompt "..." \
       --precision bf16 --steps 2        # needs peft; against `maxv1 train --lora-rank 16 --precision bf16`
 """
@@ -105,6 +111,29 @@ def inputs(d, image, prompt, tok):
 def peak_gib():
     # ru_maxrss is in KiB on Linux.
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
+def rss_gib():
+    fields = {}
+    for line in open("/proc/self/status"):
+        key = line.split(":")[0]
+        if key in ("VmRSS", "RssAnon", "RssFile"):
+            fields[key] = int(line.split()[1]) / 2**20
+    return ", ".join(f"{k} {v:.2f} GiB" for k, v in fields.items())
+
+
+def load(a):
+    from transformers import Qwen2_5_VLForConditionalGeneration
+
+    torch.set_num_threads(a.threads)
+    dtype = {"f32": torch.float32, "bf16": torch.bfloat16}[a.precision]
+    t = time.perf_counter()
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(a.dir, dtype=dtype).eval()
+    print(f"from_pretrained ({a.precision}): {time.perf_counter() - t:.2f} s; {rss_gib()}")
+    t = time.perf_counter()
+    with torch.no_grad():
+        total = sum(float(p.float().sum()) for p in model.parameters())
+    print(f"then reading every parameter once: {time.perf_counter() - t:.2f} s; {rss_gib()} (sum {total:.3e})")
 
 
 def run(a):
@@ -222,6 +251,10 @@ def main():
     t.add_argument("--precision", choices=["f32", "bf16"], default="f32")
     t.add_argument("--lora-rank", type=int, default=16)
     t.add_argument("--steps", type=int, default=1)
+    lo = sub.add_parser("load")
+    lo.add_argument("dir", type=pathlib.Path)
+    lo.add_argument("--precision", choices=["f32", "bf16"], default="bf16")
+    lo.add_argument("--threads", type=int, default=2)
     c = sub.add_parser("compare")
     c.add_argument("ref", type=pathlib.Path)
     c.add_argument("dump", type=pathlib.Path)
@@ -232,6 +265,8 @@ def main():
         run(a)
     elif a.cmd == "train":
         train(a)
+    elif a.cmd == "load":
+        load(a)
     else:
         compare(a.ref, a.dump)
 

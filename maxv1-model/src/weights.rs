@@ -1,6 +1,6 @@
 //! Reading a HuggingFace checkpoint folder: `model.safetensors`, or the shards listed in
-//! `model.safetensors.index.json`, memory-mapped; bf16 / f32 tensors upcast to f32 as they are
-//! taken. Both key spellings are accepted (`visual.*` / `model.*` of the hub files and
+//! `model.safetensors.index.json`, memory-mapped; bf16 / f32 tensors decoded, as they are taken,
+//! straight into the float type of the device they are loaded onto ([`Kept`]). Both key spellings are accepted (`visual.*` / `model.*` of the hub files and
 //! `model.visual.*` / `model.language_model.*` of transformers' in-memory names). A module is
 //! loaded by one walk over its tree ([`Weights::load_module`]): every parameter is taken by its
 //! path, at most once and with its expected shape, and [`Weights::unused`] lists what was not;
@@ -10,7 +10,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 use burn::module::{Module, ModuleMapper, Param, ParamId};
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Device, Element, FloatDType, Tensor, TensorData, bf16};
 use rayon::prelude::*;
 use safetensors::{Dtype, SafeTensors};
 
@@ -63,33 +63,81 @@ pub fn contiguous_transpose(t: Tensor<2>) -> Tensor<2> {
 
 /// The transpose of a row-major `r x c` matrix.
 pub(crate) fn transpose(v: &[f32], r: usize, c: usize) -> Vec<f32> {
-    convert(r * c, Some((r, c)), |i| v[i])
+    convert(v, Some((r, c)), |x| x)
 }
 
-/// Side of the square tiles of a transpose: 32 x 32 f32 read and written (4 KiB each) stay in
-/// the L1 cache, where an element-by-element transpose misses it on every write.
+/// Side of the square tiles of a transpose: 32 x 32 values (4 KiB in f32) stay in the L1 cache,
+/// where an element-by-element transpose misses it on every write.
 const TILE: usize = 32;
+/// Output rows (input columns) per task of a transpose, a multiple of [`TILE`].
+const BAND: usize = 8 * TILE;
 /// Elements per task of a straight conversion (large enough to amortise the scheduling).
 const CHUNK: usize = 1 << 16;
 
-/// Elements `0..n` read by `at`, as they are or (with `rows_cols`) transposed, on every core;
-/// monomorphised per reader so each loop compiles to straight-line code.
-fn convert(n: usize, rows_cols: Option<(usize, usize)>, at: impl Fn(usize) -> f32 + Sync) -> Vec<f32> {
-    let mut out = vec![0.0f32; n];
+/// A float type a tensor is kept in once it is read: f32, or bf16 on a device that computes in
+/// bf16, where a bf16 checkpoint's values are kept as they are stored (no f32 copy of the model
+/// between the file and the weights).
+pub(crate) trait Kept: Element + bytemuck::Zeroable + Send + Sync {
+    /// A value stored in f32.
+    fn from_f32(v: f32) -> Self;
+    /// A value stored in bf16, by its bits.
+    fn from_bf16_bits(bits: u16) -> Self;
+}
+
+impl Kept for f32 {
+    fn from_f32(v: f32) -> f32 {
+        v
+    }
+    /// bf16 is the top half of an f32.
+    fn from_bf16_bits(bits: u16) -> f32 {
+        f32::from_bits((bits as u32) << 16)
+    }
+}
+
+impl Kept for bf16 {
+    /// Rounded to nearest even, as PyTorch's `.to(torch.bfloat16)`.
+    fn from_f32(v: f32) -> bf16 {
+        bf16::from_f32(v)
+    }
+    fn from_bf16_bits(bits: u16) -> bf16 {
+        bf16::from_bits(bits)
+    }
+}
+
+/// `src` mapped by `f`, as it is or (with `rows_cols`) transposed, on every core; monomorphised
+/// per source and target type so each loop compiles to straight-line code. The output comes
+/// zeroed from the allocator (fresh pages, not a pass of writes), so its pages are first
+/// touched by the tasks that fill them, on every core.
+fn convert<S: Copy + Sync, T: Kept>(src: &[S], rows_cols: Option<(usize, usize)>, f: impl Fn(S) -> T + Sync) -> Vec<T> {
+    let mut out: Vec<T> = bytemuck::zeroed_vec(src.len());
     match rows_cols {
-        None => out.par_chunks_mut(CHUNK).enumerate().for_each(|(k, o)| {
-            for (j, v) in o.iter_mut().enumerate() {
-                *v = at(k * CHUNK + j);
+        None => out.par_chunks_mut(CHUNK).zip(src.par_chunks(CHUNK)).for_each(|(o, s)| {
+            for (o, &s) in o.iter_mut().zip(s) {
+                *o = f(s);
             }
         }),
-        // `out` is `c x r`: each task writes a band of TILE of its rows (TILE columns of the
-        // input), tile by tile along the input's rows.
-        Some((r, c)) if r > 0 => out.par_chunks_mut(TILE * r).enumerate().for_each(|(band, o)| {
-            let (j0, rows) = (band * TILE, o.len() / r);
+        // `out` is `c x r`: each task writes a band of BAND of its rows (BAND columns of the
+        // input), TILE input rows at a time, a TILE x TILE tile at a time through a buffer in
+        // L1, so that each cache line of the input and the output is read or written whole, at
+        // once. (Reading or writing a tile in place strides by whole rows; at the checkpoints'
+        // power-of-two widths those lines fall in one cache set and evict each other.) A band
+        // reads BAND values of each input row it passes, not one line: the mapping's 4 KiB
+        // pages then cost a TLB miss per 2 * BAND bytes instead of per 64.
+        Some((r, c)) if r > 0 => out.par_chunks_mut(BAND * r).enumerate().for_each(|(band, o)| {
+            let (j0, width) = (band * BAND, o.len() / r);
+            let mut tile = [T::default(); TILE * TILE];
             for i0 in (0..r).step_by(TILE) {
-                for j in 0..rows {
-                    for i in i0..(i0 + TILE).min(r) {
-                        o[j * r + i] = at(i * c + j0 + j);
+                let height = TILE.min(r - i0);
+                for t0 in (0..width).step_by(TILE) {
+                    let t_width = TILE.min(width - t0);
+                    for di in 0..height {
+                        let row = &src[(i0 + di) * c + j0 + t0..][..t_width];
+                        for (dj, &s) in row.iter().enumerate() {
+                            tile[dj * TILE + di] = f(s);
+                        }
+                    }
+                    for dj in 0..t_width {
+                        o[(t0 + dj) * r + i0..][..height].copy_from_slice(&tile[dj * TILE..][..height]);
                     }
                 }
             }
@@ -97,6 +145,15 @@ fn convert(n: usize, rows_cols: Option<(usize, usize)>, at: impl Fn(usize) -> f3
         Some(_) => {}
     }
     out
+}
+
+/// A tensor's bytes as values of `W`: the mapping itself where it is aligned for `W` (the
+/// safetensors writers align each tensor to its type), else an aligned copy.
+fn words<W: bytemuck::Pod>(bytes: &[u8]) -> std::borrow::Cow<'_, [W]> {
+    match bytemuck::try_cast_slice(bytes) {
+        Ok(words) => std::borrow::Cow::Borrowed(words),
+        Err(_) => std::borrow::Cow::Owned(bytemuck::pod_collect_to_vec(bytes)),
+    }
 }
 
 /// FNV-1a: stable across runs, platforms and Rust versions (unlike `DefaultHasher`).
@@ -176,10 +233,10 @@ impl Weights {
         self.keys.get(key).map(|e| e.shape.as_slice())
     }
 
-    /// Takes tensor `key` (hub spelling) as f32, checking its shape.
+    /// Takes tensor `key` (hub spelling) onto `device`, in its float type, checking its shape.
     pub fn take<const D: usize>(&mut self, key: &str, shape: [usize; D], device: &Device) -> Result<Tensor<D>> {
-        let values = self.take_stored(key, &shape, false)?;
-        Ok(Tensor::from_data(TensorData::new(values, shape), device))
+        let data = self.take_data(key, &shape, false, shape.to_vec(), device)?;
+        Ok(Tensor::from_data(data, device))
     }
 
     fn check_shape(&self, key: &str, shape: &[usize]) -> Result<()> {
@@ -210,13 +267,13 @@ impl Weights {
 
     /// Takes tensor `key` (hub spelling) of any shape: its shape and its values as f32.
     pub fn take_values(&mut self, key: &str) -> Result<(Vec<usize>, Vec<f32>)> {
-        self.decode(key, false)
+        self.decode::<f32>(key, false)
     }
 
-    /// Decodes `key` to f32, transposing it on the way when asked (a tensor `[r, ...]` as the
+    /// Decodes `key` to `T`, transposing it on the way when asked (a tensor `[r, ...]` as the
     /// matrix `[r, rest]`): straight from the mapped bytes into the one buffer that is kept, so
     /// loading holds at most the mapped pages of one tensor besides the weights.
-    fn decode(&mut self, key: &str, transposed: bool) -> Result<(Vec<usize>, Vec<f32>)> {
+    fn decode<T: Kept>(&mut self, key: &str, transposed: bool) -> Result<(Vec<usize>, Vec<T>)> {
         let e = self.keys.get(key).ok_or_else(|| self.missing(key, None))?;
         let bad_tensor =
             |reason: String| ModelError::BadTensor { key: key.into(), file: self.files[e.file].0.clone(), reason };
@@ -245,13 +302,10 @@ impl Weights {
         #[cfg(target_os = "linux")]
         let _ = self.files[e.file].1.advise_range(memmap2::Advice::PopulateRead, e.bytes.start, e.bytes.len());
         let values = match e.dtype {
-            Dtype::F32 => convert(n, rows_cols, |i| {
-                f32::from_le_bytes([data[4 * i], data[4 * i + 1], data[4 * i + 2], data[4 * i + 3]])
-            }),
-            // bf16 is the top half of an f32.
-            _ => convert(n, rows_cols, |i| {
-                f32::from_bits((u16::from_le_bytes([data[2 * i], data[2 * i + 1]]) as u32) << 16)
-            }),
+            Dtype::F32 => {
+                convert(&words::<f32>(data), rows_cols, |v| T::from_f32(f32::from_bits(u32::from_le(v.to_bits()))))
+            }
+            _ => convert(&words::<u16>(data), rows_cols, |v| T::from_bf16_bits(u16::from_le(v))),
         };
         // The bytes are copied out: let the kernel drop their pages, so the mapped checkpoint
         // never becomes resident in full next to the weights built from it.
@@ -299,10 +353,20 @@ impl Weights {
     }
 
     /// The values of `key`, stored with shape `stored`, in Burn's layout (transposed for a
-    /// linear weight).
-    fn take_stored(&mut self, key: &str, stored: &[usize], linear_weight: bool) -> Result<Vec<f32>> {
+    /// linear weight) and `shape`, decoded into the float type `device` computes in.
+    fn take_data(
+        &mut self,
+        key: &str,
+        stored: &[usize],
+        linear_weight: bool,
+        shape: Vec<usize>,
+        device: &Device,
+    ) -> Result<TensorData> {
         self.check_shape(key, stored)?;
-        Ok(self.decode(key, linear_weight)?.1)
+        Ok(match device.settings().float_dtype {
+            FloatDType::BF16 => TensorData::new(self.decode::<bf16>(key, linear_weight)?.1, shape),
+            _ => TensorData::new(self.decode::<f32>(key, linear_weight)?.1, shape),
+        })
     }
 
     /// Keys starting with `prefix` that were never taken.
@@ -352,8 +416,8 @@ impl ModuleMapper for Loader<'_> {
         let key = self.path.key(self.prefix);
         let shape = p.lazy_shape();
         let stored = self.stored.of(&key, shape.as_slice(), self.path.is_linear_weight());
-        match self.w.take_stored(&key, &stored, self.path.is_linear_weight()) {
-            Ok(values) => param(&key, Tensor::from_data(TensorData::new(values, shape), self.device)),
+        match self.w.take_data(&key, &stored, self.path.is_linear_weight(), shape.to_vec(), self.device) {
+            Ok(data) => param(&key, Tensor::from_data(data, self.device)),
             Err(ModelError::MissingTensor { .. }) => {
                 self.missing.push((key, stored));
                 p
@@ -436,7 +500,7 @@ mod tests {
 
     #[test]
     fn tiled_transpose_matches_the_definition_at_ragged_sizes() {
-        for (r, c) in [(1, 1), (1, 70), (31, 33), (32, 32), (64, 5), (70, 97), (0, 4)] {
+        for (r, c) in [(1, 1), (1, 70), (31, 33), (32, 32), (64, 5), (70, 97), (40, 300), (3, 513), (0, 4)] {
             let v: Vec<f32> = (0..r * c).map(|i| i as f32).collect();
             let t = transpose(&v, r, c);
             assert_eq!(t.len(), r * c);
@@ -446,8 +510,22 @@ mod tests {
                 }
             }
         }
-        let straight = convert(CHUNK + 3, None, |i| i as f32);
+        let ramp: Vec<u32> = (0..CHUNK as u32 + 3).collect();
+        let straight = convert(&ramp, None, |i| i as f32);
         assert!(straight.iter().enumerate().all(|(i, &x)| x == i as f32));
+    }
+
+    #[test]
+    fn tensor_bytes_are_read_in_place_when_aligned_and_copied_when_not() {
+        let values: Vec<u16> = (0..9).map(|i| 0x3F80 + i).collect();
+        let aligned: &[u8] = bytemuck::cast_slice(&values);
+        assert!(matches!(words::<u16>(aligned), std::borrow::Cow::Borrowed(w) if w == values.as_slice()));
+        // The same bytes one past a u16 boundary.
+        let mut buffer = vec![0u16; values.len() + 1];
+        let bytes: &mut [u8] = bytemuck::cast_slice_mut(&mut buffer);
+        bytes[1..1 + aligned.len()].copy_from_slice(aligned);
+        let odd = &bytes[1..1 + aligned.len()];
+        assert!(matches!(words::<u16>(odd), std::borrow::Cow::Owned(w) if w == values));
     }
 
     #[test]

@@ -1,13 +1,18 @@
-//! bf16 inference (`--precision bf16`) on flex against transformers' f32 reference. A test binary
-//! of its own: Burn fixes a device's float type for the whole process at its first tensor.
+//! bf16 loading and inference (`--precision bf16`) on flex, the latter against transformers' f32
+//! reference. A test binary of its own: Burn fixes a device's float type for the whole process at
+//! its first tensor.
 
 use std::path::{Path, PathBuf};
 
 use burn::tensor::DType;
 use maxv1_model::backbone::Backbone;
+use maxv1_model::config::QwenVlConfig;
 use maxv1_model::device::{Backend, Placement, Precision};
+use maxv1_model::export::f32_to_bf16;
 use maxv1_model::planner::{Answer, MaxV1, Mode, Processor};
+use maxv1_model::qwen_vl::QwenVl;
 use maxv1_model::text::KvCache;
+use maxv1_model::weights::Weights;
 use safetensors::SafeTensors;
 
 fn tied() -> PathBuf {
@@ -44,4 +49,39 @@ fn bf16_runs_in_bf16_and_tracks_the_f32_reference() {
     let s = proc.encode(&image, "You want turn left. Output the trajectory.", Answer::None).unwrap();
     let w = model.decode_waypoints(&s).unwrap();
     assert!(w.iter().flatten().all(|v| v.is_finite()));
+}
+
+/// Every parameter of `dir`'s checkpoint loaded onto the bf16 `device`: kept in bf16, and (read
+/// back through the export, linear weights transposed back to `[out, in]`) the stored value as
+/// `round` maps it.
+fn loads_in_bf16(dir: &Path, device: &burn::tensor::Device, round: impl Fn(f32) -> f32) {
+    let cfg = QwenVlConfig::from_file(&dir.join("config.json")).unwrap();
+    let vlm = QwenVl::load(&mut Weights::open(dir).unwrap(), dir, &cfg.vision, &cfg.text, device).unwrap();
+    assert_eq!(vlm.model.language_model.embedding().dtype(), DType::BF16, "{}", dir.display());
+    let mut stored = Weights::open(dir).unwrap();
+    for t in vlm.export() {
+        let (shape, values) = stored.take_values(&t.key).unwrap();
+        assert_eq!(shape, t.shape, "{}", t.key);
+        let want: Vec<u32> = values.into_iter().map(|v| round(v).to_bits()).collect();
+        let got: Vec<u32> = t.data.iter().map(|v| v.to_bits()).collect();
+        assert!(
+            got == want,
+            "{}: {} of {} values differ",
+            t.key,
+            got.iter().zip(&want).filter(|(a, b)| a != b).count(),
+            got.len()
+        );
+    }
+}
+
+#[test]
+fn loading_keeps_bf16_values_as_stored_and_rounds_f32_ones_to_nearest_even() {
+    let device = Placement { backend: Backend::Flex, index: None, precision: Precision::Bf16 }.device().unwrap();
+    // A bf16 checkpoint: its bits, untouched.
+    loads_in_bf16(&tied(), &device, |v| v);
+    // An f32 one: each value rounded to the nearest bf16, ties to even (truncating the low half
+    // would differ on about half of these random values).
+    let d = tempfile::tempdir().unwrap();
+    maxv1_model::presets::write_tiny(d.path(), 5).unwrap();
+    loads_in_bf16(d.path(), &device, |v| f32::from_bits((f32_to_bf16(v) as u32) << 16));
 }
