@@ -1,9 +1,11 @@
 //! Reading a HuggingFace checkpoint folder: `model.safetensors`, or the shards listed in
 //! `model.safetensors.index.json`, memory-mapped; bf16 / f32 tensors decoded, as they are taken,
-//! straight into the float type of the device they are loaded onto ([`Kept`]). Both key spellings are accepted (`visual.*` / `model.*` of the hub files and
-//! `model.visual.*` / `model.language_model.*` of transformers' in-memory names). A module is
-//! loaded by one walk over its tree ([`Weights::load_module`]): every parameter is taken by its
-//! path, at most once and with its expected shape, and [`Weights::unused`] lists what was not;
+//! straight into the float type of the device they are loaded onto (a bf16 checkpoint on a bf16
+//! device keeps its stored values, with no f32 copy between). Both key spellings are accepted
+//! (`visual.*` / `model.*` of the hub files and `model.visual.*` / `model.language_model.*` of
+//! transformers' in-memory names). A module is loaded by one walk over its tree
+//! ([`Weights::load_module`]): every parameter is taken by its path, at most once and with its
+//! expected shape, and [`Weights::unused`] lists what was not;
 //! [`Weights::check_unused`] is the rule for what a checkpoint may hold beyond the architecture.
 
 use std::collections::{BTreeMap, BTreeSet};
