@@ -119,34 +119,41 @@ fn convert<S: Copy + Sync, T: Kept>(src: &[S], rows_cols: Option<(usize, usize)>
             }
         }),
         // `out` is `c x r`: each task writes a band of BAND of its rows (BAND columns of the
-        // input), TILE input rows at a time, a TILE x TILE tile at a time through a buffer in
-        // L1, so that each cache line of the input and the output is read or written whole, at
-        // once. (Reading or writing a tile in place strides by whole rows; at the checkpoints'
-        // power-of-two widths those lines fall in one cache set and evict each other.) A band
-        // reads BAND values of each input row it passes, not one line: the mapping's 4 KiB
-        // pages then cost a TLB miss per 2 * BAND bytes instead of per 64.
-        Some((r, c)) if r > 0 => out.par_chunks_mut(BAND * r).enumerate().for_each(|(band, o)| {
-            let (j0, width) = (band * BAND, o.len() / r);
-            let mut tile = [T::default(); TILE * TILE];
-            for i0 in (0..r).step_by(TILE) {
-                let height = TILE.min(r - i0);
-                for t0 in (0..width).step_by(TILE) {
-                    let t_width = TILE.min(width - t0);
-                    for di in 0..height {
-                        let row = &src[(i0 + di) * c + j0 + t0..][..t_width];
-                        for (dj, &s) in row.iter().enumerate() {
-                            tile[dj * TILE + di] = f(s);
-                        }
-                    }
-                    for dj in 0..t_width {
-                        o[(t0 + dj) * r + i0..][..height].copy_from_slice(&tile[dj * TILE..][..height]);
-                    }
-                }
-            }
-        }),
+        // input).
+        Some((r, c)) if r > 0 => out
+            .par_chunks_mut(BAND * r)
+            .enumerate()
+            .for_each(|(band, o)| transpose_band(src, (r, c), band * BAND, o, &f)),
         Some(_) => {}
     }
     out
+}
+
+/// Columns `j0..` of the row-major `r x c` matrix `src`, mapped by `f`, as the rows of `o`
+/// (`o.len() / r` of them), TILE input rows at a time and a TILE x TILE tile at a time through a
+/// buffer in L1, so that each cache line of the input and the output is read or written whole,
+/// at once. (Reading or writing a tile in place strides by whole rows; at the checkpoints'
+/// power-of-two widths those lines fall in one cache set and evict each other.) The band reads
+/// `o.len() / r` values of each input row it passes, not one line: the mapping's 4 KiB pages then
+/// cost a TLB miss per that many values instead of per 64 bytes.
+fn transpose_band<S: Copy, T: Kept>(src: &[S], (r, c): (usize, usize), j0: usize, o: &mut [T], f: impl Fn(S) -> T) {
+    let width = o.len() / r;
+    let mut tile = [T::default(); TILE * TILE];
+    for i0 in (0..r).step_by(TILE) {
+        let height = TILE.min(r - i0);
+        for t0 in (0..width).step_by(TILE) {
+            let t_width = TILE.min(width - t0);
+            for di in 0..height {
+                let row = &src[(i0 + di) * c + j0 + t0..][..t_width];
+                for (dj, &s) in row.iter().enumerate() {
+                    tile[dj * TILE + di] = f(s);
+                }
+            }
+            for dj in 0..t_width {
+                o[(t0 + dj) * r + i0..][..height].copy_from_slice(&tile[dj * TILE..][..height]);
+            }
+        }
+    }
 }
 
 /// A tensor's bytes as values of `W`: the mapping itself where it is aligned for `W` (the
@@ -304,9 +311,7 @@ impl Weights {
         #[cfg(target_os = "linux")]
         let _ = self.files[e.file].1.advise_range(memmap2::Advice::PopulateRead, e.bytes.start, e.bytes.len());
         let values = match e.dtype {
-            Dtype::F32 => {
-                convert(&words::<f32>(data), rows_cols, |v| T::from_f32(f32::from_bits(u32::from_le(v.to_bits()))))
-            }
+            Dtype::F32 => convert(&words::<u32>(data), rows_cols, |v| T::from_f32(f32::from_bits(u32::from_le(v)))),
             _ => convert(&words::<u16>(data), rows_cols, |v| T::from_bf16_bits(u16::from_le(v))),
         };
         // The bytes are copied out: let the kernel drop their pages, so the mapped checkpoint
