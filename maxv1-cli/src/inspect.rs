@@ -64,6 +64,10 @@ pub fn run(a: InspectArgs) -> Result<()> {
     if dir != a.model {
         println!("resolved to {}", dir.display());
     }
+    // Loading checked the tensors; reading them now keeps the prefill's time its own.
+    let t = Instant::now();
+    maxv1_model::weights::materialize(&bb.vlm);
+    println!("weights read from the checkpoint in {:.2} s", t.elapsed().as_secs_f64());
     println!("chat template: {}", bb.tokenizer.template_source());
     let image = maxv1_data::camera_image::read_rgb(&a.image)?;
     let p = bb.prepare(&image, &a.prompt)?;

@@ -214,6 +214,50 @@ mod tests {
         }
     }
 
+    /// How many of `m`'s float parameters are decoded, of how many.
+    fn decoded<M: Module>(m: &M) -> (usize, usize) {
+        struct Count(usize, usize);
+        impl burn::module::ModuleVisitor for Count {
+            fn visit_float<const D: usize>(&mut self, p: &burn::module::Param<Tensor<D>>) {
+                self.0 += p.is_initialized() as usize;
+                self.1 += 1;
+            }
+        }
+        let mut c = Count(0, 0);
+        m.visit(&mut c);
+        (c.0, c.1)
+    }
+
+    #[test]
+    fn tensors_are_read_at_their_first_use_once_and_survive_the_files_removal() {
+        let device = Device::flex();
+        let (fixture, cfg) = tiny("untied");
+        let copy = tempfile::tempdir().unwrap();
+        for f in std::fs::read_dir(&fixture).unwrap() {
+            let f = f.unwrap().path();
+            std::fs::copy(&f, copy.path().join(f.file_name().unwrap())).unwrap();
+        }
+        let vlm = QwenVl::load(&mut Weights::open(copy.path()).unwrap(), copy.path(), &cfg.vision, &cfg.text, &device)
+            .unwrap();
+        let (read, all) = decoded(&vlm);
+        assert_eq!(read, 0, "loading reads no tensor");
+        assert_eq!(all, hf_layout(&cfg).len());
+        drop(vlm.lm_head.as_ref().expect("untied").weight.val());
+        assert_eq!(decoded(&vlm).0, 1, "the first use reads that tensor alone");
+        // A clone shares the pending reads: one decode serves both.
+        let twin = vlm.clone();
+        // The mapping holds the files' contents after they are removed (a checkpoint replaced
+        // by a rename, or deleted, while the model runs).
+        drop(copy);
+        crate::weights::materialize(&vlm);
+        assert_eq!(decoded(&vlm), (all, all));
+        assert_eq!(decoded(&twin), (all, all));
+        let mut eager = Weights::open(&fixture).unwrap();
+        for t in twin.export() {
+            assert_eq!(eager.take_values(&t.key).unwrap(), (t.shape.clone(), t.data.clone()), "{}", t.key);
+        }
+    }
+
     #[test]
     fn the_model_is_written_a_part_at_a_time_into_the_files_it_is_read_from() {
         let device = Device::flex();

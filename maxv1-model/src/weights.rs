@@ -1,7 +1,8 @@
 //! Reading a HuggingFace checkpoint folder: `model.safetensors`, or the shards listed in
-//! `model.safetensors.index.json`, memory-mapped; bf16 / f32 tensors decoded, as they are taken,
-//! straight into the float type of the device they are loaded onto (a bf16 checkpoint on a bf16
-//! device keeps its stored values, with no f32 copy between). Both key spellings are accepted
+//! `model.safetensors.index.json`, memory-mapped; bf16 / f32 tensors checked as they are taken
+//! and decoded straight into the float type of the device they are loaded onto (a bf16
+//! checkpoint on a bf16 device keeps its stored values, with no f32 copy between), a module's
+//! parameters at their first use. Both key spellings are accepted
 //! (`visual.*` / `model.*` of the hub files and `model.visual.*` / `model.language_model.*` of
 //! transformers' in-memory names). A module is loaded by one walk over its tree
 //! ([`Weights::load_module`]): every parameter is taken by its path, at most once and with its
@@ -10,8 +11,9 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
-use burn::module::{Module, ModuleMapper, Param, ParamId};
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::tensor::{Device, Element, FloatDType, Tensor, TensorData, bf16};
 use rayon::prelude::*;
 use safetensors::{Dtype, SafeTensors};
@@ -28,10 +30,68 @@ struct Entry {
     bytes: std::ops::Range<usize>,
 }
 
+/// A checked tensor still in its file's mapping, decoded when its values are first needed: a
+/// loaded parameter holds one until its first use ([`Weights::load_module`]), as transformers'
+/// `from_pretrained` keeps views of the mapped shards and reads them at the first forward.
+#[derive(Clone)]
+struct Mapped {
+    map: Arc<memmap2::Mmap>,
+    /// bf16, else f32 (the dtypes [`Weights::checked`] lets through).
+    bf16: bool,
+    bytes: std::ops::Range<usize>,
+    /// `Some((r, c))`: decoded as the transpose of the row-major `r x c` matrix.
+    rows_cols: Option<(usize, usize)>,
+}
+
+impl Mapped {
+    /// The values as `T`: straight from the mapped bytes into the one buffer that is kept, so a
+    /// decode holds at most the mapped pages of this tensor besides the weights.
+    fn decode<T: Kept>(&self) -> Vec<T> {
+        let data = &self.map[self.bytes.clone()];
+        // The tensor's pages in one call instead of a fault per page (Linux 5.14+; elsewhere
+        // the reads below fault them in).
+        #[cfg(target_os = "linux")]
+        let _ = self.map.advise_range(memmap2::Advice::PopulateRead, self.bytes.start, self.bytes.len());
+        let values = if self.bf16 {
+            convert(&words::<u16>(data), self.rows_cols, |v| T::from_bf16_bits(u16::from_le(v)))
+        } else {
+            convert(&words::<u32>(data), self.rows_cols, |v| T::from_f32(f32::from_bits(u32::from_le(v))))
+        };
+        // The bytes are copied out: let the kernel drop their pages, so the mapped checkpoint
+        // never becomes resident in full next to the weights built from it.
+        #[cfg(unix)]
+        // SAFETY: a read-only, file-backed mapping, and no reference into these pages outlives
+        // this function; a later read (e.g. a tensor sharing the edge page) faults them back in
+        // from the file.
+        let _ = unsafe {
+            self.map.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, self.bytes.start, self.bytes.len())
+        };
+        values
+    }
+
+    /// The values with `shape`, in the float type `device` computes in.
+    fn data(&self, shape: Vec<usize>, device: &Device) -> TensorData {
+        match device.settings().float_dtype {
+            FloatDType::BF16 => TensorData::new(self.decode::<bf16>(), shape),
+            _ => TensorData::new(self.decode::<f32>(), shape),
+        }
+    }
+
+    /// A trainable parameter ([`param`]'s id) of this tensor, decoded onto the device it is on
+    /// when first used. Cloning the parameter shares the decode: it runs once.
+    fn lazy_param<const D: usize>(self, key: &str, shape: burn::tensor::Shape, device: &Device) -> Param<Tensor<D>> {
+        let dims = shape.to_vec();
+        let init = move |device: &Device, grad: bool| {
+            Tensor::from_data(self.data(dims, device), device).set_require_grad(grad)
+        };
+        Param::uninitialized(ParamId::from(stable_hash(key)), init, device.clone(), true, shape)
+    }
+}
+
 /// The tensors of a checkpoint, by canonical key (hub spelling). Each file's header is parsed
 /// once, at [`Weights::open`]; taking a tensor only reads its bytes from the mapping.
 pub struct Weights {
-    files: Vec<(PathBuf, memmap2::Mmap)>,
+    files: Vec<(PathBuf, Arc<memmap2::Mmap>)>,
     keys: BTreeMap<String, Entry>,
     taken: BTreeSet<String>,
 }
@@ -232,7 +292,7 @@ impl Weights {
                 }
             }
             drop(st);
-            w.files.push((path, map));
+            w.files.push((path, Arc::new(map)));
         }
         Ok(w)
     }
@@ -280,16 +340,22 @@ impl Weights {
     }
 
     /// Decodes `key` to `T`, transposing it on the way when asked (a tensor `[r, ...]` as the
-    /// matrix `[r, rest]`): straight from the mapped bytes into the one buffer that is kept, so
-    /// loading holds at most the mapped pages of one tensor besides the weights.
+    /// matrix `[r, rest]`).
     fn decode<T: Kept>(&mut self, key: &str, transposed: bool) -> Result<(Vec<usize>, Vec<T>)> {
+        let (shape, mapped) = self.checked(key, transposed)?;
+        Ok((shape, mapped.decode()))
+    }
+
+    /// Checks `key`'s dtype and byte length and takes it, still in the mapping: its shape and
+    /// where its bytes are. Every error a tensor can give is found here, so a [`Mapped`] always
+    /// decodes.
+    fn checked(&mut self, key: &str, transposed: bool) -> Result<(Vec<usize>, Mapped)> {
         let e = self.keys.get(key).ok_or_else(|| self.missing(key, None))?;
         let bad_tensor =
             |reason: String| ModelError::BadTensor { key: key.into(), file: self.files[e.file].0.clone(), reason };
         if self.taken.contains(key) {
             return Err(bad_tensor("taken twice".into()));
         }
-        let data = &self.files[e.file].1[e.bytes.clone()];
         let n: usize = e.shape.iter().product();
         let width = match e.dtype {
             Dtype::F32 => 4,
@@ -298,45 +364,33 @@ impl Weights {
                 return Err(bad_tensor(format!("has dtype {other:?}; bf16 and f32 are supported")));
             }
         };
-        if data.len() != n * width {
-            return Err(bad_tensor(format!("has {} bytes for shape {:?}", data.len(), e.shape)));
+        if e.bytes.len() != n * width {
+            return Err(bad_tensor(format!("has {} bytes for shape {:?}", e.bytes.len(), e.shape)));
         }
         let rows_cols = match (transposed, e.shape.as_slice()) {
             (true, &[r, ref rest @ ..]) if !rest.is_empty() => Some((r, rest.iter().product())),
             (true, other) => return Err(bad_tensor(format!("of shape {other:?} is not a matrix"))),
             (false, _) => None,
         };
-        // The tensor's pages in one call instead of a fault per page (Linux 5.14+; elsewhere
-        // the reads below fault them in).
-        #[cfg(target_os = "linux")]
-        let _ = self.files[e.file].1.advise_range(memmap2::Advice::PopulateRead, e.bytes.start, e.bytes.len());
-        let values = match e.dtype {
-            Dtype::F32 => convert(&words::<u32>(data), rows_cols, |v| T::from_f32(f32::from_bits(u32::from_le(v)))),
-            _ => convert(&words::<u16>(data), rows_cols, |v| T::from_bf16_bits(u16::from_le(v))),
-        };
-        // The bytes are copied out: let the kernel drop their pages, so the mapped checkpoint
-        // never becomes resident in full next to the weights built from it.
-        #[cfg(unix)]
-        // SAFETY: a read-only, file-backed mapping, and no reference into these pages outlives
-        // this function; a later read (e.g. a tensor sharing the edge page) faults them back in
-        // from the file.
-        let _ = unsafe {
-            self.files[e.file].1.unchecked_advise_range(
-                memmap2::UncheckedAdvice::DontNeed,
-                e.bytes.start,
-                e.bytes.len(),
-            )
+        let stored = Mapped {
+            map: self.files[e.file].1.clone(),
+            bf16: e.dtype == Dtype::BF16,
+            bytes: e.bytes.clone(),
+            rows_cols,
         };
         let shape = e.shape.clone();
         self.taken.insert(key.to_string());
-        Ok((shape, values))
+        Ok((shape, stored))
     }
 
     /// Loads every parameter of `skeleton` (a module built with unloaded parameters) from its
     /// checkpoint key: its path under `prefix` in the hub's spelling, linear weights transposed
-    /// from PyTorch's `[out, in]` (see [`crate::keys`]). Each tensor's shape is checked against
-    /// the module's. Missing tensors are all named in one error; a misshapen or unreadable one
-    /// stops the walk.
+    /// from PyTorch's `[out, in]` (see [`crate::keys`]). Each tensor's shape, dtype and size is
+    /// checked now; missing tensors are all named in one error, a misshapen or unreadable one
+    /// stops the walk. Its values are decoded at the parameter's first use, as transformers
+    /// reads its mapped shards at the first forward: loading returns once the checkpoint is
+    /// checked, and a tensor the model never uses is never read ([`materialize`] reads them all
+    /// now). The mapping lives as long as a parameter not yet decoded.
     pub fn load_module<M: Module>(
         &mut self,
         skeleton: M,
@@ -370,10 +424,7 @@ impl Weights {
         device: &Device,
     ) -> Result<TensorData> {
         self.check_shape(key, stored)?;
-        Ok(match device.settings().float_dtype {
-            FloatDType::BF16 => TensorData::new(self.decode::<bf16>(key, linear_weight)?.1, shape),
-            _ => TensorData::new(self.decode::<f32>(key, linear_weight)?.1, shape),
-        })
+        Ok(self.checked(key, linear_weight)?.1.data(shape, device))
     }
 
     /// Keys starting with `prefix` that were never taken.
@@ -396,6 +447,20 @@ impl Weights {
         }
         Ok(skipped)
     }
+}
+
+/// Decodes every parameter of `module` still in its checkpoint's mapping
+/// ([`Weights::load_module`] defers each to its first use), for a caller that wants the cost of
+/// reading the checkpoint paid now, or the model's memory resident before it runs.
+pub fn materialize<M: Module>(module: &M) {
+    struct Touch;
+    impl ModuleVisitor for Touch {
+        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+            // The stored value, not a LoRA-merged one: reading it is what initializes.
+            drop(p.base());
+        }
+    }
+    module.visit(&mut Touch);
 }
 
 /// The walk of [`Weights::load_module`]: each parameter replaced by its checkpoint tensor.
@@ -423,8 +488,9 @@ impl ModuleMapper for Loader<'_> {
         let key = self.path.key(self.prefix);
         let shape = p.lazy_shape();
         let stored = self.stored.of(&key, shape.as_slice(), self.path.is_linear_weight());
-        match self.w.take_data(&key, &stored, self.path.is_linear_weight(), shape.to_vec(), self.device) {
-            Ok(data) => param(&key, Tensor::from_data(data, self.device)),
+        let linear_weight = self.path.is_linear_weight();
+        match self.w.check_shape(&key, &stored).and_then(|()| self.w.checked(&key, linear_weight)) {
+            Ok((_, mapped)) => mapped.lazy_param(&key, shape, self.device),
             Err(ModelError::MissingTensor { .. }) => {
                 self.missing.push((key, stored));
                 p

@@ -1,5 +1,6 @@
-//! Peak memory while loading a checkpoint: below the f32 model plus one shard (the issue's
-//! bound); and while saving one: a layer's copy besides the model, not the model's. The
+//! Peak memory while loading a checkpoint and reading all its tensors: below the f32 model plus
+//! one shard (the bound), and next to nothing before the tensors are read; and while
+//! saving one: a layer's copy besides the model, not the model's. The
 //! checkpoint is bf16 and sharded, as the hub's are; it is written by this process and loaded
 //! by a fresh copy of this test binary (re-executed), so the writer's freed buffers cannot hide
 //! in, or inflate, the loader's peak. Linux only (`/proc/self/status`).
@@ -33,8 +34,10 @@ fn child_load() {
     std::fs::write("/proc/self/clear_refs", "5").expect("reset VmHWM");
     let base = status_bytes("VmRSS:");
     let bb = Backbone::load(Path::new(&dir), &device).unwrap();
+    let checked = status_bytes("VmHWM:");
+    maxv1_model::weights::materialize(&bb.vlm);
     let peak = status_bytes("VmHWM:");
-    println!("MEMORY {base} {peak} {}", bb.config.parameter_count());
+    println!("MEMORY {base} {peak} {} {checked}", bb.config.parameter_count());
     // Saving it again, the way a training run saves a checkpoint.
     let parts = bb.vlm.export_parts();
     let largest = parts.iter().map(|p| SaveDtype::F32.size_of_layout(&p.layout())).max().unwrap();
@@ -73,10 +76,14 @@ fn loading_peaks_below_the_f32_model_plus_one_shard() {
     assert!(out.status.success(), "child failed: {stdout}\n{}", String::from_utf8_lossy(&out.stderr));
     let figures = |tag: &str| -> Vec<u64> {
         let f = stdout.split(tag).nth(1).unwrap_or_else(|| panic!("no {tag}figures from the child: {stdout}"));
-        f.split_whitespace().take(3).map(|x| x.parse().unwrap()).collect()
+        f.split_whitespace().take(4).map_while(|x| x.parse().ok()).collect()
     };
     let v = figures("MEMORY ");
-    let (base, peak, params) = (v[0], v[1], v[2]);
+    let (base, peak, params, checked) = (v[0], v[1], v[2], v[3]);
+    // Loading checks the tensors and reads none of them: that waits for a parameter's first use
+    // (here `materialize`, which reads them all).
+    let at_load = checked.saturating_sub(base);
+    assert!(at_load < f32_model / 20, "loading alone grew RSS by {at_load} B, for a {f32_model} B model");
     assert_eq!(params, qcfg.parameter_count());
     let grew = peak.saturating_sub(base);
     let mb = |b: u64| b as f64 / (1 << 20) as f64;
