@@ -372,7 +372,7 @@ impl Weights {
             (true, other) => return Err(bad_tensor(format!("of shape {other:?} is not a matrix"))),
             (false, _) => None,
         };
-        let stored = Mapped {
+        let mapped = Mapped {
             map: self.files[e.file].1.clone(),
             bf16: e.dtype == Dtype::BF16,
             bytes: e.bytes.clone(),
@@ -380,7 +380,7 @@ impl Weights {
         };
         let shape = e.shape.clone();
         self.taken.insert(key.to_string());
-        Ok((shape, stored))
+        Ok((shape, mapped))
     }
 
     /// Loads every parameter of `skeleton` (a module built with unloaded parameters) from its
