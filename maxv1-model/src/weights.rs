@@ -33,7 +33,6 @@ struct Entry {
 /// A checked tensor still in its file's mapping, decoded when its values are first needed: a
 /// loaded parameter holds one until its first use ([`Weights::load_module`]), as transformers'
 /// `from_pretrained` keeps views of the mapped shards and reads them at the first forward.
-#[derive(Clone)]
 struct Mapped {
     map: Arc<memmap2::Mmap>,
     /// bf16, else f32 (the dtypes [`Weights::checked`] lets through).
@@ -84,7 +83,7 @@ impl Mapped {
         let init = move |device: &Device, grad: bool| {
             Tensor::from_data(self.data(dims, device), device).set_require_grad(grad)
         };
-        Param::uninitialized(ParamId::from(stable_hash(key)), init, device.clone(), true, shape)
+        Param::uninitialized(param_id(key), init, device.clone(), true, shape)
     }
 }
 
@@ -111,8 +110,13 @@ fn bad(path: &Path, reason: impl Into<String>) -> ModelError {
 /// finds each moment again although its parameters were created anew.
 pub fn param<const D: usize>(key: &str, tensor: Tensor<D>) -> Param<Tensor<D>> {
     let mut p = Param::from_tensor(tensor);
-    p.id = ParamId::from(stable_hash(key));
+    p.id = param_id(key);
     p
+}
+
+/// The id of the parameter of checkpoint key `key` (see [`param`]).
+fn param_id(key: &str) -> ParamId {
+    ParamId::from(stable_hash(key))
 }
 
 /// `t^T` as a fresh row-major tensor (not a view).
@@ -304,7 +308,7 @@ impl Weights {
 
     /// Takes tensor `key` (hub spelling) onto `device`, in its float type, checking its shape.
     pub fn take<const D: usize>(&mut self, key: &str, shape: [usize; D], device: &Device) -> Result<Tensor<D>> {
-        let data = self.take_data(key, &shape, false, shape.to_vec(), device)?;
+        let data = self.checked_as(key, &shape, false)?.data(shape.to_vec(), device);
         Ok(Tensor::from_data(data, device))
     }
 
@@ -383,6 +387,13 @@ impl Weights {
         Ok((shape, mapped))
     }
 
+    /// [`Weights::checked`] of `key`, which must be stored with shape `stored` (a linear weight
+    /// then read transposed into Burn's layout).
+    fn checked_as(&mut self, key: &str, stored: &[usize], linear_weight: bool) -> Result<Mapped> {
+        self.check_shape(key, stored)?;
+        Ok(self.checked(key, linear_weight)?.1)
+    }
+
     /// Loads every parameter of `skeleton` (a module built with unloaded parameters) from its
     /// checkpoint key: its path under `prefix` in the hub's spelling, linear weights transposed
     /// from PyTorch's `[out, in]` (see [`crate::keys`]). Each tensor's shape, dtype and size is
@@ -411,20 +422,6 @@ impl Weights {
             }
             (None, _) => Err(ModelError::MissingTensors { origin: self.origin(), keys: missing }),
         }
-    }
-
-    /// The values of `key`, stored with shape `stored`, in Burn's layout (transposed for a
-    /// linear weight) and `shape`, decoded into the float type `device` computes in.
-    fn take_data(
-        &mut self,
-        key: &str,
-        stored: &[usize],
-        linear_weight: bool,
-        shape: Vec<usize>,
-        device: &Device,
-    ) -> Result<TensorData> {
-        self.check_shape(key, stored)?;
-        Ok(self.checked(key, linear_weight)?.1.data(shape, device))
     }
 
     /// Keys starting with `prefix` that were never taken.
@@ -487,10 +484,10 @@ impl ModuleMapper for Loader<'_> {
         }
         let key = self.path.key(self.prefix);
         let shape = p.lazy_shape();
-        let stored = self.stored.of(&key, shape.as_slice(), self.path.is_linear_weight());
         let linear_weight = self.path.is_linear_weight();
-        match self.w.check_shape(&key, &stored).and_then(|()| self.w.checked(&key, linear_weight)) {
-            Ok((_, mapped)) => mapped.lazy_param(&key, shape, self.device),
+        let stored = self.stored.of(&key, shape.as_slice(), linear_weight);
+        match self.w.checked_as(&key, &stored, linear_weight) {
+            Ok(mapped) => mapped.lazy_param(&key, shape, self.device),
             Err(ModelError::MissingTensor { .. }) => {
                 self.missing.push((key, stored));
                 p
