@@ -138,6 +138,9 @@ fn demo_quick_trains_a_model_that_beats_the_mean_trajectory() {
     assert!(mean < zero && l2(&report["baselines"]["oracle_world"]) < 0.5 * mean, "{report}");
     assert_eq!(report["model"]["n_samples"], report["baselines"]["mean"]["n_samples"]);
     assert!(report["model"]["collision"]["3s"].is_number());
+    for axis in ["truth_x", "truth_y"] {
+        assert!(report["model"]["collision_attribution"][axis]["3s"].is_number(), "{axis}: {report}");
+    }
     assert!(report["model"]["lambda_star"].as_f64().is_some_and(f64::is_finite));
     for k in ["synth", "prepare", "train", "evaluate", "pictures", "total"] {
         assert!(report["timings_s"][k].as_f64().is_some_and(|t| t > 0.0), "timing {k}: {report}");

@@ -38,6 +38,7 @@ fn metrics_of_the_oracle_in_both_protocols() {
         "lambda_star",
         "rescaled",
         "collision",
+        "collision_attribution",
         "by_category",
         "by_scene",
     ] {
@@ -54,6 +55,7 @@ fn metrics_of_the_oracle_in_both_protocols() {
     assert_eq!(u["protocol"], "uniad");
     assert!(u["l2_max"]["3s"].as_f64().unwrap() < r["l2_max"]["3s"].as_f64().unwrap());
     assert!(u["collision"].is_null());
+    assert!(u["collision_attribution"].is_null());
 }
 
 #[test]

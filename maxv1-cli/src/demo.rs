@@ -207,6 +207,12 @@ fn print_table(r: &DemoReport) {
             );
         }
     }
+    // Whether a planner's collisions come from its speed or its steering.
+    for (name, r) in [("mean trajectory", &b.mean), ("Max-V1", m)] {
+        if let Some(a) = &r.collision_attribution {
+            println!("    {name}, 3 s collision rate (%) {}", a.in_words());
+        }
+    }
 }
 
 /// A figure of each heading category's group of the held-out set (`NaN` where a report has

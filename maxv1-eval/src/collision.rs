@@ -190,6 +190,55 @@ pub fn collision_rates(
     }
 }
 
+/// A planner's collision rate with one axis of its trajectories replaced by the ground
+/// truth's: the collisions its longitudinal errors cause alone (its x, the truth's y) and those
+/// its lateral errors cause alone (the truth's x, its y). A planner that reads the speed but not
+/// the road's course collides in the second and not the first. The two need not add up to the
+/// whole: a box can hit only when both axes are off, or under either alone.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CollisionAttribution {
+    /// The prediction's x (forward) with the ground truth's y (left).
+    pub truth_y: CollisionReport,
+    /// The ground truth's x with the prediction's y.
+    pub truth_x: CollisionReport,
+}
+
+impl CollisionAttribution {
+    /// Both 3 s rates, in percent, with what each isolates.
+    pub fn in_words(&self) -> String {
+        format!(
+            "with the ground truth's y {:.2} (longitudinal errors alone), with its x {:.2} (lateral errors alone)",
+            100.0 * self.truth_y.at_3s,
+            100.0 * self.truth_x.at_3s
+        )
+    }
+}
+
+/// [`collision_rates`] of `preds` with the ground truth's y, then with its x, at every valid
+/// step (the heading of each step follows the mixed waypoints, as the ego box's does).
+pub fn collision_attribution(
+    preds: &[Prediction],
+    gts: &[Trajectory],
+    agents: &[&FutureAgents],
+    tokens: &[&str],
+    protocol: Protocol,
+) -> CollisionAttribution {
+    let with_truth = |axis: usize| -> Vec<Prediction> {
+        let mixed = |(p, g): (&Prediction, &Trajectory)| {
+            let mut q = *p;
+            for k in (0..NUM_WAYPOINTS).filter(|&k| g.valid[k]) {
+                q.points[k][axis] = g.points[k][axis];
+            }
+            q
+        };
+        preds.iter().zip(gts).map(mixed).collect()
+    };
+    CollisionAttribution {
+        truth_y: collision_rates(&with_truth(1), gts, agents, tokens, protocol),
+        truth_x: collision_rates(&with_truth(0), gts, agents, tokens, protocol),
+    }
+}
+
 /// The vehicle and pedestrian annotations of each sample of a loaded nuScenes version
 /// (annotations loaded).
 #[derive(Debug)]
@@ -338,5 +387,33 @@ mod tests {
         let r = collision_rates(&[pred], &[short], &[&agents], &["s0"], Protocol::Valid);
         assert_eq!(r.n_per_step[6], 0);
         assert_eq!(r.per_step[6], None);
+    }
+
+    #[test]
+    fn attribution_tells_a_steering_error_from_a_speed_error() {
+        // GT drives straight at 5 m/step and stops behind a lead car that stands at x = 32 m.
+        let gt =
+            Trajectory { points: std::array::from_fn(|k| [(5.0 * (k + 1) as f64).min(25.0), 0.0]), valid: [true; 10] };
+        let parked = Rect { center: [20.0, 3.0], length: 4.0, width: 1.8, yaw: 0.0 };
+        let lead = Rect { center: [32.0, 0.0], length: 4.0, width: 1.8, yaw: 0.0 };
+        let agents = FutureAgents { steps: vec![vec![parked, lead]; 10] };
+        // Steers 3 m left from waypoint 4 on (into the parked car at x = 20) at the right speed.
+        let mut steers = Prediction { points: gt.points };
+        for k in 3..10 {
+            steers.points[k][1] = 3.0;
+        }
+        // Keeps its lane and never stops: 5 m/step into the lead car (x 30..34) at waypoints 6 and 7.
+        let speeds = Prediction { points: std::array::from_fn(|k| [5.0 * (k + 1) as f64, 0.0]) };
+        let preds = [steers, speeds];
+        let a = collision_attribution(&preds, &[gt, gt], &[&agents, &agents], &["s", "v"], Protocol::Valid);
+        let hit = |r: &CollisionReport| r.hits.iter().map(|h| (h.sample_token.clone(), h.step)).collect::<Vec<_>>();
+        // With the truth's y only the speed error is left; with the truth's x only the steering.
+        assert_eq!(hit(&a.truth_y), vec![("v".to_string(), 6), ("v".to_string(), 7)]);
+        assert_eq!(hit(&a.truth_x), vec![("s".to_string(), 4)]);
+        let whole = collision_rates(&preds, &[gt, gt], &[&agents, &agents], &["s", "v"], Protocol::Valid);
+        assert_eq!(whole.hits.len(), 3);
+        // 3 s: steps 0..6 of two samples; the truth's y leaves one hit at step 5 of 2 samples.
+        assert!((a.truth_y.at_3s - 0.5 / 6.0).abs() < 1e-12);
+        assert!((a.truth_x.at_3s - 0.5 / 6.0).abs() < 1e-12);
     }
 }

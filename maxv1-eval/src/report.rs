@@ -7,7 +7,7 @@ use maxv1_data::index::IndexRecord;
 use maxv1_data::waypoints::{NUM_WAYPOINTS, Trajectory, TrajectoryFrame};
 use serde::{Deserialize, Serialize};
 
-use crate::collision::{CollisionReport, FutureAgents, collision_rates};
+use crate::collision::{CollisionAttribution, CollisionReport, FutureAgents, collision_attribution, collision_rates};
 use crate::error::{EvalError, Result};
 use crate::l2::{AxisErrors, Horizons, L2Table, Prediction, Protocol, axis_errors, evaluate};
 use crate::predictions::{Joined, PredictionRecord, join};
@@ -136,6 +136,11 @@ pub struct Report {
     pub lambda_fits: Vec<LambdaFit>,
     /// Collision rate (`null` without the dataset's annotations).
     pub collision: Option<CollisionReport>,
+    /// The collision rate with one axis of the predictions from the ground truth: what the
+    /// longitudinal and the lateral errors cause alone (`null` without the annotations, and in
+    /// reports written before it was).
+    #[serde(default)]
+    pub collision_attribution: Option<CollisionAttribution>,
     /// Per heading category.
     pub by_category: BTreeMap<String, GroupL2>,
     /// Per scene.
@@ -204,8 +209,8 @@ pub fn build_report(
         .map(|steps| lambda_fit(&j.preds, &gts, steps, opts.protocol))
         .collect();
     let (lambda, rescaled) = (lambda_fits[0].pooled, lambda_fits[0].pooled_l2.clone());
-    let collision = match agents {
-        None => None,
+    let (collision, collision_attribution) = match agents {
+        None => (None, None),
         Some(_) if frame != TrajectoryFrame::Ego => {
             return Err(EvalError::CollisionNeedsEgoFrame { frame: format!("{frame:?}").to_lowercase() });
         }
@@ -213,7 +218,10 @@ pub fn build_report(
             let empty = FutureAgents::default();
             let per: Vec<&FutureAgents> = j.gt.iter().map(|r| a.get(&r.sample_token).unwrap_or(&empty)).collect();
             let tokens: Vec<&str> = j.gt.iter().map(|r| r.sample_token.as_str()).collect();
-            Some(collision_rates(&j.preds, &gts, &per, &tokens, opts.protocol))
+            (
+                Some(collision_rates(&j.preds, &gts, &per, &tokens, opts.protocol)),
+                Some(collision_attribution(&j.preds, &gts, &per, &tokens, opts.protocol)),
+            )
         }
     };
     let mut failed_by_type: BTreeMap<String, usize> =
@@ -243,6 +251,7 @@ pub fn build_report(
         rescaled,
         lambda_fits,
         collision,
+        collision_attribution,
         by_category: grouped(&j, &gts, |r| r.category.name().to_string(), opts.protocol),
         by_scene: grouped(&j, &gts, |r| r.scene.clone(), opts.protocol),
     })
@@ -375,6 +384,12 @@ impl Report {
                 c.skipped_gt_collisions,
                 c.hits.len(),
                 c.hits.iter().map(|h| h.sample_token.as_str()).collect::<std::collections::BTreeSet<_>>().len()
+            ));
+        }
+        if let Some(a) = &self.collision_attribution {
+            s.push_str(&format!(
+                "\nCollision rate at 3 s (%) {}; report.json's collision_attribution has the rest.",
+                a.in_words()
             ));
         }
         s
