@@ -412,7 +412,8 @@ mod tests {
         assert_eq!(hit(&a.truth_x), vec![("s".to_string(), 4)]);
         let whole = collision_rates(&preds, &[gt, gt], &[&agents, &agents], &["s", "v"], Protocol::Valid);
         assert_eq!(whole.hits.len(), 3);
-        // 3 s: steps 0..6 of two samples; the truth's y leaves one hit at step 5 of 2 samples.
+        // 3 s: the mean of the per-step rates over waypoints 1..=6 of the two samples; each
+        // reading leaves one hit among them (waypoint 6, then waypoint 4): 0.5 / 6.
         assert!((a.truth_y.at_3s - 0.5 / 6.0).abs() < 1e-12);
         assert!((a.truth_x.at_3s - 0.5 / 6.0).abs() < 1e-12);
     }
