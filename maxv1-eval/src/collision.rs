@@ -223,20 +223,20 @@ pub fn collision_attribution(
     tokens: &[&str],
     protocol: Protocol,
 ) -> CollisionAttribution {
-    let with_truth = |axis: usize| -> Vec<Prediction> {
-        let mixed = |(p, g): (&Prediction, &Trajectory)| {
-            let mut q = *p;
-            for k in (0..NUM_WAYPOINTS).filter(|&k| g.valid[k]) {
-                q.points[k][axis] = g.points[k][axis];
-            }
-            q
-        };
-        preds.iter().zip(gts).map(mixed).collect()
-    };
+    let with_truth = |axis| preds.iter().zip(gts).map(|(p, g)| with_truth_axis(p, g, axis)).collect::<Vec<_>>();
     CollisionAttribution {
         truth_y: collision_rates(&with_truth(1), gts, agents, tokens, protocol),
         truth_x: collision_rates(&with_truth(0), gts, agents, tokens, protocol),
     }
+}
+
+/// `p` with coordinate `axis` (0: x, 1: y) taken from `g` at each of `g`'s valid steps.
+fn with_truth_axis(p: &Prediction, g: &Trajectory, axis: usize) -> Prediction {
+    let mut q = *p;
+    for k in (0..NUM_WAYPOINTS).filter(|&k| g.valid[k]) {
+        q.points[k][axis] = g.points[k][axis];
+    }
+    q
 }
 
 /// The vehicle and pedestrian annotations of each sample of a loaded nuScenes version
