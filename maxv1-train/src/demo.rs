@@ -177,11 +177,11 @@ pub fn demo_train_config(c: &DemoConfig, mode: Mode, name: &str) -> TrainConfig 
         out: c.out.join(name),
         mode,
         epochs: c.epochs.unwrap_or(if c.quick { DEMO_QUICK_EPOCHS } else { DEMO_EPOCHS }),
-        // The full demo sees the frames as rendered (256x144 -> 252x140, 45 image tokens), where
-        // the far lamp and the lane width are a few pixels wide; `--quick`, with 40 % of the
-        // data, keeps the tiny preset's 25,088-pixel budget (196x112, 28 tokens), with which the
-        // earlier demo's smaller world did better (docs/synthetic-world.md).
-        max_pixels: (!c.quick).then_some(u64::from(DEMO_FRAME.0 * DEMO_FRAME.1)),
+        // The tiny preset's 25,088-pixel budget (196x112, 28 image tokens), not the frames as
+        // rendered (252x140, 45 tokens): over three training seeds of the full demo the same L2
+        // (1.79 m against 1.77), fewer collisions in each (0.52-0.60 % against 0.65-0.82 %) and
+        // a sixth less training time (docs/synthetic-world.md).
+        max_pixels: None,
         batch_size: 8 / replicas,
         devices: if replicas > 1 { vec![p.index.unwrap_or(0); replicas] } else { p.index.into_iter().collect() },
         lr: if mode == Mode::Text { 2e-3 } else { 1e-3 },
