@@ -9,7 +9,7 @@ use std::io::Write;
 use std::path::Path;
 
 use burn::module::{Module, ModuleVisitor, Param};
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, Tensor, bf16};
 use rand::SeedableRng;
 
 use crate::config::QwenVlConfig;
@@ -130,14 +130,10 @@ impl SaveDtype {
     }
 }
 
-/// f32 -> bf16 with round-to-nearest-even (as PyTorch's `.to(torch.bfloat16)`); NaN stays NaN.
+/// f32 -> bf16 bits, rounded to nearest even as PyTorch's `.to(torch.bfloat16)` (NaN stays NaN):
+/// the rounding of a tensor kept in bf16 on the device, so a saved model reads back as it ran.
 pub fn f32_to_bf16(x: f32) -> u16 {
-    let bits = x.to_bits();
-    if x.is_nan() {
-        return ((bits >> 16) as u16) | 0x40;
-    }
-    let round = 0x7fff + ((bits >> 16) & 1);
-    ((bits + round) >> 16) as u16
+    bf16::from_f32(x).to_bits()
 }
 
 /// One part of a model's export (a submodule's tensors): its layout is known up front (for the
