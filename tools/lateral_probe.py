@@ -100,6 +100,39 @@ def scores(pred, truth):
     return {"corr": float(np.corrcoef(pred, truth)[0, 1]), "r2": float(1 - ((pred - truth) ** 2).mean() / truth.var())}
 
 
+def readouts(ftr, fva, train, val):
+    """The probes' scores at 3 s per readout, and the token probe's waypoints of `val` [n, 10, 2]."""
+    wp = lambda rows: np.array([r["waypoints"] for r in rows], np.float64)
+    ok = lambda rows: np.array([r["valid"] for r in rows], bool)
+    ytr, mtr, yva, mva = wp(train), ok(train), wp(val), ok(val)
+    scenes = [r["scene"] for r in train]
+    out, probe = {}, np.zeros_like(yva)
+    for name in ["tokens", "pooled", "pixels"]:
+        ridge = Ridge(ftr[name])
+        alpha = choose_alpha(ridge, mtr[:, STEP_3S], ytr[:, STEP_3S, 1], scenes)
+        out[name] = {"alpha": alpha, "features": int(ftr[name].shape[1])}
+        for axis, key in [(1, "y_3s"), (0, "x_3s")]:
+            # The token probe predicts every step (the prediction files); the others 3 s only.
+            for k in range(10) if name == "tokens" else [STEP_3S]:
+                p = ridge.fit_predict(mtr[:, k], ytr[mtr[:, k], k, axis], alpha, fva[name])
+                if name == "tokens":
+                    probe[:, k, axis] = p
+                if k == STEP_3S:
+                    out[name][key] = scores(p[mva[:, k]], yva[mva[:, k], k, axis])
+    return out, probe, (yva, mva)
+
+
+def write_mixed(own, val, probe, path, axes):
+    """The model's predictions `own` with the probe's coordinates `axes` at every step of `val`."""
+    mixed = {t: [list(map(float, w)) for w in ws] for t, ws in own.items()}
+    for i, r in enumerate(val):
+        for k in range(10):
+            for axis in axes:
+                mixed[r["sample_token"]][k][axis] = float(probe[i, k, axis])
+    with open(path, "w") as f:
+        f.writelines(json.dumps({"sample_token": t, "waypoints": w}) + "\n" for t, w in mixed.items())
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("checkpoint", type=pathlib.Path)
@@ -110,43 +143,22 @@ def main():
     ap.add_argument("--out", type=pathlib.Path, required=True)
     ap.add_argument("--stride", type=int, default=4)
     a = ap.parse_args()
-    torch.manual_seed(0)
-    model = MaxV1(a.checkpoint)
+    own = {r["sample_token"]: r["waypoints"] for r in map(json.loads, open(a.pred))}
     train, val = read_index(a.train, a.stride), read_index(a.val, 1)
+    missing = [r["sample_token"] for r in val if r["sample_token"] not in own]
+    if missing:
+        sys.exit(f"{a.pred}: no prediction for {len(missing)} samples of {a.val} (first: {missing[0]})")
+    model = MaxV1(a.checkpoint)
     ftr, fva = features(model, train, a.dataroot), features(model, val, a.dataroot)
-    wp = lambda rows: np.array([r["waypoints"] for r in rows], np.float64)
-    ok = lambda rows: np.array([r["valid"] for r in rows], bool)
-    ytr, mtr, yva, mva = wp(train), ok(train), wp(val), ok(val)
-    report = {"checkpoint": str(a.checkpoint), "train_samples": len(train), "val_samples": len(val), "readouts": {}}
-    probe = np.zeros_like(yva)
-    for name in ["tokens", "pooled", "pixels"]:
-        ridge = Ridge(ftr[name])
-        alpha = choose_alpha(ridge, mtr[:, STEP_3S], ytr[:, STEP_3S, 1], [r["scene"] for r in train])
-        out = {"alpha": alpha, "features": int(ftr[name].shape[1])}
-        for axis, key in [(1, "y_3s"), (0, "x_3s")]:
-            steps = range(10) if name == "tokens" else [STEP_3S]
-            for k in steps:
-                rows = mtr[:, k]
-                p = ridge.fit_predict(rows, ytr[rows, k, axis], alpha, fva[name])
-                if name == "tokens":
-                    probe[:, k, axis] = p
-                if k == STEP_3S:
-                    out[key] = scores(p[mva[:, k]], yva[mva[:, k], k, axis])
-        report["readouts"][name] = out
-    own = {json.loads(line)["sample_token"]: json.loads(line)["waypoints"] for line in open(a.pred)}
-    tokens = [r["sample_token"] for r in val]
-    mine = np.array([own[t] for t in tokens])
-    report["readouts"]["model"] = {a: scores(mine[mva[:, STEP_3S], STEP_3S, i], yva[mva[:, STEP_3S], STEP_3S, i])
-                                   for i, a in [(1, "y_3s"), (0, "x_3s")]}
+    report = {"checkpoint": str(a.checkpoint), "train_samples": len(train), "val_samples": len(val)}
+    report["readouts"], probe, (yva, mva) = readouts(ftr, fva, train, val)
+    mine = np.array([own[r["sample_token"]] for r in val])
+    at = mva[:, STEP_3S]
+    report["readouts"]["model"] = {key: scores(mine[at, STEP_3S, axis], yva[at, STEP_3S, axis])
+                                   for axis, key in [(1, "y_3s"), (0, "x_3s")]}
     a.out.mkdir(parents=True, exist_ok=True)
-    for name, axes in [("pred_probe_y.jsonl", [1]), ("pred_probe_xy.jsonl", [0, 1])]:
-        mixed = {t: [list(map(float, w)) for w in own[t]] for t in own}
-        for i, t in enumerate(tokens):
-            for k in range(10):
-                for axis in axes:
-                    mixed[t][k][axis] = float(probe[i, k, axis])
-        with open(a.out / name, "w") as f:
-            f.writelines(json.dumps({"sample_token": t, "waypoints": w}) + "\n" for t, w in mixed.items())
+    write_mixed(own, val, probe, a.out / "pred_probe_y.jsonl", [1])
+    write_mixed(own, val, probe, a.out / "pred_probe_xy.jsonl", [0, 1])
     (a.out / "probe.json").write_text(json.dumps(report, indent=1) + "\n")
     print(json.dumps(report, indent=1))
 
