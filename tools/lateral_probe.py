@@ -71,9 +71,14 @@ class Ridge:
         g = self.gram[np.ix_(rows, rows)]
         return np.linalg.solve(g + alpha * np.eye(len(g)), y - y.mean())
 
-    def fit_predict(self, rows, y, alpha, x_new):
-        """Fitted on the training samples `rows` (indices or a boolean mask) to `y`, applied to `x_new`."""
-        return ((x_new - self.mu) / self.sd) @ (self.x[rows].T @ self.dual(rows, y, alpha)) + y.mean()
+    def standardised(self, x):
+        """New samples' features scaled as the training samples' were."""
+        return (x - self.mu) / self.sd
+
+    def fit_predict(self, rows, y, alpha, z_new):
+        """Fitted on the training samples `rows` (indices or a boolean mask) to `y`, applied to
+        the standardised features `z_new`."""
+        return z_new @ (self.x[rows].T @ self.dual(rows, y, alpha)) + y.mean()
 
     def fit_predict_train(self, rows, y, alpha, new):
         """As `fit_predict`, applied to the training samples `new` (cross-validation)."""
@@ -84,8 +89,8 @@ def choose_alpha(ridge, valid, y, scene, folds=5):
     """The ridge strength of least cross-validated squared error on the training samples, the
     folds whole scenes (a scene's keyframes, 0.5 s apart, nearly repeat each other)."""
     idx = np.flatnonzero(valid)
-    names = sorted(set(scene))
-    fold = np.array([names.index(scene[i]) % folds for i in idx])
+    number = {name: i for i, name in enumerate(sorted(set(scene)))}
+    fold = np.array([number[scene[i]] % folds for i in idx])
 
     def cv_error(alpha):
         err = 0.0
@@ -110,11 +115,12 @@ def readouts(ftr, fva, train, val):
     for name in ["tokens", "pooled", "pixels"]:
         ridge = Ridge(ftr[name])
         alpha = choose_alpha(ridge, mtr[:, STEP_3S], ytr[:, STEP_3S, 1], scenes)
+        z_val = ridge.standardised(fva[name])
         out[name] = {"alpha": alpha, "features": int(ftr[name].shape[1])}
         for axis, key in [(1, "y_3s"), (0, "x_3s")]:
             # The token probe predicts every step (the prediction files); the others 3 s only.
             for k in range(10) if name == "tokens" else [STEP_3S]:
-                p = ridge.fit_predict(mtr[:, k], ytr[mtr[:, k], k, axis], alpha, fva[name])
+                p = ridge.fit_predict(mtr[:, k], ytr[mtr[:, k], k, axis], alpha, z_val)
                 if name == "tokens":
                     probe[:, k, axis] = p
                 if k == STEP_3S:
