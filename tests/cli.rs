@@ -132,8 +132,8 @@ fn demo_quick_trains_a_model_that_beats_the_mean_trajectory() {
     let (model, mean, zero) =
         (l2(&report["model"]), l2(&report["baselines"]["mean"]), l2(&report["baselines"]["zero"]));
     // The tiny model learned to look: more than 25 % better than the mean trajectory on its 32
-    // held-out scenes (the bar for `--quick`; it measures -44 % on Zen 5 cores, -38 to
-    // -44 % over three seeds there, docs/synthetic-world.md).
+    // held-out scenes (the bar for `--quick`; it measures -39 % on AVX2 cores, -30 to
+    // -39 % over three seeds there, docs/synthetic-world.md).
     assert!(model < 0.75 * mean, "model {model} vs mean trajectory {mean}");
     assert!(mean < zero && l2(&report["baselines"]["oracle_world"]) < 0.5 * mean, "{report}");
     assert_eq!(report["model"]["n_samples"], report["baselines"]["mean"]["n_samples"]);

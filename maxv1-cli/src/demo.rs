@@ -8,7 +8,7 @@ use maxv1_data::sampler::SamplingMode;
 use maxv1_data::waypoints::HeadingCategory;
 use maxv1_eval::report::{GroupL2, Report, table_header, table_row};
 use maxv1_train::demo::{
-    DEMO_EPOCHS, DEMO_QUICK_EPOCHS, DEMO_QUICK_SCENES, DEMO_SCENES, DemoConfig, DemoEvent, DemoObserver, DemoReport,
+    DEMO_EPOCHS, DEMO_QUICK_SCENES, DEMO_QUICK_STEPS, DEMO_SCENES, DemoConfig, DemoEvent, DemoObserver, DemoReport,
     run_demo,
 };
 use maxv1_train::trainer::Observer;
@@ -49,7 +49,7 @@ pub fn with_constants(cmd: clap::Command) -> clap::Command {
         ))
     })
     .mut_arg("epochs", |a| {
-        a.help(format!("Training epochs (default {DEMO_EPOCHS}; {DEMO_QUICK_EPOCHS} with --quick)"))
+        a.help(format!("Training epochs (default {DEMO_EPOCHS}; {DEMO_QUICK_STEPS} steps with --quick)"))
     })
 }
 
@@ -103,8 +103,11 @@ impl DemoObserver for Printer {
             }
             DemoEvent::Training(cfg) => {
                 println!(
-                    "    {} epoch(s), batch {}{}, AdamW lr {:.0e} (warmup {}, cosine), scheduled sampling p_ss {:.1} +{:.1}/epoch (cap {:.1}), {}",
-                    cfg.epochs,
+                    "    {}, batch {}{}, AdamW lr {:.0e} (warmup {}, cosine), scheduled sampling p_ss {:.1} +{:.1}/epoch (cap {:.1}), {}",
+                    match cfg.max_steps {
+                        Some(n) => format!("{n} steps"),
+                        None => format!("{} epoch(s)", cfg.epochs),
+                    },
                     cfg.samples_per_step(),
                     match cfg.devices.len() {
                         0 | 1 => String::new(),

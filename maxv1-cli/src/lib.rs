@@ -182,13 +182,13 @@ mod tests {
 
     #[test]
     fn demo_help_gives_the_world_and_epochs_the_demo_runs() {
-        use maxv1_train::demo::{DEMO_EPOCHS, DEMO_QUICK_EPOCHS, DEMO_QUICK_SCENES, DEMO_SCENES};
+        use maxv1_train::demo::{DEMO_EPOCHS, DEMO_QUICK_SCENES, DEMO_QUICK_STEPS, DEMO_SCENES};
         let help = super::command().find_subcommand_mut("demo").unwrap().render_help().to_string();
         let sizes = format!(
             "({} training + {} held-out scenes instead of {} + {})",
             DEMO_QUICK_SCENES.0, DEMO_QUICK_SCENES.1, DEMO_SCENES.0, DEMO_SCENES.1
         );
         assert!(help.contains(&sizes), "{help}");
-        assert!(help.contains(&format!("(default {DEMO_EPOCHS}; {DEMO_QUICK_EPOCHS} with --quick)")), "{help}");
+        assert!(help.contains(&format!("(default {DEMO_EPOCHS}; {DEMO_QUICK_STEPS} steps with --quick)")), "{help}");
     }
 }

@@ -44,7 +44,7 @@ pub struct DemoConfig {
     pub seed: u64,
     /// Also train and evaluate the text baseline.
     pub with_text_baseline: bool,
-    /// Training epochs (default [`DEMO_EPOCHS`], [`DEMO_QUICK_EPOCHS`] with `quick`).
+    /// Training epochs (none: [`DEMO_EPOCHS`], and [`DEMO_QUICK_STEPS`] steps with `quick`).
     pub epochs: Option<usize>,
     /// Where the model runs.
     pub placement: Placement,
@@ -61,9 +61,11 @@ pub const DEMO_FRAME: (u32, u32) = (256, 144);
 /// Epochs of the demo's training run: one pass over 320 scenes generalises better than two over
 /// 64 (docs/synthetic-world.md, "How the demo trains").
 pub const DEMO_EPOCHS: usize = 1;
-/// Epochs of `--quick`'s run: one pass over its 128 scenes leaves some seeds' models unable to
-/// wait at a light (-24 % against the mean trajectory), two do not (-38 to -44 %).
-pub const DEMO_QUICK_EPOCHS: usize = 2;
+/// Optimizer steps of `--quick`'s run, 1.2 passes over its 128 training scenes (624 steps a
+/// pass): under 90 s on AVX2 cores, where two passes took 118 s, at -39 / -33 / -30 % against
+/// the mean trajectory over three seeds (two passes: -46 / -42 / -38 %, one: -37 / -37 / -23 %,
+/// its seed 2 unable to wait at a light; docs/synthetic-world.md).
+pub const DEMO_QUICK_STEPS: usize = 760;
 /// Scenes of the demo's world: (training, held out). The held-out scenes are as many as the
 /// demo could afford to score: with 16 of them one trained model measured -51 % against the
 /// mean trajectory where 64 measure -32 % (docs/synthetic-world.md).
@@ -176,7 +178,8 @@ pub fn demo_train_config(c: &DemoConfig, mode: Mode, name: &str) -> TrainConfig 
         dataroot: c.out.join("world"),
         out: c.out.join(name),
         mode,
-        epochs: c.epochs.unwrap_or(if c.quick { DEMO_QUICK_EPOCHS } else { DEMO_EPOCHS }),
+        epochs: c.epochs.unwrap_or(DEMO_EPOCHS),
+        max_steps: (c.quick && c.epochs.is_none()).then_some(DEMO_QUICK_STEPS),
         // The tiny preset's 25,088-pixel budget (196x112, 28 image tokens), not the frames as
         // rendered (252x140, 45 tokens): over three training seeds of the full demo the same L2
         // (1.79 m against 1.77), fewer collisions in each (0.52-0.60 % against 0.65-0.82 %) and
@@ -449,18 +452,33 @@ fn draw_pictures(
 mod tests {
     use super::*;
 
-    #[test]
-    fn configs_demo_toml_is_the_demos_training_run() {
-        let c = DemoConfig {
+    fn demo(quick: bool, epochs: Option<usize>) -> DemoConfig {
+        DemoConfig {
             out: "maxv1-demo".into(),
-            quick: false,
+            quick,
             seed: 0,
             with_text_baseline: false,
-            epochs: None,
+            epochs,
             placement: Placement::default(),
-        };
-        let demo = demo_train_config(&c, Mode::Regression, "model");
+        }
+    }
+
+    #[test]
+    fn configs_demo_toml_is_the_demos_training_run() {
+        let demo = demo_train_config(&demo(false, None), Mode::Regression, "model");
         let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/demo.toml");
         assert_eq!(TrainConfig::from_file(&file).unwrap(), demo);
+    }
+
+    #[test]
+    fn quick_trains_its_steps_unless_epochs_are_asked_for() {
+        let run = |quick, epochs| {
+            let t = demo_train_config(&demo(quick, epochs), Mode::Regression, "model");
+            (t.epochs, t.max_steps)
+        };
+        assert_eq!(run(true, None), (DEMO_EPOCHS, Some(DEMO_QUICK_STEPS)));
+        assert_eq!(run(true, Some(3)), (3, None));
+        assert_eq!(run(false, None), (DEMO_EPOCHS, None));
+        assert_eq!(run(false, Some(2)), (2, None));
     }
 }
