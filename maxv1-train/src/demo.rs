@@ -63,7 +63,7 @@ pub const DEMO_FRAME: (u32, u32) = (256, 144);
 pub const DEMO_EPOCHS: usize = 1;
 /// Optimizer steps of `--quick`'s run, 1.2 passes over its 128 training scenes (624 steps a
 /// pass): under 90 s on AVX2 cores, where two passes took 118 s, at -39 / -33 / -30 % against
-/// the mean trajectory over three seeds (two passes: -46 / -42 / -38 %, one: -37 / -37 / -23 %,
+/// the mean trajectory over three seeds (two passes: -46 / -47 / -38 %, one: -37 / -37 / -23 %,
 /// its seed 2 unable to wait at a light; docs/synthetic-world.md).
 pub const DEMO_QUICK_STEPS: usize = 760;
 /// Scenes of the demo's world: (training, held out). The held-out scenes are as many as the
