@@ -44,7 +44,7 @@ pub struct DemoConfig {
     pub seed: u64,
     /// Also train and evaluate the text baseline.
     pub with_text_baseline: bool,
-    /// Training epochs (none: [`DEMO_EPOCHS`], and [`DEMO_QUICK_STEPS`] steps with `quick`).
+    /// Training epochs; none: [`DEMO_EPOCHS`], or [`DEMO_QUICK_STEPS`] optimizer steps with `quick`.
     pub epochs: Option<usize>,
     /// Where the model runs.
     pub placement: Placement,
@@ -62,9 +62,9 @@ pub const DEMO_FRAME: (u32, u32) = (256, 144);
 /// 64 (docs/synthetic-world.md, "How the demo trains").
 pub const DEMO_EPOCHS: usize = 1;
 /// Optimizer steps of `--quick`'s run, 1.2 passes over its 128 training scenes (624 steps a
-/// pass): under 90 s on AVX2 cores, where two passes took 118 s, at -39 / -33 / -30 % against
-/// the mean trajectory over three seeds (two passes: -46 / -47 / -38 %, one: -37 / -37 / -23 %,
-/// its seed 2 unable to wait at a light; docs/synthetic-world.md).
+/// pass): 86.6 s wall on AVX2 cores at their usual speed, where two passes took 119.4 s, at
+/// -39 / -33 / -30 % against the mean trajectory over three seeds (two passes: -46 / -47 /
+/// -38 %; one: -37 / -37 / -23 %, its seed 2 unable to wait at a light; docs/synthetic-world.md).
 pub const DEMO_QUICK_STEPS: usize = 760;
 /// Scenes of the demo's world: (training, held out). The held-out scenes are as many as the
 /// demo could afford to score: with 16 of them one trained model measured -51 % against the
