@@ -132,9 +132,16 @@ fn demo_quick_trains_a_model_that_beats_the_mean_trajectory() {
     let (model, mean, zero) =
         (l2(&report["model"]), l2(&report["baselines"]["mean"]), l2(&report["baselines"]["zero"]));
     // The tiny model learned to look: more than 25 % better than the mean trajectory on its 32
-    // held-out scenes (the bar for `--quick`; it measures -39 % on AVX2 cores, -30 to
-    // -39 % over three seeds there, docs/synthetic-world.md).
+    // held-out scenes (the bar for `--quick`; it measures -54 % on AVX2 cores, -42 to
+    // -54 % over three seeds there, docs/synthetic-world.md).
     assert!(model < 0.75 * mean, "model {model} vs mean trajectory {mean}");
+    // ... and in each heading category (the bar for the full demo, which `--quick` meets
+    // too in each of three seeds).
+    for c in ["straight", "left", "right", "wait"] {
+        let by = |r: &serde_json::Value| l2(&r["by_category"][c]);
+        let (m, b) = (by(&report["model"]), by(&report["baselines"]["mean"]));
+        assert!(m < b, "{c}: model {m} vs mean trajectory {b}");
+    }
     assert!(mean < zero && l2(&report["baselines"]["oracle_world"]) < 0.5 * mean, "{report}");
     assert_eq!(report["model"]["n_samples"], report["baselines"]["mean"]["n_samples"]);
     assert!(report["model"]["collision"]["3s"].is_number());

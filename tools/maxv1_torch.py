@@ -3,8 +3,9 @@ waypoint head, reproducing `maxv1 predict` (and `MaxV1::decode_waypoints`) numbe
 
 A maxv1 checkpoint is a transformers model folder plus `waypoint_head.safetensors` (the head,
 PyTorch layout: `waypoint_head.{enc1,enc2,dec1,dec2}.{weight,bias}`) and `maxv1.json` (the
-waypoint token, the coordinate scale). Decoding, as the paper's Fig. 2 and maxv1-model's
-planner: the prompt (image first, then the text, through the checkpoint's chat template) is
+waypoint token, the coordinate scale, where the image stands in the user turn). Decoding, as
+the paper's Fig. 2 and maxv1-model's planner: the prompt (the image before the text, or after it
+under `"image_position": "after_text"`, through the checkpoint's chat template) is
 prefilled once; then for t = 1..10 the waypoint token's embedding plus enc(w_{t-1}) (w_0 = 0)
 is fed at position prompt_len + t - 1 + rope_delta, and the final hidden state decodes to w_t:
 
@@ -65,7 +66,10 @@ class MaxV1(torch.nn.Module):
 
     def inputs(self, image: Image.Image, prompt: str):
         vis = self.images(images=[image], return_tensors="pt")
-        messages = [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": prompt}]}]
+        parts = [{"type": "image"}, {"type": "text", "text": prompt}]
+        if self.settings.get("image_position", "before_text") == "after_text":
+            parts.reverse()
+        messages = [{"role": "user", "content": parts}]
         text = self.tok.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
         merge = self.vlm.config.vision_config.spatial_merge_size
         text = text.replace("<|image_pad|>", "<|image_pad|>" * (int(vis["image_grid_thw"][0].prod()) // merge**2))

@@ -28,7 +28,7 @@ SIZES = {
             dict(depth=8, hidden_size=512, num_heads=8, intermediate_size=1368, out_hidden_size=1024,
                  fullatt_block_indexes=[3, 7]), (18, 32), 265),
     "tiny": (dict(hidden_size=128, intermediate_size=256, num_hidden_layers=2, num_attention_heads=4,
-                  num_key_value_heads=2, mrope_section=[4, 6, 6]),
+                  num_key_value_heads=2, mrope_section=[4, 6, 6], rope_theta=10.0),
              dict(depth=2, hidden_size=64, num_heads=4, intermediate_size=96, out_hidden_size=128,
                   fullatt_block_indexes=[1]), (8, 14), 149),
 }
@@ -37,9 +37,9 @@ SIZES = {
 def config(attn, size):
     t, v, _, _ = SIZES[size]
     t = dict(t)
-    section = t.pop("mrope_section")
+    section, theta = t.pop("mrope_section"), t.pop("rope_theta", 1e6)
     text = dict(**t, vocab_size=512, rms_norm_eps=1e-6, max_position_embeddings=2048,
-                rope_parameters={"rope_type": "default", "type": "mrope", "rope_theta": 1e6, "mrope_section": section},
+                rope_parameters={"rope_type": "default", "type": "mrope", "rope_theta": theta, "mrope_section": section},
                 bos_token_id=400, eos_token_id=402, pad_token_id=400)
     vision = dict(**v, patch_size=14, temporal_patch_size=2, spatial_merge_size=2, window_size=112, in_channels=3)
     c = Qwen2_5_VLConfig(text_config=text, vision_config=vision, image_token_id=412, video_token_id=413,

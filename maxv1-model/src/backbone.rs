@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use burn::tensor::Device;
 use image::RgbImage;
 
-use crate::chat::{ChatTokenizer, Message};
+use crate::chat::{ChatTokenizer, ImagePosition, Message};
 use crate::config::QwenVlConfig;
 use crate::error::{ModelError, Result};
 use crate::positions::rope_index;
@@ -43,18 +43,19 @@ pub struct Prepared {
     pub rope_delta: i64,
 }
 
-/// Token ids of one user turn (the image, then `prompt`) rendered by the chat template with the
-/// generation prompt, the image pad expanded to the image's merged tokens.
+/// Token ids of one user turn (`prompt` and the image `at` its place) rendered by the chat
+/// template with the generation prompt, the image pad expanded to the image's merged tokens.
 pub fn prompt_ids(
     tokenizer: &ChatTokenizer,
     config: &QwenVlConfig,
     pixels: &PixelValues,
     prompt: &str,
+    at: ImagePosition,
 ) -> Result<Vec<u32>> {
     if let Some(token) = tokenizer.special_token_in(prompt) {
         return Err(ModelError::SpecialTokenInPrompt { token: token.to_string() });
     }
-    let text = tokenizer.render(&[Message::user_with_image(prompt)], true)?;
+    let text = tokenizer.render(&[Message::user_turn(prompt, at)], true)?;
     let merge = config.vision.spatial_merge_size as u32;
     let expanded = ChatTokenizer::expand_image_pads(&text, &[pixels.merged_tokens(merge)])?;
     tokenizer.encode(&expanded)
@@ -83,7 +84,7 @@ impl Backbone {
     /// prompt, as `processor.apply_chat_template(..., add_generation_prompt=True)`.
     pub fn prepare(&self, image: &RgbImage, prompt: &str) -> Result<Prepared> {
         let pixels = preprocess(image, &self.image_processor)?;
-        let ids = prompt_ids(&self.tokenizer, &self.config, &pixels, prompt)?;
+        let ids = prompt_ids(&self.tokenizer, &self.config, &pixels, prompt, ImagePosition::BeforeText)?;
         let (positions, rope_delta) = positions_of(&ids, &self.config, &pixels)?;
         Ok(Prepared { ids, pixels, positions, rope_delta })
     }

@@ -41,7 +41,11 @@ pub fn tiny_config_json() -> serde_json::Value {
             "eos_token_id": 402,
             "pad_token_id": 400,
             "hidden_act": "silu",
-            "rope_parameters": {"rope_type": "default", "type": "mrope", "rope_theta": 1_000_000.0,
+            // Qwen2.5-VL's 1e6 turns the width section (the slowest six of the 16 frequency
+            // pairs) by under 0.002 rad across a 7-token image row, so a model learning from
+            // scratch cannot tell the image's columns apart; at 10 it turns by 0.24-0.12 rad a
+            // column (docs/synthetic-world.md, "Where the image stands in the prompt").
+            "rope_parameters": {"rope_type": "default", "type": "mrope", "rope_theta": 10.0,
                                 "mrope_section": [4, 6, 6]}
         },
         "vision_config": {
@@ -99,7 +103,8 @@ pub fn mid_config_json() -> serde_json::Value {
     t["num_hidden_layers"] = 8.into();
     t["num_attention_heads"] = 16.into();
     t["num_key_value_heads"] = 2.into();
-    t["rope_parameters"]["mrope_section"] = serde_json::json!([8, 12, 12]);
+    t["rope_parameters"] = serde_json::json!({"rope_type": "default", "type": "mrope", "rope_theta": 1_000_000.0,
+                                              "mrope_section": [8, 12, 12]});
     let v = &mut cfg["vision_config"];
     v["depth"] = 8.into();
     v["hidden_size"] = 512.into();

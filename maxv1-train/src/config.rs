@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 
 use maxv1_data::prompt::Description;
 use maxv1_data::sampler::SamplingMode;
+use maxv1_model::chat::ImagePosition;
 use maxv1_model::device::{Backend, Precision};
 use maxv1_model::export::SaveDtype;
 use maxv1_model::hub::ModelSource;
@@ -153,6 +154,10 @@ pub struct TrainConfig {
     /// (the sentence with an empty field: the paper's description ablation) or `omitted` (the
     /// sentence left out).
     pub description: Description,
+    /// Where the image stands in the user turn: `before_text` (Qwen2.5-VL's own order, the
+    /// default) or `after_text`. A fresh model records it in its `maxv1.json`, which `maxv1
+    /// predict` and `maxv1 eval` follow; a checkpoint that has one must agree.
+    pub image_position: ImagePosition,
     /// Epochs (one epoch = as many draws as the index has samples).
     pub epochs: usize,
     /// Optimizer steps in all; when set it overrides `epochs`, running as many epochs as the
@@ -251,6 +256,7 @@ impl Default for TrainConfig {
             fusion: false,
             max_pixels: None,
             description: Description::Scene,
+            image_position: ImagePosition::BeforeText,
             epochs: 1,
             max_steps: None,
             batch_size: 8,

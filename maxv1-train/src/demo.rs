@@ -22,6 +22,7 @@ use maxv1_eval::pictures::{Pictures, Rig, draw};
 use maxv1_eval::plot::plot_per_step;
 use maxv1_eval::predictions::{PredictionRecord, read_predictions, write_predictions};
 use maxv1_eval::report::{Report, ReportOptions, build_report};
+use maxv1_model::chat::ImagePosition;
 use maxv1_model::device::{Backend, Placement};
 use maxv1_model::hub::ModelSource;
 use maxv1_model::planner::Mode;
@@ -63,8 +64,8 @@ pub const DEMO_FRAME: (u32, u32) = (256, 144);
 pub const DEMO_EPOCHS: usize = 1;
 /// Optimizer steps of `--quick`'s run, 1.2 passes over its 128 training scenes (624 steps a
 /// pass): 86.6 s wall on AVX2 cores at their usual speed, where two passes took 119.4 s, at
-/// -39 / -33 / -30 % against the mean trajectory over three seeds (two passes: -46 / -47 /
-/// -38 %; one: -37 / -37 / -23 %, its seed 2 unable to wait at a light; docs/synthetic-world.md).
+/// -54 / -45 / -42 % against the mean trajectory over three seeds (one pass: -55 / -46 / -34 %,
+/// with more collisions in seed 0 than the mean trajectory's; docs/synthetic-world.md).
 pub const DEMO_QUICK_STEPS: usize = 760;
 /// Scenes of the demo's world: (training, held out). The held-out scenes are as many as the
 /// demo could afford to score: with 16 of them one trained model measured -51 % against the
@@ -185,6 +186,11 @@ pub fn demo_train_config(c: &DemoConfig, mode: Mode, name: &str) -> TrainConfig 
         // (1.79 m against 1.77), fewer collisions in each (0.52-0.60 % against 0.65-0.82 %) and
         // a sixth less training time (docs/synthetic-world.md).
         max_pixels: None,
+        // The prompt's text, then the image: the waypoint tokens then stand a fixed distance
+        // after every image token, and with the tiny preset's fast rotary frequencies its decoder
+        // reads which image column a token comes from: -52 % against the mean trajectory where
+        // the image before the text measures -43 % (docs/synthetic-world.md).
+        image_position: ImagePosition::AfterText,
         batch_size: 8 / replicas,
         devices: if replicas > 1 { vec![p.index.unwrap_or(0); replicas] } else { p.index.into_iter().collect() },
         lr: if mode == Mode::Text { 2e-3 } else { 1e-3 },

@@ -23,7 +23,7 @@ use maxv1_eval::report::{ReportOptions, build_report};
 use maxv1_model::device::{Placement, Precision};
 use maxv1_model::export::SaveDtype;
 use maxv1_model::hub::{HubEnv, ModelSource};
-use maxv1_model::planner::{HEAD_FILE, MaxV1, Mode, NUM_WAYPOINTS, Processor, WaypointHead};
+use maxv1_model::planner::{HEAD_FILE, MaxV1, Mode, NUM_WAYPOINTS, Processor, Settings, WaypointHead};
 use serde::{Deserialize, Serialize};
 
 use crate::adamw::{Hyper, ResumableAdamW};
@@ -311,13 +311,16 @@ struct LoadedModel {
 /// state restored when resuming).
 fn load_model(cfg: &TrainConfig, resume: bool, model_dir: &Path, device: &Device) -> Result<LoadedModel> {
     let load = tracing::info_span!("loading the model", dir = %model_dir.display()).entered();
-    let mut processor = Processor::from_dir(model_dir, cfg.mode, cfg.fusion)?;
-    if processor.settings.mode != cfg.mode || processor.settings.fusion != cfg.fusion {
+    let asked = Settings::fresh(cfg.mode, cfg.fusion, cfg.image_position);
+    let mut processor = Processor::open(model_dir, asked.clone())?;
+    let had = &processor.settings;
+    if (had.mode, had.fusion, had.image_position) != (asked.mode, asked.fusion, asked.image_position) {
         return Err(TrainError::Config {
             path: Some(model_dir.join(maxv1_model::planner::SETTINGS_FILE)),
             reason: format!(
-                "the checkpoint was trained with mode {:?}, fusion {}; the run asks for mode {:?}, fusion {}",
-                processor.settings.mode, processor.settings.fusion, cfg.mode, cfg.fusion
+                "the checkpoint was trained with mode {:?}, fusion {}, image position {:?}; the run asks for mode \
+                 {:?}, fusion {}, image position {:?}",
+                had.mode, had.fusion, had.image_position, cfg.mode, cfg.fusion, cfg.image_position
             ),
         });
     }

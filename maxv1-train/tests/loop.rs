@@ -235,19 +235,22 @@ fn fusion_trains_and_predicts_on_rgbd() {
     assert_eq!(ex.sample.pixels.row_len, 4 * 2 * 14 * 14);
     assert!(model.decode_waypoints(&ex.sample).unwrap().iter().flatten().all(|v| v.is_finite()));
     // A run that asks for RGB from an RGB-D checkpoint is refused by name.
-    let e = train(
-        &TrainConfig {
-            model: Some(maxv1_model::hub::ModelSource::Dir(ckpt.clone())),
-            out: tmp.path().join("g"),
-            ..common::tiny_run(&root, &index, &tmp.path().join("g"))
-        },
-        false,
-        &mut Quiet,
-        &AtomicBool::new(false),
-    )
-    .unwrap_err()
-    .to_string();
+    let e = refused_run_on(&ckpt, &root, &index, &tmp.path().join("g"));
     assert!(e.contains("fusion true") && e.contains("fusion false"), "{e}");
+}
+
+/// The error a tiny run fine-tuning the checkpoint `ckpt` stops with.
+fn refused_run_on(
+    ckpt: &std::path::Path,
+    root: &std::path::Path,
+    index: &std::path::Path,
+    out: &std::path::Path,
+) -> String {
+    let cfg = TrainConfig {
+        model: Some(maxv1_model::hub::ModelSource::Dir(ckpt.to_path_buf())),
+        ..common::tiny_run(root, index, out)
+    };
+    train(&cfg, false, &mut Quiet, &AtomicBool::new(false)).unwrap_err().to_string()
 }
 
 #[test]
@@ -269,6 +272,29 @@ fn max_steps_overrides_the_epoch_count_as_in_transformers() {
     // Without it, `epochs` decides.
     let cfg = TrainConfig { max_steps: None, epochs: 2, out: tmp.path().join("e"), ..cfg };
     assert_eq!(train(&cfg, false, &mut Quiet, &AtomicBool::new(false)).unwrap().steps, 4);
+}
+
+#[test]
+fn the_image_position_is_the_checkpoints_and_a_run_on_it_must_agree() {
+    use maxv1_model::chat::ImagePosition;
+    let tmp = tempfile::tempdir().unwrap();
+    let (root, index, _) = common::world(tmp.path(), 2, 6, 3);
+    let cfg = TrainConfig {
+        max_steps: Some(2),
+        image_position: ImagePosition::AfterText,
+        ..common::tiny_run(&root, &index, &tmp.path().join("r"))
+    };
+    train(&cfg, false, &mut Quiet, &AtomicBool::new(false)).unwrap();
+    let ckpt = resolve(&cfg.out).unwrap();
+    let settings: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ckpt.join("maxv1.json")).unwrap()).unwrap();
+    assert_eq!(settings["image_position"], "after_text");
+    // Inference opens it with the image after the text, as it was trained.
+    let p = maxv1_model::planner::Processor::from_dir(&ckpt, maxv1_model::planner::Mode::Regression, false).unwrap();
+    assert_eq!(p.settings.image_position, ImagePosition::AfterText);
+    // Fine-tuning it with the image before the text is refused by name.
+    let e = refused_run_on(&ckpt, &root, &index, &tmp.path().join("g"));
+    assert!(e.contains("image position AfterText") && e.contains("image position BeforeText"), "{e}");
 }
 
 #[test]

@@ -6,7 +6,7 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use tokenizers::{AddedToken, Tokenizer};
 
 use crate::error::{ModelError, Result};
@@ -63,10 +63,47 @@ pub struct Message {
     pub content: Content,
 }
 
+/// Where the camera image stands in the user turn. The paper gives the prompt's text, not its
+/// order with the image.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ImagePosition {
+    /// The image, then the text: the order of Qwen2.5-VL's own examples (its model card's
+    /// and transformers'), for the pre-trained checkpoints.
+    #[default]
+    BeforeText,
+    /// The text, then the image, just before the answer. The waypoint tokens then stand a fixed
+    /// number of positions after each image token, whatever the scene description's length, so
+    /// the decoder's rotary angles tell a model learning from scratch which image column a token
+    /// comes from (docs/synthetic-world.md, "Where the image stands in the prompt").
+    AfterText,
+}
+
+impl std::str::FromStr for ImagePosition {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "before_text" => Ok(ImagePosition::BeforeText),
+            "after_text" => Ok(ImagePosition::AfterText),
+            o => Err(format!("unknown image position '{o}' (before_text | after_text)")),
+        }
+    }
+}
+
 impl Message {
     /// The Max-V1 user turn: the image first, then the prompt text.
     pub fn user_with_image(text: impl Into<String>) -> Message {
-        Message { role: "user".into(), content: Content::Parts(vec![Part::Image, Part::Text { text: text.into() }]) }
+        Message::user_turn(text, ImagePosition::BeforeText)
+    }
+
+    /// The Max-V1 user turn with the image `at` its place.
+    pub fn user_turn(text: impl Into<String>, at: ImagePosition) -> Message {
+        let (image, text) = (Part::Image, Part::Text { text: text.into() });
+        let parts = match at {
+            ImagePosition::BeforeText => vec![image, text],
+            ImagePosition::AfterText => vec![text, image],
+        };
+        Message { role: "user".into(), content: Content::Parts(parts) }
     }
 }
 

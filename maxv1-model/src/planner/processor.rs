@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use super::NUM_WAYPOINTS;
 use super::waypoint_head::COORD_SCALE;
 use crate::backbone::{positions_of, prompt_ids};
-use crate::chat::ChatTokenizer;
+use crate::chat::{ChatTokenizer, ImagePosition};
 use crate::config::QwenVlConfig;
 use crate::error::{ModelError, Result};
 use crate::preprocess::{ImageProcessorConfig, PixelValues, preprocess};
@@ -51,6 +51,22 @@ pub struct Settings {
     pub coord_scale: f32,
     /// The placeholder token.
     pub waypoint_token: String,
+    /// Where the image stands in the user turn (before the text in checkpoints that do not say).
+    #[serde(default)]
+    pub image_position: ImagePosition,
+}
+
+impl Settings {
+    /// The settings of a folder without `maxv1.json`: a fresh fine-tuning run's.
+    pub fn fresh(mode: Mode, fusion: bool, image_position: ImagePosition) -> Settings {
+        Settings {
+            mode,
+            fusion,
+            coord_scale: COORD_SCALE,
+            waypoint_token: crate::chat::WAYPOINT_TOKEN.into(),
+            image_position,
+        }
+    }
 }
 
 /// One tokenised sample: the prompt (with its image) and, for training, the assistant's answer.
@@ -128,9 +144,14 @@ pub(crate) fn io_err(path: &Path, e: impl std::fmt::Display) -> ModelError {
 
 impl Processor {
     /// Reads a checkpoint folder's config, tokenizer, image processor and `maxv1.json` (when
-    /// absent: `mode` and `fusion` as given, for a fresh fine-tuning run). Adds the waypoint
-    /// token; its embedding row must exist.
+    /// absent: `mode` and `fusion` as given and the image before the text, for a fresh
+    /// fine-tuning run). Adds the waypoint token; its embedding row must exist.
     pub fn from_dir(dir: &Path, mode: Mode, fusion: bool) -> Result<Processor> {
+        Processor::open(dir, Settings::fresh(mode, fusion, ImagePosition::BeforeText))
+    }
+
+    /// As [`Processor::from_dir`], with `fresh` the settings of a folder without `maxv1.json`.
+    pub fn open(dir: &Path, fresh: Settings) -> Result<Processor> {
         let cfg_path = dir.join("config.json");
         let text = std::fs::read_to_string(&cfg_path).map_err(|e| io_err(&cfg_path, e))?;
         let mut config_json: serde_json::Value = serde_json::from_str(&text).map_err(|e| io_err(&cfg_path, e))?;
@@ -139,7 +160,7 @@ impl Processor {
             let t = std::fs::read_to_string(&settings_path).map_err(|e| io_err(&settings_path, e))?;
             serde_json::from_str(&t).map_err(|e| io_err(&settings_path, e))?
         } else {
-            Settings { mode, fusion, coord_scale: COORD_SCALE, waypoint_token: crate::chat::WAYPOINT_TOKEN.into() }
+            fresh
         };
         if settings.coord_scale != COORD_SCALE {
             return Err(io_err(&settings_path, format!("coord_scale {} is not {COORD_SCALE}", settings.coord_scale)));
@@ -230,7 +251,7 @@ impl Processor {
 
     /// As [`Processor::encode`] with the image already preprocessed (e.g. RGB-D).
     pub fn encode_pixels(&self, pixels: PixelValues, prompt: &str, answer: Answer) -> Result<Sample> {
-        let mut ids = prompt_ids(&self.tokenizer, &self.config, &pixels, prompt)?;
+        let mut ids = prompt_ids(&self.tokenizer, &self.config, &pixels, prompt, self.settings.image_position)?;
         let prompt_len = ids.len();
         match answer {
             Answer::None => {}
