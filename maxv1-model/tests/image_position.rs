@@ -5,6 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
+use maxv1_model::backbone::prompt_ids;
 use maxv1_model::chat::{ChatTokenizer, ImagePosition, Message};
 use maxv1_model::config::QwenVlConfig;
 use maxv1_model::planner::{Answer, Mode, Processor, SETTINGS_FILE, Settings};
@@ -93,9 +94,8 @@ fn a_checkpoint_carries_its_image_position() {
     let back = Processor::from_dir(tmp.path(), Mode::Regression, false).unwrap();
     assert_eq!(back.settings.image_position, ImagePosition::AfterText);
     let s = back.encode(&image(), "You want .", Answer::None).unwrap();
-    let text = back.tokenizer.render(&[Message::user_turn("You want .", ImagePosition::AfterText)], true).unwrap();
-    let expanded = ChatTokenizer::expand_image_pads(&text, &[s.pixels.merged_tokens(2)]).unwrap();
-    assert_eq!(s.ids, back.tokenizer.encode(&expanded).unwrap(), "the text, then the image");
+    let after = prompt_ids(&back.tokenizer, &back.config, &s.pixels, "You want .", ImagePosition::AfterText).unwrap();
+    assert_eq!(s.ids, after, "the text, then the image");
     // A `maxv1.json` written before the setting existed means the image before the text.
     let mut old = written.clone();
     old.as_object_mut().unwrap().remove("image_position");

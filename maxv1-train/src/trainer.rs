@@ -311,10 +311,9 @@ struct LoadedModel {
 /// state restored when resuming).
 fn load_model(cfg: &TrainConfig, resume: bool, model_dir: &Path, device: &Device) -> Result<LoadedModel> {
     let load = tracing::info_span!("loading the model", dir = %model_dir.display()).entered();
-    let asked = Settings::fresh(cfg.mode, cfg.fusion, cfg.image_position);
-    let mut processor = Processor::open(model_dir, asked.clone())?;
+    let mut processor = Processor::open(model_dir, Settings::fresh(cfg.mode, cfg.fusion, cfg.image_position))?;
     let had = &processor.settings;
-    if (had.mode, had.fusion, had.image_position) != (asked.mode, asked.fusion, asked.image_position) {
+    if (had.mode, had.fusion, had.image_position) != (cfg.mode, cfg.fusion, cfg.image_position) {
         return Err(TrainError::Config {
             path: Some(model_dir.join(maxv1_model::planner::SETTINGS_FILE)),
             reason: format!(
